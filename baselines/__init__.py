@@ -1,0 +1,1 @@
+"""RL baselines and classical controllers, scored with the same code as the DMPC."""

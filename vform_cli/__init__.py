@@ -1,0 +1,1 @@
+"""The ``vform`` command: thin argument parsing over vform_env, controllers and baselines."""

@@ -1,0 +1,464 @@
+"""V-formation of omnidirectional robots among grid obstacles — a PettingZoo parallel env.
+
+| Import             | ``import vform_env; env = vform_env.parallel_env()``              |
+|--------------------|--------------------------------------------------------------------|
+| Actions            | Continuous                                                         |
+| Parallel API       | Yes (``vform_env.env()`` is the AEC form)                          |
+| Agents             | ``robot_0 ... robot_{N-1}`` (N = 5 by default, leader ``robot_2``) |
+| Action shape       | ``(3,)``                                                           |
+| Action values      | ``Box([-v_max, -v_max, -w_max], [v_max, v_max, w_max])``          |
+| Observation shape  | ``(9 + 4 M + 3 K + 3,)`` = ``(44,)`` by default (M = 2, K = 8)      |
+| Observation values | ``(-inf, inf)``, float32                                           |
+
+A V of omnidirectional robots tracks a reference path on an occupancy-grid map (the paper's
+hierarchical virtual-leader task). The physical leader tracks the reference; every follower
+tracks its *virtual leader* (its parent in the layered topology of
+:mod:`vform_env.formation`) at a fixed offset in the parent's body frame. Robots are discs
+simulated with pymunk (:mod:`vform_env.world`): they really collide with obstacle cells and
+with each other, and every collision is counted.
+
+Observations
+------------
+Every agent gets the same fixed-size float32 vector, built from *measured* poses (true pose
+plus Gaussian noise when ``noise`` is on). Body frame = the robot's measured pose.
+
+* ``[0:3]`` own last applied command ``[vx, vy, w]`` (body frame) [map units/s, rad/s];
+* ``[3:6]`` error to its target: target position minus own position in the body frame,
+  then the wrapped heading error ``theta_target - theta`` [map units, rad];
+* ``[6:9]`` the target's motion in the body frame: the leader gets its reference velocity,
+  a follower its parent's last command ``[vx, vy, w]``;
+* ``[9 : 9+4M]`` M neighbour slots (topology parent and children, parent first):
+  ``[dx, dy, dtheta, mask]``, relative pose in the body frame; zeros and mask 0 when empty;
+* ``[9+4M : 9+4M+3K]`` the K nearest obstacle-cell centres within ``obs_radius``, nearest
+  first: ``[dx, dy, mask]`` in the body frame; zeros and mask 0 as padding;
+* last 3: role ``[is_leader, branch (+1 left, -1 right, 0 leader), layer / max_layer]``.
+
+A robot's *target* is what its errors are measured against: the reference pose at the
+current time for the leader; for a follower, its parent's pose composed with the follower's
+offset in the parent's frame, with the parent's heading.
+
+Infos
+-----
+``infos[agent]`` carries structured data so that no controller slices observations:
+``pose`` (measured, ``(3,)``), ``neighbours`` (names, parent first), ``neighbour_poses``
+(measured, ``(M_i, 3)``), ``obstacles`` (``(m, 2)`` world centres of the nearest
+``local_obstacles`` occupied cells within ``local_radius`` of the measured position),
+``layer``, ``parent`` (name or ``None``), ``offset`` (target offset in the parent's frame,
+``(2,)``), ``formation_offset`` (slot in the leader's frame), ``reference`` (the leader's
+reference poses at ``t, t + dt, ..., t + H dt``, ``(H + 1, 3)``), ``reference_velocity``
+(``(H + 1, 3)`` body-frame ``[v, 0, w]``), ``time`` [s], ``reward_terms`` (dict, see below),
+``collisions`` (new contacts this step), ``collisions_total``, ``action_clipped`` (bool) and
+``clipped_actions`` (count so far).
+
+Actions
+-------
+A body-frame velocity command ``[vx, vy, w]``. Out-of-range values are clipped to the box
+(and counted in ``infos``); NaN / inf, a wrong shape, an unknown or a missing agent raise
+``ValueError`` naming the agent, before anything moves.
+
+Rewards
+-------
+``reward_i = -(formation * f_i + consensus * c_i + obstacle * o_i + effort * e_i +
+collision * k_i)`` where the weights are config fields and the terms
+(:func:`vform_env.rewards.stage_terms`, evaluated on the true state) are listed per agent in
+``infos[agent]["reward_terms"]``: squared target error, consensus mismatch with topology
+neighbours, capped log barrier to nearby obstacle cells, ``|v|^2``, new collisions.
+
+Termination and truncation
+--------------------------
+Every agent terminates when the formation reaches the goal: the reference has ended, the
+leader is within ``goal_tolerance`` of the goal and every follower within ``slot_tolerance``
+of its target. Every agent is truncated after ``max_steps`` control steps.
+
+Arguments
+---------
+``parallel_env(scenario="paper", render_mode=None, **overrides)``: ``scenario`` is a
+registry name (:func:`vform_env.scenarios.names`) or a :class:`vform_env.scenario.Scenario`;
+``render_mode`` is ``None``, ``"rgb_array"`` or ``"human"`` (a pygame window); ``overrides``
+are :class:`vform_env.config.EnvConfig` fields (``num_robots``, ``max_steps``, ``noise``,
+reward weights, ...). Unknown or invalid overrides raise ``ValueError`` at construction.
+
+The true state is available for metrics through :attr:`VFormationEnv.true_poses`,
+:attr:`VFormationEnv.targets` and :meth:`VFormationEnv.state`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import EzPickle
+from pettingzoo import ParallelEnv
+
+from vform_env.config import EnvConfig
+from vform_env.formation import Formation, FormationSpec
+from vform_env.observation import fill_observations
+from vform_env.rewards import TERM_NAMES, stage_terms
+from vform_env.scenario import Scenario
+from vform_env.scenarios import get_scenario
+from vform_env.world import World
+
+__all__ = ["VFormationEnv"]
+
+
+class VFormationEnv(ParallelEnv, EzPickle):
+    """The parallel env; see the module docstring for its documentation."""
+
+    metadata: ClassVar[dict[str, Any]] = {
+        "name": "vform_v0",
+        "render_modes": ["human", "rgb_array"],
+        "render_fps": 10,
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self, scenario: str | Scenario = "paper", render_mode: str | None = None, **overrides: Any
+    ) -> None:
+        EzPickle.__init__(self, scenario, render_mode, **overrides)
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+        self.config = config = EnvConfig.from_overrides(overrides)
+        self.scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
+        if not isinstance(self.scenario, Scenario):
+            raise ValueError(f"scenario must be a name or a Scenario, got {type(scenario)!r}")
+        base = self.scenario.formation
+        self.formation_spec = FormationSpec(
+            num_robots=base.num_robots if config.num_robots is None else config.num_robots,
+            spacing=base.spacing if config.spacing is None else config.spacing,
+            half_angle_deg=base.half_angle_deg
+            if config.half_angle_deg is None
+            else config.half_angle_deg,
+            leader_index=base.leader_index if config.leader_index is None else config.leader_index,
+        )
+        self.formation: Formation = self.formation_spec.build()
+        self.noise = self.scenario.noise if config.noise is None else config.noise
+        self.grid = self.scenario.grid
+        self.reference = self.scenario.reference(self.formation_spec, config.v_max, config.w_max)
+        self.max_steps = (
+            config.max_steps
+            if config.max_steps is not None
+            else math.ceil((self.reference.duration + config.extra_time) / config.dt)
+        )
+        n = self.formation.num_robots
+        self.possible_agents = [f"robot_{i}" for i in range(n)]
+        self.agent_name_mapping = {name: i for i, name in enumerate(self.possible_agents)}
+        self._agent_set = frozenset(self.possible_agents)
+        self.start_poses = self.formation.slot_poses(self.reference.sample(0.0))
+        self._check_start()
+        self._build_topology()
+
+        bound = np.array([config.v_max, config.v_max, config.w_max], dtype=np.float32)
+        self._action_space = spaces.Box(-bound, bound, dtype=np.float32)
+        self._action_low = -bound.astype(float)
+        self._action_high = bound.astype(float)
+        self.obs_size = 9 + 4 * self.max_neighbours + 3 * config.obs_obstacles + 3
+        self._observation_space = spaces.Box(-np.inf, np.inf, (self.obs_size,), dtype=np.float32)
+        self.observation_spaces = {a: self._observation_space for a in self.possible_agents}
+        self.action_spaces = {a: self._action_space for a in self.possible_agents}
+        self._sigma = np.array(
+            [config.sigma_pos, config.sigma_pos, np.deg2rad(config.sigma_theta_deg)]
+        )
+        self._weights = np.array([getattr(config, name) for name in TERM_NAMES])
+        self._cells_per_robot = max(config.local_obstacles, config.obs_obstacles)
+        self._obs_buffer = np.zeros((n, self.obs_size), dtype=np.float32)
+        self._terms_buffer = np.zeros((n, len(TERM_NAMES)))
+        # The env only ever asks for the reference at multiples of dt: tabulate it once, up
+        # to a horizon past its end, after which it stands still and the last rows repeat.
+        rows = math.ceil(self.reference.duration / config.dt) + 2 * config.reference_horizon + 2
+        table_times = config.dt * np.arange(rows)
+        self._reference_table = self.reference.sample(table_times)
+        self._reference_velocity_table = self.reference.velocity(table_times)
+        self._rng = np.random.default_rng()
+        self.agents: list[str] = []
+        self.world: World | None = None
+        self._renderer = None
+
+    # -- construction helpers -----------------------------------------------------------
+    def _check_start(self) -> None:
+        grid, radius = self.grid, self.config.robot_radius
+        inside = grid.contains(self.start_poses[:, :2])
+        clearance = grid.clearance(self.start_poses[:, :2], radius)
+        for i, pose in enumerate(self.start_poses):
+            where = f"({pose[0]:.2f}, {pose[1]:.2f})"
+            if not inside[i]:
+                raise ValueError(f"robot_{i}: start position {where} is outside the map")
+            if clearance[i] <= 0:
+                raise ValueError(f"robot_{i}: start position {where} is inside an obstacle")
+        gaps = self.start_poses[:, None, :2] - self.start_poses[None, :, :2]
+        distance = np.hypot(gaps[..., 0], gaps[..., 1]) + np.eye(len(gaps)) * 1e9
+        if distance.min() <= 2 * radius:
+            i, j = np.unravel_index(np.argmin(distance), distance.shape)
+            raise ValueError(f"robot_{i} and robot_{j} overlap at the start (spacing too small)")
+
+    def _build_topology(self) -> None:
+        f = self.formation
+        n = f.num_robots
+        followers = np.flatnonzero(f.parent >= 0)
+        self._edges = np.column_stack((followers, f.parent[followers])).astype(np.int64)
+        self._edge_distance = np.array([f.reference_distance(i, j) for i, j in self._edges])
+        neighbours = [f.neighbours(i, "undirected") for i in range(n)]
+        self.max_neighbours = max(len(nb) for nb in neighbours)
+        self._neighbours = neighbours
+        self._neighbour_names = [tuple(self.possible_agents[j] for j in nb) for nb in neighbours]
+        slot_owner = np.full((n, self.max_neighbours), -1, dtype=np.int64)
+        for i, nb in enumerate(neighbours):
+            slot_owner[i, : len(nb)] = nb
+        self._slot_owner = slot_owner
+        self._slot_source = np.maximum(slot_owner, 0)
+        self._neighbour_counts = [len(nb) for nb in neighbours]
+        self._followers = followers
+        max_layer = max(1, int(f.layer.max()))
+        self._role = np.column_stack(
+            (np.arange(n) == f.leader, f.branch, f.layer / max_layer)
+        ).astype(np.float32)
+        self._parent_names = [None if p < 0 else self.possible_agents[p] for p in f.parent]
+        self._static_infos = [
+            {
+                "neighbours": self._neighbour_names[i],
+                "layer": int(f.layer[i]),
+                "parent": self._parent_names[i],
+                "offset": f.relative_offset(i),
+                "formation_offset": f.offsets[i],
+            }
+            for i in range(n)
+        ]
+
+    # -- PettingZoo API -----------------------------------------------------------------
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self._observation_space
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return self._action_space
+
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+        """Starts an episode with the robots in their slots at the reference's start.
+
+        Args:
+            seed: Seeds the measurement noise; the same seed replays the same episode.
+            options: Accepted for API compatibility and ignored: the scenario fixes the start.
+        """
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        n = self.formation.num_robots
+        self.agents = list(self.possible_agents)
+        self.world = World(
+            self.grid,
+            self.start_poses,
+            self.config.robot_radius,
+            self.config.dt,
+            self.config.physics_substeps,
+        )
+        self.steps = 0
+        self.time = 0.0
+        self._true = self.start_poses.copy()
+        self._commands = np.zeros((n, 3))
+        self.collisions_total = np.zeros(n, dtype=np.int64)
+        self.clipped_total = np.zeros(n, dtype=np.int64)
+        new = np.zeros(n, dtype=np.int64)
+        observations, infos, _ = self._observe(new, np.zeros(n, dtype=bool))
+        return observations, infos
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode: call reset() first")
+        commands = self._validate(actions)
+        clipped = np.minimum(np.maximum(commands, self._action_low), self._action_high)
+        was_clipped = (clipped != commands).any(axis=1)
+        self.clipped_total += was_clipped
+        contacts = self.world.step(clipped, self._true[:, 2])
+        self._true = self.world.poses
+        self._commands = clipped
+        self.steps += 1
+        self.time = self.steps * self.config.dt
+        new = contacts.obstacle + contacts.robot
+        self.collisions_total += new
+        observations, infos, terms = self._observe(new, was_clipped)
+        reward = -(terms @ self._weights)
+        done = self._formation_at_goal()
+        truncated = self.steps >= self.max_steps
+        agents = self.agents
+        rewards = dict(zip(agents, reward.tolist(), strict=True))
+        terminations = dict.fromkeys(agents, done)
+        truncations = dict.fromkeys(agents, truncated and not done)
+        if done or truncated:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return observations, rewards, terminations, truncations, infos
+
+    def _validate(self, actions: dict[str, Any]) -> np.ndarray:
+        if not isinstance(actions, dict):
+            raise ValueError(
+                f"actions must be a dict of agent name -> action, got {type(actions)!r}"
+            )
+        if actions.keys() != self._agent_set:
+            unknown = sorted(set(actions) - self._agent_set)
+            missing = sorted(self._agent_set - set(actions))
+            parts = []
+            if unknown:
+                parts.append(f"unknown agent(s) {unknown}")
+            if missing:
+                parts.append(f"missing action(s) for {missing}")
+            raise ValueError("; ".join(parts) + f" (agents: {self.agents})")
+        try:
+            commands = np.array([actions[a] for a in self.possible_agents], dtype=float)
+        except (ValueError, TypeError):
+            commands = None
+        if commands is None or commands.shape != (len(self.possible_agents), 3):
+            for agent in self.possible_agents:
+                try:
+                    shape = np.shape(np.asarray(actions[agent], dtype=float))
+                except (ValueError, TypeError) as exc:
+                    raise ValueError(f"{agent}: action is not numeric ({exc})") from None
+                if shape != (3,):
+                    raise ValueError(f"{agent}: action must have shape (3,), got {shape}")
+        if not np.isfinite(commands.sum()):
+            bad = int(np.flatnonzero(~np.isfinite(commands).all(axis=1))[0])
+            raise ValueError(
+                f"{self.possible_agents[bad]}: action contains NaN or inf: {commands[bad].tolist()}"
+            )
+        return commands
+
+    # -- observation, infos, reward terms -----------------------------------------------
+    def _measure(self) -> np.ndarray:
+        if not self.noise:
+            return self._true.copy()
+        return self._true + self._rng.standard_normal(self._true.shape) * self._sigma
+
+    def _observe(
+        self, new_collisions: np.ndarray, was_clipped: np.ndarray
+    ) -> tuple[dict, dict, np.ndarray]:
+        cfg, f = self.config, self.formation
+        true, measured = self._true, self._measure()
+        self._measured = measured
+        k = min(self.steps, len(self._reference_table) - cfg.reference_horizon - 1)
+        reference = self._reference_table[k : k + cfg.reference_horizon + 1]
+        reference_velocity = self._reference_velocity_table[k : k + cfg.reference_horizon + 1]
+        self._targets = f.virtual_leader_targets(true, reference[0])
+        measured_targets = f.virtual_leader_targets(measured, reference[0])
+        cells, cell_mask = self.grid.nearest_cells(
+            measured[:, :2], self._cells_per_robot, cfg.local_radius
+        )
+        counts = cell_mask.sum(axis=1)
+        obs = self._obs_buffer
+        fill_observations(
+            measured,
+            measured_targets,
+            self._commands,
+            f.leader,
+            f.parent,
+            reference[0],
+            reference_velocity[0],
+            self._slot_owner,
+            cells,
+            counts,
+            cfg.obs_obstacles,
+            cfg.obs_radius,
+            self._role,
+            obs,
+        )
+        # Cells are chosen around the measured position (what the robot knows) but the
+        # reward measures distances from the true one.
+        terms = self._terms_buffer
+        stage_terms(
+            true,
+            self._targets,
+            self._edges,
+            self._edge_distance,
+            cells,
+            counts,
+            self._commands,
+            new_collisions,
+            cfg.barrier_inner,
+            cfg.barrier_outer,
+            terms,
+        )
+        observations = dict(zip(self.possible_agents, obs.copy(), strict=True))
+        term_rows = terms.tolist()
+        local = np.minimum(counts, cfg.local_obstacles).tolist()
+        neighbour_poses = measured[self._slot_source]
+        collisions, totals = new_collisions.tolist(), self.collisions_total.tolist()
+        clipped, clip_totals = was_clipped.tolist(), self.clipped_total.tolist()
+        dynamic = {
+            "reference": reference,
+            "reference_velocity": reference_velocity,
+            "time": self.time,
+        }
+        infos = {}
+        for i, agent in enumerate(self.possible_agents):
+            infos[agent] = {
+                **self._static_infos[i],
+                **dynamic,
+                "pose": measured[i],
+                "neighbour_poses": neighbour_poses[i, : self._neighbour_counts[i]],
+                "obstacles": cells[i, : local[i]],
+                "reward_terms": dict(zip(TERM_NAMES, term_rows[i], strict=True)),
+                "collisions": collisions[i],
+                "collisions_total": totals[i],
+                "action_clipped": clipped[i],
+                "clipped_actions": clip_totals[i],
+            }
+        return observations, infos, terms
+
+    def _formation_at_goal(self) -> bool:
+        cfg = self.config
+        if self.time < self.reference.duration:
+            return False
+        lead = self.formation.leader
+        goal = self.reference.poses[-1, :2]
+        if math.hypot(*(self._true[lead, :2] - goal)) > cfg.goal_tolerance:
+            return False
+        error = self._true[self._followers, :2] - self._targets[self._followers, :2]
+        return bool(np.all(np.hypot(error[:, 0], error[:, 1]) <= cfg.slot_tolerance))
+
+    # -- true state for metrics -------------------------------------------------------------
+    @property
+    def true_poses(self) -> np.ndarray:
+        """``(N, 3)`` true poses now (a copy)."""
+        return self._true.copy()
+
+    @property
+    def measured_poses(self) -> np.ndarray:
+        """``(N, 3)`` the poses the agents were last given (a copy)."""
+        return self._measured.copy()
+
+    @property
+    def targets(self) -> np.ndarray:
+        """``(N, 3)`` each robot's desired pose now, from the true state (a copy)."""
+        return self._targets.copy()
+
+    @property
+    def commands(self) -> np.ndarray:
+        """``(N, 3)`` the last applied (clipped) body-frame commands (a copy)."""
+        return self._commands.copy()
+
+    def state(self) -> np.ndarray:
+        """Global state: true poses then targets, flattened, float32."""
+        return np.concatenate((self._true.ravel(), self._targets.ravel())).astype(np.float32)
+
+    # -- rendering ------------------------------------------------------------------------
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            return None
+        from vform_env import render as render_module
+
+        if self._renderer is None:
+            self._renderer = render_module.Renderer(self.grid, self.reference.poses[:, :2])
+        frame = self._renderer.frame(self._true, self._targets, self.config.robot_radius)
+        if self.render_mode == "human":
+            self._renderer.show(frame, self.metadata["render_fps"])
+            return None
+        return frame
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -1,0 +1,110 @@
+"""Planar rigid-body geometry for omnidirectional robots (paper eq. 3, 4 and 12).
+
+Conventions used everywhere in vform:
+
+* a pose is ``[x, y, theta]`` in the world frame, ``theta`` in radians;
+* a command is ``[vx, vy, w]`` in the robot's *body* frame (``vx`` forward, ``vy`` to the
+  left, ``w`` counter-clockwise);
+* batched functions take arrays whose last axis is the pose / command axis, so ``(3,)``,
+  ``(N, 3)`` and ``(T, N, 3)`` all work.
+
+The rollout state is never wrapped; only heading *errors* are wrapped to ``[-pi, pi)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "body_to_world",
+    "euler_rollout",
+    "euler_step",
+    "rotation",
+    "world_to_body",
+    "wrap_to_pi",
+]
+
+
+def wrap_to_pi(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wraps angles to ``[-pi, pi)``.
+
+    Args:
+        angle: Angle(s) in radians, any shape.
+
+    Returns:
+        The wrapped angle(s), same shape (a float for a float input).
+    """
+    wrapped = np.mod(np.asarray(angle) + np.pi, 2.0 * np.pi) - np.pi
+    return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
+
+
+def rotation(theta: float) -> np.ndarray:
+    """The 2x2 rotation matrix ``R(theta)`` taking body-frame vectors to the world frame."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def body_to_world(vectors: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
+    """Rotates body-frame planar vectors into the world frame.
+
+    Args:
+        vectors: ``(..., 2)`` body-frame vectors.
+        theta: Headings broadcastable to ``vectors[..., 0]`` [rad].
+
+    Returns:
+        ``(..., 2)`` world-frame vectors.
+    """
+    vectors = np.asarray(vectors, dtype=float)
+    c, s = np.cos(theta), np.sin(theta)
+    x, y = vectors[..., 0], vectors[..., 1]
+    return np.stack((c * x - s * y, s * x + c * y), axis=-1)
+
+
+def world_to_body(vectors: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
+    """Rotates world-frame planar vectors into the body frame of heading ``theta``.
+
+    The inverse of :func:`body_to_world`.
+    """
+    vectors = np.asarray(vectors, dtype=float)
+    c, s = np.cos(theta), np.sin(theta)
+    x, y = vectors[..., 0], vectors[..., 1]
+    return np.stack((c * x + s * y, -s * x + c * y), axis=-1)
+
+
+def euler_step(poses: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
+    """One forward-Euler step of the omni kinematics, eq. (12): ``z + dt * R(theta) v``.
+
+    Args:
+        poses: ``(..., 3)`` poses ``[x, y, theta]``.
+        commands: ``(..., 3)`` body-frame commands ``[vx, vy, w]``.
+        dt: Step length [s].
+
+    Returns:
+        ``(..., 3)`` poses after ``dt``.
+    """
+    poses = np.asarray(poses, dtype=float)
+    commands = np.asarray(commands, dtype=float)
+    world_velocity = body_to_world(commands[..., :2], poses[..., 2])
+    out = poses.copy()
+    out[..., :2] += dt * world_velocity
+    out[..., 2] += dt * commands[..., 2]
+    return out
+
+
+def euler_rollout(pose: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
+    """Predicted poses of one robot under a command sequence (eq. 12 iterated).
+
+    Args:
+        pose: ``(3,)`` initial pose.
+        commands: ``(H, 3)`` body-frame commands.
+        dt: Step length [s].
+
+    Returns:
+        ``(H + 1, 3)`` poses, the first being ``pose``.
+    """
+    commands = np.asarray(commands, dtype=float)
+    states = np.empty((commands.shape[0] + 1, 3))
+    states[0] = pose
+    for h in range(commands.shape[0]):
+        states[h + 1] = euler_step(states[h], commands[h], dt)
+    return states

@@ -1,0 +1,364 @@
+"""Occupancy grid maps.
+
+Convention, used everywhere in vform: ``occupancy[row, col]`` is ``True`` for an occupied
+cell; ``row`` runs along world ``y`` and ``col`` along world ``x``; cell ``(0, 0)`` has its
+lower-left corner at ``origin``; each cell is ``resolution`` map units wide (default 1).
+So cell ``(r, c)`` covers ``x in [ox + c*res, ox + (c+1)*res)``,
+``y in [oy + r*res, oy + (r+1)*res)`` and its centre is
+``(ox + (c + 0.5) res, oy + (r + 0.5) res)``.
+
+Images are stored top row first, so PNG / PGM maps are flipped vertically on load: the
+bottom row of the picture becomes row 0 (world ``y`` grows upward). Dark pixels are occupied.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numba
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["GridMap", "MapFormatError"]
+
+
+class MapFormatError(ValueError):
+    """A map file is missing, unreadable, or not an occupancy grid."""
+
+
+@numba.njit(cache=True)
+def _window_nearest(
+    occupancy: np.ndarray,
+    resolution: float,
+    origin_x: float,
+    origin_y: float,
+    points: np.ndarray,
+    radius: float,
+    centres: np.ndarray,
+    counts: np.ndarray,
+) -> None:
+    """The nearest occupied cells within ``radius`` of each point, by scanning its window.
+
+    Scanning the ``(2r+1)^2`` cells around a point costs a few microseconds and needs no
+    index, which beats a KD-tree query at the sizes an env step asks for. Ties keep
+    row-major scan order, so results are deterministic.
+    """
+    rows, cols = occupancy.shape
+    k = centres.shape[1]
+    reach = int(np.ceil(radius / resolution)) + 1
+    best = np.empty(k)
+    r2 = radius * radius
+    for p in range(points.shape[0]):
+        px, py = points[p, 0], points[p, 1]
+        col0 = int(np.floor((px - origin_x) / resolution))
+        row0 = int(np.floor((py - origin_y) / resolution))
+        found = 0
+        for row in range(max(0, row0 - reach), min(rows, row0 + reach + 1)):
+            cy = origin_y + (row + 0.5) * resolution
+            for col in range(max(0, col0 - reach), min(cols, col0 + reach + 1)):
+                if not occupancy[row, col]:
+                    continue
+                cx = origin_x + (col + 0.5) * resolution
+                d2 = (cx - px) ** 2 + (cy - py) ** 2
+                if d2 > r2 or (found == k and d2 >= best[k - 1]):
+                    continue
+                slot = min(found, k - 1)
+                while slot > 0 and best[slot - 1] > d2:
+                    best[slot] = best[slot - 1]
+                    centres[p, slot, 0] = centres[p, slot - 1, 0]
+                    centres[p, slot, 1] = centres[p, slot - 1, 1]
+                    slot -= 1
+                best[slot] = d2
+                centres[p, slot, 0] = cx
+                centres[p, slot, 1] = cy
+                found = min(found + 1, k)
+        counts[p] = found
+
+
+@dataclass(frozen=True, eq=False)
+class GridMap:
+    """An immutable occupancy grid with world <-> cell conversion and obstacle queries.
+
+    Attributes:
+        occupancy: ``(rows, cols)`` bool array, ``True`` = occupied.
+        resolution: Cell size [map units per cell], > 0.
+        origin: World position of the lower-left corner of cell ``(0, 0)`` [map units].
+    """
+
+    occupancy: np.ndarray
+    resolution: float = 1.0
+    origin: tuple[float, float] = (0.0, 0.0)
+    _centres: np.ndarray = field(init=False, repr=False)
+    _tree: cKDTree | None = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        grid = np.asarray(self.occupancy)
+        if grid.ndim != 2 or grid.size == 0:
+            raise ValueError(f"occupancy must be a non-empty 2-D array, got shape {grid.shape}")
+        if grid.dtype != bool:
+            if not np.isin(grid, (0, 1)).all():
+                raise ValueError("occupancy must be boolean or contain only 0 and 1")
+            grid = grid.astype(bool)
+        grid = np.array(grid, dtype=bool, copy=True)
+        grid.setflags(write=False)
+        if not np.isfinite(self.resolution) or self.resolution <= 0:
+            raise ValueError(f"resolution must be positive, got {self.resolution!r}")
+        origin = tuple(float(v) for v in self.origin)
+        if len(origin) != 2 or not np.all(np.isfinite(origin)):
+            raise ValueError(f"origin must be two finite numbers, got {self.origin!r}")
+        object.__setattr__(self, "occupancy", grid)
+        object.__setattr__(self, "resolution", float(self.resolution))
+        object.__setattr__(self, "origin", origin)
+        rows, cols = np.nonzero(grid)
+        centres = self.cell_centre(rows, cols)
+        centres.setflags(write=False)
+        object.__setattr__(self, "_centres", centres)
+        object.__setattr__(self, "_tree", cKDTree(centres) if len(centres) else None)
+
+    # -- pickling: the KD-tree is rebuilt rather than serialised ------------------------
+    def __getstate__(self) -> dict:
+        return {"occupancy": self.occupancy, "resolution": self.resolution, "origin": self.origin}
+
+    def __setstate__(self, state: dict) -> None:
+        object.__setattr__(self, "occupancy", state["occupancy"])
+        object.__setattr__(self, "resolution", state["resolution"])
+        object.__setattr__(self, "origin", state["origin"])
+        self.__post_init__()
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, GridMap)
+            and self.resolution == other.resolution
+            and self.origin == other.origin
+            and np.array_equal(self.occupancy, other.occupancy)
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+    # -- geometry --------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(rows, cols)``."""
+        return self.occupancy.shape  # type: ignore[return-value]
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """``(xmin, xmax, ymin, ymax)`` of the map in world units."""
+        rows, cols = self.shape
+        ox, oy = self.origin
+        return ox, ox + cols * self.resolution, oy, oy + rows * self.resolution
+
+    @property
+    def occupied_centres(self) -> np.ndarray:
+        """``(M, 2)`` world centres of the occupied cells, row-major order."""
+        return self._centres
+
+    def cell_centre(self, rows: np.ndarray | int, cols: np.ndarray | int) -> np.ndarray:
+        """World centres ``(..., 2)`` of cells ``(rows, cols)``."""
+        rows = np.asarray(rows, dtype=float)
+        cols = np.asarray(cols, dtype=float)
+        ox, oy = self.origin
+        return np.stack(
+            (ox + (cols + 0.5) * self.resolution, oy + (rows + 0.5) * self.resolution), axis=-1
+        )
+
+    def world_to_cell(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cell indices ``(rows, cols)`` containing world points ``(..., 2)`` (not clipped)."""
+        points = np.asarray(points, dtype=float)
+        ox, oy = self.origin
+        cols = np.floor((points[..., 0] - ox) / self.resolution).astype(np.int64)
+        rows = np.floor((points[..., 1] - oy) / self.resolution).astype(np.int64)
+        return rows, cols
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Whether world points ``(..., 2)`` lie inside the map."""
+        rows, cols = self.world_to_cell(points)
+        r, c = self.shape
+        return (rows >= 0) & (rows < r) & (cols >= 0) & (cols < c)
+
+    def is_occupied(self, points: np.ndarray) -> np.ndarray:
+        """Whether world points ``(..., 2)`` fall in an occupied cell (outside counts as free)."""
+        rows, cols = self.world_to_cell(points)
+        inside = self.contains(points)
+        out = np.zeros(np.shape(rows), dtype=bool)
+        out[inside] = self.occupancy[rows[inside], cols[inside]]
+        return out
+
+    # -- obstacle queries --------------------------------------------------------------
+    def cells_within(self, point: np.ndarray, radius: float) -> np.ndarray:
+        """``(m, 2)`` centres of occupied cells within ``radius`` of ``point``, nearest first."""
+        if self._tree is None:
+            return np.empty((0, 2))
+        idx = self._tree.query_ball_point(np.asarray(point, dtype=float), r=radius)
+        cells = self._centres[idx]
+        order = np.argsort(np.hypot(*(cells - point).T), kind="stable")
+        return cells[order]
+
+    def nearest_cells(
+        self, points: np.ndarray, k: int, max_distance: float = np.inf
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` nearest occupied cell centres to each point, padded.
+
+        Args:
+            points: ``(P, 2)`` query points.
+            k: Number of cells per point.
+            max_distance: Cells farther than this are left out [map units].
+
+        Returns:
+            ``(centres, mask)``: ``(P, k, 2)`` centres, nearest first (ties in row-major
+            order), and ``(P, k)`` bool mask, ``False`` for padding (whose centres are NaN).
+        """
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        centres = np.full((len(points), k, 2), np.nan)
+        if self._tree is None or k == 0:
+            return centres, np.zeros((len(points), k), dtype=bool)
+        if np.isfinite(max_distance):
+            counts = np.zeros(len(points), dtype=np.int64)
+            ox, oy = self.origin
+            _window_nearest(
+                self.occupancy,
+                self.resolution,
+                ox,
+                oy,
+                points,
+                float(max_distance),
+                centres,
+                counts,
+            )
+            return centres, np.arange(k) < counts[:, None]
+        dist, idx = self._tree.query(points, k=k)
+        dist = dist.reshape(len(points), k)
+        idx = idx.reshape(len(points), k)
+        mask = np.isfinite(dist)
+        centres[mask] = self._centres[idx[mask]]
+        return centres, mask
+
+    def clearance(self, points: np.ndarray, radius: float = 0.0) -> np.ndarray:
+        """Distance from discs at ``points`` to the nearest occupied cell's square.
+
+        Args:
+            points: ``(..., 2)`` disc centres.
+            radius: Disc radius [map units].
+
+        Returns:
+            ``(...)`` distances [map units], negative where the disc overlaps a cell, ``inf``
+            on a map with no obstacles.
+        """
+        points = np.asarray(points, dtype=float)
+        flat = points.reshape(-1, 2)
+        if self._tree is None:
+            return np.full(points.shape[:-1], np.inf)
+        # The nearest square is among the cells whose centres are within half a diagonal
+        # of the nearest centre's distance; 9 candidates cover the ties on a grid.
+        k = min(9, len(self._centres))
+        _, idx = self._tree.query(flat, k=k)
+        idx = idx.reshape(len(flat), k)
+        half = 0.5 * self.resolution
+        delta = np.abs(self._centres[idx] - flat[:, None, :]) - half
+        outside = np.hypot(*np.maximum(delta, 0.0).transpose(2, 0, 1))
+        inside = np.minimum(np.max(delta, axis=-1), 0.0)
+        dist = np.min(outside + inside, axis=1) - radius
+        return dist.reshape(points.shape[:-1])
+
+    def with_cells(self, cells: np.ndarray) -> GridMap:
+        """A copy with the given ``(K, 2)`` ``(row, col)`` cells set occupied."""
+        grid = self.occupancy.copy()
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        grid[cells[:, 0], cells[:, 1]] = True
+        return GridMap(grid, self.resolution, self.origin)
+
+    # -- loading -------------------------------------------------------------------------
+    @classmethod
+    def from_npy(cls, path: str | Path, resolution: float = 1.0, origin=(0.0, 0.0)) -> GridMap:
+        """Loads a 2-D bool / 0-1 array saved with ``numpy.save`` (row 0 = lowest y)."""
+        path = Path(path)
+        if not path.is_file():
+            raise MapFormatError(f"map file not found: {path}")
+        try:
+            grid = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise MapFormatError(f"{path}: not a readable .npy array ({exc})") from exc
+        try:
+            return cls(grid, resolution, origin)
+        except ValueError as exc:
+            raise MapFormatError(f"{path}: {exc}") from exc
+
+    @classmethod
+    def from_image(
+        cls,
+        path: str | Path,
+        resolution: float = 1.0,
+        origin=(0.0, 0.0),
+        occupied_below: float = 0.5,
+    ) -> GridMap:
+        """Loads a PNG / PGM picture: pixels darker than ``occupied_below`` (0..1) are occupied.
+
+        The picture is flipped so that its bottom row becomes row 0.
+        """
+        from PIL import Image, UnidentifiedImageError
+
+        path = Path(path)
+        if not path.is_file():
+            raise MapFormatError(f"map file not found: {path}")
+        try:
+            with Image.open(path) as image:
+                grey = np.asarray(image.convert("L"), dtype=float) / 255.0
+        except (UnidentifiedImageError, OSError) as exc:
+            raise MapFormatError(f"{path}: not a readable image ({exc})") from exc
+        return cls(np.flipud(grey < occupied_below), resolution, origin)
+
+    @classmethod
+    def from_ros_yaml(cls, path: str | Path) -> GridMap:
+        """Loads a ROS ``map_server`` map: a YAML file naming an image, resolution, origin.
+
+        ``negate`` and ``occupied_thresh`` are honoured (``p = (255 - v) / 255``, or ``v /
+        255`` when negated; occupied when ``p > occupied_thresh``); unknown cells are free.
+        The yaw in ``origin`` must be 0.
+        """
+        import yaml
+        from PIL import Image, UnidentifiedImageError
+
+        path = Path(path)
+        if not path.is_file():
+            raise MapFormatError(f"map file not found: {path}")
+        try:
+            meta = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise MapFormatError(f"{path}: invalid YAML ({exc})") from exc
+        if not isinstance(meta, dict):
+            raise MapFormatError(f"{path}: expected a mapping of map_server fields")
+        for key in ("image", "resolution", "origin"):
+            if key not in meta:
+                raise MapFormatError(f"{path}: missing field {key!r}")
+        origin = meta["origin"]
+        if not isinstance(origin, list | tuple) or len(origin) < 2:
+            raise MapFormatError(f"{path}: origin must be [x, y, yaw], got {origin!r}")
+        if len(origin) > 2 and float(origin[2]) != 0.0:
+            raise MapFormatError(f"{path}: rotated maps (origin yaw {origin[2]}) are not supported")
+        image_path = (path.parent / str(meta["image"])).resolve()
+        if not image_path.is_file():
+            raise MapFormatError(f"{path}: image file not found: {image_path}")
+        try:
+            with Image.open(image_path) as image:
+                value = np.asarray(image.convert("L"), dtype=float)
+        except (UnidentifiedImageError, OSError) as exc:
+            raise MapFormatError(f"{image_path}: not a readable image ({exc})") from exc
+        p = value / 255.0 if meta.get("negate", 0) else (255.0 - value) / 255.0
+        occupied = p > float(meta.get("occupied_thresh", 0.65))
+        try:
+            return cls(np.flipud(occupied), float(meta["resolution"]), (origin[0], origin[1]))
+        except ValueError as exc:
+            raise MapFormatError(f"{path}: {exc}") from exc
+
+    @classmethod
+    def load(cls, path: str | Path, resolution: float = 1.0, origin=(0.0, 0.0)) -> GridMap:
+        """Loads ``.npy``, ``.png`` / ``.pgm`` or ROS ``.yaml`` maps by file extension."""
+        suffix = Path(path).suffix.lower()
+        if suffix == ".npy":
+            return cls.from_npy(path, resolution, origin)
+        if suffix in (".png", ".pgm", ".bmp"):
+            return cls.from_image(path, resolution, origin)
+        if suffix in (".yaml", ".yml"):
+            return cls.from_ros_yaml(path)
+        raise MapFormatError(f"{path}: unknown map format {suffix!r} (use .npy, .png, .pgm, .yaml)")

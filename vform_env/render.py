@@ -1,0 +1,101 @@
+"""Drawing the env: a small numpy rasteriser (``rgb_array``) and a pygame window (``human``).
+
+Imported lazily by the env, so pygame is needed only for ``render_mode="human"``
+(``pip install vform[render]``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vform_env.gridmap import GridMap
+
+__all__ = ["Renderer"]
+
+_FREE = np.array([245, 245, 245], dtype=np.uint8)
+_OCCUPIED = np.array([30, 30, 30], dtype=np.uint8)
+_REFERENCE = np.array([70, 130, 230], dtype=np.uint8)
+_TARGET = np.array([120, 200, 120], dtype=np.uint8)
+_ROBOT = np.array([220, 60, 50], dtype=np.uint8)
+_HEADING = np.array([255, 255, 255], dtype=np.uint8)
+
+
+class Renderer:
+    """Draws frames of one map at a fixed scale.
+
+    Args:
+        grid: The map.
+        reference_path: ``(K, 2)`` world points of the leader's reference.
+        max_pixels: Longest side of a frame [px].
+    """
+
+    def __init__(self, grid: GridMap, reference_path: np.ndarray, max_pixels: int = 800) -> None:
+        self.grid = grid
+        rows, cols = grid.shape
+        self.scale = max(1, int(max_pixels // max(rows, cols)))  # pixels per cell
+        image = np.where(grid.occupancy[..., None], _OCCUPIED, _FREE)
+        image = np.repeat(np.repeat(image, self.scale, axis=0), self.scale, axis=1)
+        self._background = image[::-1].copy()  # row 0 of the map is at the bottom
+        for px, py in self._to_pixels(reference_path):
+            self._dot(self._background, px, py, 1, _REFERENCE)
+        self._window = None
+        self._clock = None
+
+    @property
+    def pixels_per_unit(self) -> float:
+        return self.scale / self.grid.resolution
+
+    def _to_pixels(self, points: np.ndarray) -> np.ndarray:
+        ox, oy = self.grid.origin
+        points = np.asarray(points, dtype=float).reshape(-1, 2)
+        px = (points[:, 0] - ox) * self.pixels_per_unit
+        py = self._background.shape[0] - (points[:, 1] - oy) * self.pixels_per_unit
+        return np.column_stack((px, py))
+
+    @staticmethod
+    def _dot(image: np.ndarray, px: float, py: float, radius: float, colour: np.ndarray) -> None:
+        h, w = image.shape[:2]
+        r = int(np.ceil(radius))
+        x0, x1 = max(0, int(px) - r), min(w, int(px) + r + 1)
+        y0, y1 = max(0, int(py) - r), min(h, int(py) + r + 1)
+        if x0 >= x1 or y0 >= y1:
+            return
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        inside = (xx + 0.5 - px) ** 2 + (yy + 0.5 - py) ** 2 <= radius**2
+        image[y0:y1, x0:x1][inside] = colour
+
+    def frame(self, poses: np.ndarray, targets: np.ndarray, robot_radius: float) -> np.ndarray:
+        """An ``(H, W, 3)`` uint8 picture: map, reference, targets, robots with headings."""
+        image = self._background.copy()
+        radius = max(2.0, robot_radius * self.pixels_per_unit)
+        for px, py in self._to_pixels(targets[:, :2]):
+            self._dot(image, px, py, max(1.5, radius / 3), _TARGET)
+        pixels = self._to_pixels(poses[:, :2])
+        for (px, py), theta in zip(pixels, poses[:, 2], strict=True):
+            self._dot(image, px, py, radius, _ROBOT)
+            tip_x = px + 0.7 * radius * np.cos(theta)
+            tip_y = py - 0.7 * radius * np.sin(theta)
+            self._dot(image, tip_x, tip_y, max(1.0, radius / 4), _HEADING)
+        return image
+
+    def show(self, frame: np.ndarray, fps: int) -> None:
+        """Shows a frame in a pygame window (opened on first use)."""
+        import pygame
+
+        if self._window is None:
+            pygame.init()
+            self._window = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
+            pygame.display.set_caption("vform")
+            self._clock = pygame.time.Clock()
+        pygame.event.pump()
+        surface = pygame.surfarray.make_surface(frame.transpose(1, 0, 2))
+        self._window.blit(surface, (0, 0))
+        pygame.display.flip()
+        self._clock.tick(fps)
+
+    def close(self) -> None:
+        if self._window is not None:
+            import pygame
+
+            pygame.display.quit()
+            self._window = None

@@ -1,0 +1,238 @@
+"""The 2-D physics: omni robots among grid obstacles, simulated with pymunk.
+
+This is the only module that touches pymunk. Each episode gets a fresh :class:`World`:
+
+* obstacles are static boxes on the space's static body, built from the occupancy grid with
+  runs of occupied cells merged into rectangles (:func:`merge_cells`), so a 200x200 map
+  becomes a few hundred shapes at most;
+* robots are dynamic discs with infinite moment of inertia (contacts never spin them), no
+  friction and no bounce. Every physics substep the body-frame command is rotated by the
+  body's *current* heading and written to the body's velocity, so free motion follows the
+  continuous omni kinematics (eq. 3) and contacts stop the robot at the obstacle surface;
+* collisions are counted through collision handlers: a collision is a *new* contact (its
+  ``begin`` event) between a robot and an obstacle, or between two robots.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import pymunk
+import pymunk.batch
+
+from vform_env.gridmap import GridMap
+
+__all__ = ["StepContacts", "World", "merge_cells"]
+
+_ROBOT = 1
+_OBSTACLE = 2
+_VELOCITY_FIELDS = pymunk.batch.BodyFields.VELOCITY | pymunk.batch.BodyFields.ANGULAR_VELOCITY
+_POSE_FIELDS = pymunk.batch.BodyFields.POSITION | pymunk.batch.BodyFields.ANGLE
+
+
+@numba.njit(cache=True)
+def _velocity_plan(
+    headings: np.ndarray, commands: np.ndarray, h: float, rows: np.ndarray, plan: np.ndarray
+) -> None:
+    """World velocities of every robot at every substep, written into ``plan``.
+
+    Bodies spin at exactly the commanded rate (infinite inertia, no friction), so the
+    heading at substep ``k`` is ``theta + k h w`` in closed form.
+    """
+    for k in range(plan.shape[0]):
+        for i in range(commands.shape[0]):
+            theta = headings[i] + k * h * commands[i, 2]
+            c, s = np.cos(theta), np.sin(theta)
+            r = rows[i]
+            plan[k, r, 0] = c * commands[i, 0] - s * commands[i, 1]
+            plan[k, r, 1] = s * commands[i, 0] + c * commands[i, 1]
+            plan[k, r, 2] = commands[i, 2]
+
+
+def merge_cells(occupancy: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """Covers the occupied cells with axis-aligned rectangles of cells.
+
+    Runs of occupied cells along each row are merged first, then identical runs in
+    consecutive rows are stacked.
+
+    Args:
+        occupancy: ``(rows, cols)`` bool grid.
+
+    Returns:
+        Rectangles ``(row0, col0, row1, col1)``, inclusive-exclusive, disjoint, covering
+        exactly the occupied cells.
+    """
+    grid = np.asarray(occupancy, dtype=bool)
+    padded = np.zeros((grid.shape[0], grid.shape[1] + 2), dtype=np.int8)
+    padded[:, 1:-1] = grid
+    edges = np.diff(padded, axis=1)
+    open_runs: dict[tuple[int, int], int] = {}
+    rectangles: list[tuple[int, int, int, int]] = []
+    for row in range(grid.shape[0]):
+        starts = np.flatnonzero(edges[row] == 1)
+        ends = np.flatnonzero(edges[row] == -1)
+        runs = set(zip(starts.tolist(), ends.tolist(), strict=True))
+        for run in list(open_runs):
+            if run not in runs:
+                rectangles.append((open_runs.pop(run), run[0], row, run[1]))
+        for run in runs:
+            open_runs.setdefault(run, row)
+    for run, row0 in open_runs.items():
+        rectangles.append((row0, run[0], grid.shape[0], run[1]))
+    return sorted(rectangles)
+
+
+@dataclass(frozen=True)
+class StepContacts:
+    """Contacts that began during one control step.
+
+    Attributes:
+        obstacle: ``(N,)`` new robot-obstacle contacts per robot.
+        robot: ``(N,)`` new robot-robot contacts per robot (each pair counts for both).
+        touching: ``(N,)`` whether the robot touches anything at the end of the step.
+    """
+
+    obstacle: np.ndarray
+    robot: np.ndarray
+    touching: np.ndarray
+
+
+class World:
+    """A pymunk space holding the robots and the map's obstacles.
+
+    Args:
+        grid: The occupancy map; every occupied cell is a solid box.
+        poses: ``(N, 3)`` initial robot poses.
+        robot_radius: Disc radius [map units].
+        dt: Control period [s].
+        substeps: Physics substeps per control period.
+    """
+
+    def __init__(
+        self, grid: GridMap, poses: np.ndarray, robot_radius: float, dt: float, substeps: int
+    ) -> None:
+        self.dt = float(dt)
+        self.substeps = int(substeps)
+        self.robot_radius = float(robot_radius)
+        self.space = pymunk.Space()
+        # Push-out speed: most of a penetration is removed within one substep, so a robot
+        # pressing on a wall at full speed sinks in by only a few percent of its radius.
+        self.space.collision_bias = 0.2 ** (1.0 / (self.dt / self.substeps))
+        self.space.collision_slop = 1e-3 * self.robot_radius
+        self.space.iterations = 10
+        self._add_obstacles(grid)
+        poses = np.asarray(poses, dtype=float)
+        self.num_robots = len(poses)
+        self.bodies: list[pymunk.Body] = []
+        for index, (x, y, theta) in enumerate(poses):
+            body = pymunk.Body(1.0, float("inf"))
+            body.position = (float(x), float(y))
+            body.angle = float(theta)
+            shape = pymunk.Circle(body, self.robot_radius)
+            shape.friction = 0.0
+            shape.elasticity = 0.0
+            shape.collision_type = _ROBOT
+            shape.robot_index = index
+            self.space.add(body, shape)
+            self.bodies.append(body)
+        self._obstacle_hits = np.zeros(self.num_robots, dtype=np.int64)
+        self._robot_hits = np.zeros(self.num_robots, dtype=np.int64)
+        self._open_contacts = np.zeros(self.num_robots, dtype=np.int64)
+        self.space.on_collision(
+            _ROBOT, _OBSTACLE, begin=self._on_obstacle, separate=self._on_separate
+        )
+        self.space.on_collision(_ROBOT, _ROBOT, begin=self._on_robot, separate=self._on_separate)
+        self._buffer = pymunk.batch.Buffer()
+        self._rows = self._batch_rows()
+        # One record per body the batch API iterates (the static body included). The write
+        # buffer wraps this array for the World's lifetime; it is updated in place and must
+        # never share a pymunk Buffer with reads, which would reallocate foreign memory.
+        self._velocity = np.zeros((self._num_records, 3))
+        self._write_buffer = pymunk.batch.Buffer()
+        self._write_buffer.set_float_buf(self._velocity)
+        self._plan = np.zeros((self.substeps, self._num_records, 3))
+        self._pose_index = (self._rows[:, None] * 3 + np.array([1, 2, 0])).ravel()
+
+    def _add_obstacles(self, grid: GridMap) -> None:
+        res = grid.resolution
+        ox, oy = grid.origin
+        static = self.space.static_body
+        shapes = []
+        for row0, col0, row1, col1 in merge_cells(grid.occupancy):
+            x0, x1 = ox + col0 * res, ox + col1 * res
+            y0, y1 = oy + row0 * res, oy + row1 * res
+            box = pymunk.Poly(static, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
+            box.friction = 0.0
+            box.elasticity = 0.0
+            box.collision_type = _OBSTACLE
+            shapes.append(box)
+        self.space.add(*shapes)
+        self.num_obstacle_shapes = len(shapes)
+
+    def _batch_rows(self) -> np.ndarray:
+        """Where each robot's record sits in pymunk's batch iteration order."""
+        self._buffer.clear()
+        pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.BODY_ID, self._buffer)
+        ids = np.frombuffer(self._buffer.int_buf(), dtype=np.int64).tolist()
+        self._num_records = len(ids)
+        return np.array([ids.index(body.id) for body in self.bodies], dtype=np.int64)
+
+    def _on_obstacle(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
+        for shape in arbiter.shapes:
+            if shape.collision_type == _ROBOT:
+                self._obstacle_hits[shape.robot_index] += 1
+                self._open_contacts[shape.robot_index] += 1
+
+    def _on_robot(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
+        for shape in arbiter.shapes:
+            self._robot_hits[shape.robot_index] += 1
+            self._open_contacts[shape.robot_index] += 1
+
+    def _on_separate(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
+        for shape in arbiter.shapes:
+            if shape.collision_type == _ROBOT:
+                self._open_contacts[shape.robot_index] -= 1
+
+    @property
+    def poses(self) -> np.ndarray:
+        """``(N, 3)`` true poses ``[x, y, theta]`` (theta unwrapped)."""
+        self._buffer.clear()
+        pymunk.batch.get_space_bodies(self.space, _POSE_FIELDS, self._buffer)
+        raw = np.frombuffer(self._buffer.float_buf(), dtype=np.float64)
+        # Records are (angle, x, y); one gather reorders them to (x, y, angle) per robot.
+        return raw.take(self._pose_index).reshape(self.num_robots, 3)
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """``(N, 3)`` world-frame velocities ``[vx, vy, w]`` at the end of the last substep."""
+        self._buffer.clear()
+        pymunk.batch.get_space_bodies(self.space, _VELOCITY_FIELDS, self._buffer)
+        raw = np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 3)
+        return raw[self._rows]
+
+    def step(self, commands: np.ndarray, headings: np.ndarray) -> StepContacts:
+        """Advances one control period.
+
+        Args:
+            commands: ``(N, 3)`` body-frame commands ``[vx, vy, w]``.
+            headings: ``(N,)`` current headings (``poses[:, 2]``, passed in so the caller's
+                copy is reused instead of read back from pymunk).
+
+        Returns:
+            The contacts that began during the period.
+        """
+        commands = np.asarray(commands, dtype=float)
+        self._obstacle_hits[:] = 0
+        self._robot_hits[:] = 0
+        h = self.dt / self.substeps
+        plan = self._plan
+        _velocity_plan(np.asarray(headings, dtype=float), commands, h, self._rows, plan)
+        for k in range(self.substeps):
+            self._velocity[...] = plan[k]
+            pymunk.batch.set_space_bodies(self.space, _VELOCITY_FIELDS, self._write_buffer)
+            self.space.step(h)
+        return StepContacts(
+            self._obstacle_hits.copy(), self._robot_hits.copy(), self._open_contacts > 0
+        )
