@@ -10,11 +10,11 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from vform_cli import scenarios_cmd
+from vform_cli import plan_cmd, scenarios_cmd
 
 __all__ = ["build_parser", "main"]
 
-_SUBCOMMANDS = (scenarios_cmd,)
+_SUBCOMMANDS = (scenarios_cmd, plan_cmd)
 
 
 class UsageError(Exception):

@@ -117,7 +117,8 @@ class Scenario:
         digest = hashlib.sha256()
         digest.update(np.ascontiguousarray(self.grid.occupancy).tobytes())
         digest.update(str(self.grid.occupancy.shape).encode())
-        digest.update(np.ascontiguousarray(np.round(self.path, 9)).tobytes())
+        # Rounded so that last-bit differences of the planner across machines do not matter.
+        digest.update(np.ascontiguousarray(np.round(self.path, 6) + 0.0).tobytes())
         meta = {
             "resolution": self.grid.resolution,
             "origin": list(self.grid.origin),

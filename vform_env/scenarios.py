@@ -1,22 +1,139 @@
-"""Built-in scenarios and the registry that names them.
+"""Built-in scenarios, the registry that names them, and user maps.
 
-``get_scenario(name, seed=None)`` builds a registered scenario; ``names()`` lists them.
-Every builder is a small pure function of its seed, so a (name, seed) pair always yields the
-same :class:`~vform_env.scenario.Scenario` (checked by its content hash).
+``get_scenario(name, seed=None)`` builds a registered scenario and ``names()`` lists them.
+Every builder is a pure function of its seed, so a (name, seed) pair always gives the same
+:class:`~vform_env.scenario.Scenario` — checked by its content hash in the frozen suites
+(:mod:`vform_env.suites`).
+
+Families:
+
+* ``paper`` — the paper's experiment (section 4.1.1, Figure 2): a cluttered 100x70 map, the
+  leader's path planned by A* + CHOMP, then four extra obstacles of different sizes and
+  shapes dropped on or right next to that path, so the formation must avoid what its
+  reference runs into;
+* ``open`` — no obstacles: a straight run, a left and a right curve;
+* ``corridor`` — a walled passage narrower than the V with its safety margins, so the
+  formation must squeeze through;
+* ``forest`` — seeded random blocks; the path is planned through them;
+* ``maze`` — walls with alternating gaps, forcing sharp turns;
+* ``cluttered`` — a small fixed map with a hand-drawn S route (no planner), quick for tests.
+
+``from_grid(grid, start, goal)`` plans a scenario on any user map (``GridMap`` or a path to
+``.npy`` / PNG / ROS YAML, see :meth:`GridMap.load`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
+from vform_env.formation import FormationSpec
 from vform_env.gridmap import GridMap
+from vform_env.planning import NoPathError, plan_path
 from vform_env.scenario import Scenario
+from vform_env.trajectory import resample_polyline
 
-__all__ = ["get_scenario", "names", "register"]
+__all__ = ["PLANNING_CLEARANCE", "from_grid", "get_scenario", "names", "register"]
 
 Builder = Callable[[int], Scenario]
+# The leader's path keeps this far from obstacle cells [map units]: the barrier's r_obs
+# (2.5) plus a margin, so the reference itself never asks a robot into the barrier band.
+PLANNING_CLEARANCE = 3.0
+
+
+def from_grid(
+    grid: GridMap | np.ndarray | str | Path,
+    start: tuple[float, float],
+    goal: tuple[float, float],
+    name: str = "custom",
+    clearance: float = PLANNING_CLEARANCE,
+    formation: FormationSpec | None = None,
+    **kwargs,
+) -> Scenario:
+    """A scenario on a user map: the leader's path from ``start`` to ``goal`` by A* + CHOMP.
+
+    Args:
+        grid: A :class:`GridMap`, a bool array, or a map file path.
+        start: Leader start position [map units].
+        goal: Leader goal position [map units].
+        name: Scenario name.
+        clearance: Distance the path keeps from obstacle cells [map units].
+        formation: The V (default :class:`FormationSpec`).
+        **kwargs: Other :class:`Scenario` fields (``nominal_speed``, ``noise``, ``seed``).
+
+    Raises:
+        ValueError: Start or goal outside the map or in an obstacle (the message says which).
+        NoPathError: No path at this clearance.
+    """
+    if isinstance(grid, str | Path):
+        grid = GridMap.load(grid)
+    elif not isinstance(grid, GridMap):
+        grid = GridMap(np.asarray(grid))
+    planned = plan_path(grid, start, goal, clearance)
+    return Scenario(
+        name=name,
+        grid=grid,
+        path=resample_polyline(planned.smooth, 0.1),
+        formation=formation or FormationSpec(),
+        raw_path=planned.astar.points,
+        **kwargs,
+    )
+
+
+def _paper(seed: int) -> Scenario:
+    """Figure 2 in spirit: clutter, an A* + CHOMP path, four extra obstacles on/near it."""
+    grid = np.zeros((70, 100), dtype=bool)
+    grid[0, :] = grid[-1, :] = True
+    grid[:, 0] = grid[:, -1] = True
+    clutter = [
+        (0, 22, 30, 28),
+        (42, 22, 70, 28),  # a wall with a gap the path must find
+        (20, 44, 48, 50),  # a central block to walk around
+        (0, 64, 20, 70),
+        (34, 62, 44, 74),
+        (54, 80, 70, 86),
+        (12, 84, 26, 90),
+        (56, 6, 70, 14),
+        (8, 40, 12, 58),
+    ]
+    for row0, col0, row1, col1 in clutter:
+        grid[row0:row1, col0:col1] = True
+    base = GridMap(grid)
+    start, goal = (6.0, 12.0), (94.0, 60.0)
+    planned = plan_path(base, start, goal, PLANNING_CLEARANCE)
+    path = resample_polyline(planned.smooth, 0.1)
+    # The four extra obstacles: (fraction of arc length, lateral shift of the centre from
+    # the path to its left [map units], height, width [cells]) — a square on the path, a bar
+    # beside it, an L-shaped pair, and a large block overlapping one edge of the path.
+    arc = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))))
+    tangent = np.gradient(path, axis=0)
+    extras = []
+    specs = [
+        (0.18, 0.8, 2, 2),
+        (0.42, 1.8, 1, 4),
+        (0.62, -1.0, 3, 1),
+        (0.62, -2.0, 1, 3),
+        (0.74, -1.2, 3, 3),
+    ]
+    for fraction, lateral, height, width in specs:
+        k = int(np.searchsorted(arc, fraction * arc[-1]))
+        tx, ty = tangent[k] / np.hypot(*tangent[k])
+        cx, cy = path[k] + lateral * np.array([-ty, tx])
+        row0, col0 = int(np.floor(cy - height / 2)), int(np.floor(cx - width / 2))
+        extras.append((row0, col0, row0 + height, col0 + width))
+    cells = np.array(
+        [(r, c) for r0, c0, r1, c1 in extras for r in range(r0, r1) for c in range(c0, c1)]
+    )
+    return Scenario(
+        name="paper",
+        grid=base.with_cells(cells),
+        path=path,
+        raw_path=planned.astar.points,
+        extra_obstacles=tuple(extras),
+        seed=seed,
+    )
 
 
 def _open(seed: int) -> Scenario:
@@ -26,8 +143,44 @@ def _open(seed: int) -> Scenario:
     return Scenario.from_waypoints(grid, waypoints, name="open", seed=seed)
 
 
+def _corridor(seed: int) -> Scenario:
+    """A 9-cell-wide walled passage: narrower than the V plus its barrier margins."""
+    grid = np.zeros((50, 90), dtype=bool)
+    grid[:20, 30:60] = True
+    grid[29:, 30:60] = True  # free rows 20..28: 9 cells
+    waypoints = np.array([[6.0, 24.5], [84.0, 24.5]])
+    return Scenario.from_waypoints(GridMap(grid), waypoints, name="corridor", seed=seed)
+
+
+def _forest(seed: int) -> Scenario:
+    """Seeded random blocks on a 90x60 map, path planned through them."""
+    for attempt in range(100):
+        rng = np.random.default_rng([seed, attempt])
+        grid = np.zeros((60, 90), dtype=bool)
+        for _ in range(22):
+            h, w = rng.integers(2, 6, size=2)
+            row, col = rng.integers(0, 60 - h), rng.integers(12, 78 - w)
+            grid[row : row + h, col : col + w] = True
+        try:
+            return from_grid(grid, (6.0, 30.0), (84.0, 30.0), name="forest", seed=seed)
+        except NoPathError:
+            continue
+    raise RuntimeError(f"forest seed {seed}: no passable map in 100 attempts")
+
+
+def _maze(seed: int) -> Scenario:
+    """Three walls with gaps on alternating sides: a zig-zag route."""
+    grid = np.zeros((60, 100), dtype=bool)
+    grid[0, :] = grid[-1, :] = True
+    grid[:, 0] = grid[:, -1] = True
+    grid[:42, 26:29] = True
+    grid[18:, 50:53] = True
+    grid[:42, 74:77] = True
+    return from_grid(grid, (8.0, 12.0), (92.0, 48.0), name="maze", seed=seed)
+
+
 def _cluttered(seed: int) -> Scenario:
-    """A fixed 100x60 map with blocks on both sides of an S-shaped route."""
+    """A fixed 100x60 map with blocks on both sides of a hand-drawn S route."""
     grid = np.zeros((60, 100), dtype=bool)
     blocks = [
         (0, 20, 12, 26),
@@ -46,11 +199,14 @@ def _cluttered(seed: int) -> Scenario:
     return Scenario.from_waypoints(GridMap(grid), waypoints, name="cluttered", seed=seed)
 
 
-def _registry() -> dict[str, Builder]:
-    return {"open": _open, "cluttered": _cluttered}
-
-
-_BUILDERS: dict[str, Builder] = _registry()
+_BUILDERS: dict[str, Builder] = {
+    "paper": _paper,
+    "open": _open,
+    "corridor": _corridor,
+    "forest": _forest,
+    "maze": _maze,
+    "cluttered": _cluttered,
+}
 
 
 def names() -> list[str]:

@@ -170,7 +170,9 @@ def time_parameterize(
         max_accel: Along-path acceleration limit [map units / s^2].
         follower_offsets: ``(N, 2)`` formation offsets in the leader's body frame.
         yaw_rate_margin: Fraction of the limits the reference may use, leaving the
-            controllers room to correct errors.
+            controllers room to correct errors. The limits hold at the path points; between
+            them the sampled reference may exceed its share by a few percent, so keep this
+            below about 0.95.
 
     Returns:
         The trajectory.
@@ -191,6 +193,8 @@ def time_parameterize(
     step = np.hypot(*np.diff(path, axis=0).T)
     keep = np.concatenate(([True], step > 1e-12))
     path = path[keep]
+    if len(path) < 2:
+        raise ValueError("path has fewer than 2 distinct points: nothing to follow")
     arc = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))))
     dx, dy = np.gradient(path[:, 0], arc), np.gradient(path[:, 1], arc)
     heading = np.unwrap(np.arctan2(dy, dx))

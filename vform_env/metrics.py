@@ -1,0 +1,163 @@
+"""Episode metrics — the paper's Table 2 and Table 3 — computed from saved arrays alone.
+
+Everything here is a pure function of what ``vform run`` saves in ``run.npz`` (poses,
+targets, collisions, solve times, the map), so ``vform report`` recomputes every number.
+Errors use the *true* state.
+
+Conventions: position error ``|p_i - p_target,i|`` [map units]; heading error
+``wrap(theta_i - theta_target,i)`` in degrees, signed; clearance the distance from the
+robot's disc to the nearest occupied cell's square, negative on overlap [map units].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from vform_env.geometry import wrap_to_pi
+from vform_env.gridmap import GridMap
+
+__all__ = [
+    "episode_metrics",
+    "goal_reached_step",
+    "heading_error_deg",
+    "position_error",
+    "solver_metrics",
+]
+
+
+def position_error(poses: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """``(T, N)`` distance of each robot to its target."""
+    gap = np.asarray(poses)[..., :2] - np.asarray(targets)[..., :2]
+    return np.hypot(gap[..., 0], gap[..., 1])
+
+
+def heading_error_deg(poses: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """``(T, N)`` signed wrapped heading error ``theta - theta_target`` [deg]."""
+    return np.rad2deg(wrap_to_pi(np.asarray(poses)[..., 2] - np.asarray(targets)[..., 2]))
+
+
+def goal_reached_step(
+    poses: np.ndarray,
+    targets: np.ndarray,
+    t: np.ndarray,
+    leader: int,
+    goal: np.ndarray,
+    reference_duration: float,
+    goal_tolerance: float,
+    slot_tolerance: float,
+) -> int | None:
+    """First index at which the formation is at the goal (the env's termination rule)."""
+    followers = np.setdiff1d(np.arange(poses.shape[1]), [leader])
+    at_goal = np.hypot(*(poses[:, leader, :2] - goal).T) <= goal_tolerance
+    in_slot = np.all(
+        position_error(poses[:, followers], targets[:, followers]) <= slot_tolerance, axis=1
+    )
+    done = at_goal & in_slot & (t >= reference_duration - 1e-9)
+    hits = np.flatnonzero(done)
+    return int(hits[0]) if len(hits) else None
+
+
+def _summary(values: np.ndarray) -> dict[str, float]:
+    return {"min": float(values.min()), "max": float(values.max()), "avg": float(values.mean())}
+
+
+def solver_metrics(solve_time: np.ndarray, cycle_time: np.ndarray) -> dict[str, float | int]:
+    """The paper's Table 3 from ``(T, N)`` per-robot solve times and ``(T,)`` cycle times [s].
+
+    ``peak_mean_solve_s`` is the largest mean over robots of one step, at ``peak_step``
+    (0-based control step).
+    """
+    solve_time = np.asarray(solve_time, dtype=float)
+    per_step = solve_time.mean(axis=1)
+    peak = int(np.argmax(per_step))
+    return {
+        "mean_solve_s": float(solve_time.mean()),
+        "max_solve_s": float(solve_time.max()),
+        "std_solve_s": float(solve_time.std()),
+        "peak_mean_solve_s": float(per_step[peak]),
+        "peak_step": peak,
+        "mean_cycle_s": float(np.mean(cycle_time)),
+    }
+
+
+def episode_metrics(
+    *,
+    t: np.ndarray,
+    poses: np.ndarray,
+    targets: np.ndarray,
+    collisions: np.ndarray,
+    grid: GridMap,
+    robot_radius: float,
+    agents: Sequence[str],
+    leader: int,
+    goal: np.ndarray,
+    reference_duration: float,
+    goal_tolerance: float,
+    slot_tolerance: float,
+    commands: np.ndarray | None = None,
+    solve_time: np.ndarray | None = None,
+    cycle_time: np.ndarray | None = None,
+) -> dict:
+    """Every number of ``metrics.json``.
+
+    Args:
+        t: ``(T + 1,)`` times [s].
+        poses: ``(T + 1, N, 3)`` true poses.
+        targets: ``(T + 1, N, 3)`` desired poses.
+        collisions: ``(T, N)`` contacts that began at each step.
+        grid: The map (for clearance).
+        robot_radius: Disc radius [map units].
+        agents: ``N`` names.
+        leader: The leader's index.
+        goal: ``(2,)`` the leader's goal.
+        reference_duration: When the reference ends [s].
+        goal_tolerance: See :class:`vform_env.EnvConfig` [map units].
+        slot_tolerance: See :class:`vform_env.EnvConfig` [map units].
+        commands: ``(T, N, 3)`` applied commands, for the control effort.
+        solve_time: ``(T, N)`` solver seconds, for Table 3.
+        cycle_time: ``(T,)`` seconds of each DMPC cycle.
+
+    Returns:
+        ``{"robots": {name: {...}}, "solver": {...}, "collisions", "min_clearance",
+        "goal_reached", "time_to_goal_s", ...}``.
+    """
+    pos = position_error(poses, targets)
+    head = heading_error_deg(poses, targets)
+    clearance = grid.clearance(poses[..., :2], robot_radius)
+    hits = np.asarray(collisions).sum(axis=0)
+    robots = {}
+    for i, name in enumerate(agents):
+        robots[name] = {
+            "role": "leader" if i == leader else "follower",
+            "pos_error": _summary(pos[:, i]),
+            "heading_error_deg": _summary(head[:, i]),
+            "collisions": int(hits[i]),
+            "min_clearance": float(clearance[:, i].min()),
+        }
+    reached = goal_reached_step(
+        poses,
+        targets,
+        t,
+        leader,
+        np.asarray(goal),
+        reference_duration,
+        goal_tolerance,
+        slot_tolerance,
+    )
+    out = {
+        "robots": robots,
+        "collisions": int(hits.sum()),
+        "min_clearance": float(clearance.min()),
+        "goal_reached": reached is not None,
+        "time_to_goal_s": None if reached is None else float(t[reached]),
+        "steps": int(len(t) - 1),
+        "mean_pos_error": float(pos.mean()),
+        "mean_abs_heading_error_deg": float(np.abs(head).mean()),
+    }
+    if commands is not None and len(commands):
+        out["control_effort"] = float(np.mean(np.sum(np.asarray(commands) ** 2, axis=-1)))
+    if solve_time is not None and len(solve_time):
+        out["solver"] = solver_metrics(solve_time, cycle_time if cycle_time is not None else [0.0])
+    return out
