@@ -12,11 +12,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # files only: never open a window, never need a display
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Circle, Rectangle  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Circle, Rectangle
 
-from vform_env.gridmap import GridMap  # noqa: E402
+from vform_env.gridmap import GridMap
 
 __all__ = ["plot_errors", "plot_map", "plot_plan", "plot_trajectories"]
 

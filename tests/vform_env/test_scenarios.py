@@ -88,7 +88,7 @@ def test_from_grid_errors_say_what_and_where(tmp_path):
     occupancy[:, 28:32] = True
     with pytest.raises(ValueError, match="start"):
         scenarios.from_grid(occupancy, (29.0, 20.0), (54.0, 20.0))
-    with pytest.raises(ValueError, match="goal .*outside the map"):
+    with pytest.raises(ValueError, match=r"goal .*outside the map"):
         scenarios.from_grid(occupancy, (6.0, 20.0), (80.0, 20.0))
     with pytest.raises(NoPathError):
         scenarios.from_grid(occupancy, (6.0, 20.0), (54.0, 20.0))
