@@ -1,7 +1,8 @@
 """Figures from saved arrays: the map and paths (Figures 2-3), errors over time (Figures 4-5).
 
-Pure matplotlib on numpy arrays (the Agg backend, no screen needed); nothing here runs an
-env, so a run folder can be re-plotted from ``run.npz`` alone.
+Pure matplotlib on numpy arrays, through ``matplotlib.figure.Figure`` (no pyplot, so no
+global backend or figure state and no screen needed); nothing here runs an env, so a run
+folder can be re-plotted from ``run.npz`` alone.
 """
 
 from __future__ import annotations
@@ -10,17 +11,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
-
-matplotlib.use("Agg")  # files only: never open a window, never need a display
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
 from vform_env.gridmap import GridMap
 
 __all__ = ["plot_errors", "plot_map", "plot_plan", "plot_trajectories"]
 
-_ROBOT_COLOURS = plt.get_cmap("tab10")
+_ROBOT_COLOURS = matplotlib.colormaps["tab10"]
 
 
 def plot_map(ax, grid: GridMap, extra_obstacles: Sequence[Sequence[int]] = ()) -> None:
@@ -62,7 +61,8 @@ def plot_plan(
     title: str = "",
 ) -> Path:
     """The planning figure: map, raw A* path, CHOMP path, extra obstacles."""
-    fig, ax = plt.subplots(figsize=(9, 9 * grid.shape[0] / max(grid.shape[1], 1) + 0.8))
+    fig = Figure(figsize=(9, 9 * grid.shape[0] / max(grid.shape[1], 1) + 0.8))
+    ax = fig.subplots()
     plot_map(ax, grid, extra_obstacles)
     if raw_path is not None:
         ax.plot(*np.asarray(raw_path).T, ":", color="tab:red", lw=1.2, label="A*")
@@ -75,7 +75,6 @@ def plot_plan(
     ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return Path(path)
 
 
@@ -96,7 +95,8 @@ def plot_trajectories(
     The insets zoom on the moments of largest formation distortion (largest spread of the
     robots around their mean), the paper's B1/B2 views.
     """
-    fig, ax = plt.subplots(figsize=(11, 11 * grid.shape[0] / max(grid.shape[1], 1) + 0.8))
+    fig = Figure(figsize=(11, 11 * grid.shape[0] / max(grid.shape[1], 1) + 0.8))
+    ax = fig.subplots()
     plot_map(ax, grid, extra_obstacles)
     ax.plot(reference[:, 0], reference[:, 1], "--", color="black", lw=1, label="reference")
     for i, name in enumerate(agents):
@@ -142,7 +142,6 @@ def plot_trajectories(
     ax.set_title("Hierarchical virtual-leader DMPC: formation tracking and obstacle avoidance")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return Path(path)
 
 
@@ -165,7 +164,8 @@ def plot_errors(
     path: Path, t: np.ndarray, errors: np.ndarray, agents: Sequence[str], ylabel: str, title: str
 ) -> Path:
     """Figures 4 / 5: one error curve per robot over time."""
-    fig, ax = plt.subplots(figsize=(10, 4))
+    fig = Figure(figsize=(10, 4))
+    ax = fig.subplots()
     for i, name in enumerate(agents):
         ax.plot(t, errors[:, i], color=_ROBOT_COLOURS(i % 10), lw=1, label=name)
     ax.set_xlabel("t [s]")
@@ -175,5 +175,4 @@ def plot_errors(
     ax.legend(fontsize=8, ncol=min(len(agents), 6))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return Path(path)
