@@ -10,15 +10,12 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from vform_cli import plan_cmd, scenarios_cmd
+from vform_cli import plan_cmd, report_cmd, run_cmd, scenarios_cmd
+from vform_cli.errors import UsageError
 
 __all__ = ["build_parser", "main"]
 
-_SUBCOMMANDS = (scenarios_cmd, plan_cmd)
-
-
-class UsageError(Exception):
-    """Bad input from the command line: printed on one line, exit status 2."""
+_SUBCOMMANDS = (run_cmd, report_cmd, plan_cmd, scenarios_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,7 +38,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         return int(args.handler(args) or 0)
-    except (UsageError, ValueError, FileNotFoundError) as exc:
+    except (UsageError, ValueError, FileNotFoundError, FileExistsError) as exc:
         print(f"vform {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -45,6 +45,9 @@ class EnvConfig:
             controller's ``K_near``).
         local_radius: Search radius for ``infos[agent]["obstacles"]`` (``r_filter``) [map units].
         reference_horizon: Steps of the leader's reference in ``infos[agent]["reference"]``.
+        sensing_radius: Other robots within this distance of a robot's measured position are
+            listed in ``infos[agent]["nearby"]`` (what an onboard range sensor would see,
+            independent of the communication topology) [map units].
         goal_tolerance: The leader must be this close to the goal to terminate [map units].
         slot_tolerance: Every follower must be this close to its slot to terminate [map units].
         formation: Reward weight of the formation term (squared distance to the target).
@@ -78,6 +81,7 @@ class EnvConfig:
     local_obstacles: int = 60
     local_radius: float = 6.0
     reference_horizon: int = 5
+    sensing_radius: float = 3.0
     goal_tolerance: float = 0.5
     slot_tolerance: float = 0.5
     formation: float = 1.0
@@ -114,6 +118,7 @@ class EnvConfig:
             check(name, value is None or (is_real(value) and value > 0), "None or > 0")
         check("noise", self.noise is None or isinstance(self.noise, bool), "None, True or False")
         positive = (
+            "sensing_radius",
             "dt",
             "robot_radius",
             "v_max",

@@ -43,6 +43,8 @@ Infos
 ``pose`` (measured, ``(3,)``), ``neighbours`` (names, parent first), ``neighbour_poses``
 (measured, ``(M_i, 3)``), ``obstacles`` (``(m, 2)`` world centres of the nearest
 ``local_obstacles`` occupied cells within ``local_radius`` of the measured position),
+``nearby`` (names of the other robots within ``sensing_radius``, nearest first) and
+``nearby_poses`` (their measured poses, ``(k, 3)``),
 ``layer``, ``parent`` (name or ``None``), ``offset`` (target offset in the parent's frame,
 ``(2,)``), ``formation_offset`` (slot in the leader's frame), ``reference`` (the leader's
 reference poses at ``t, t + dt, ..., t + H dt``, ``(H + 1, 3)``), ``reference_velocity``
@@ -149,6 +151,7 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self.possible_agents = [f"robot_{i}" for i in range(n)]
         self.agent_name_mapping = {name: i for i, name in enumerate(self.possible_agents)}
         self._agent_set = frozenset(self.possible_agents)
+        self._agent_array = np.array(self.possible_agents, dtype=object)
         self.start_poses = self.formation.slot_poses(self.reference.sample(0.0))
         self._check_start()
         self._build_topology()
@@ -392,14 +395,23 @@ class VFormationEnv(ParallelEnv, EzPickle):
             "reference_velocity": reference_velocity,
             "time": self.time,
         }
+        gaps = measured[:, None, :2] - measured[None, :, :2]
+        separation = np.hypot(gaps[..., 0], gaps[..., 1])
+        np.fill_diagonal(separation, np.inf)
+        order = np.argsort(separation, axis=1, kind="stable")
+        sensed = (np.take_along_axis(separation, order, axis=1) <= cfg.sensing_radius).sum(axis=1)
+        names = self._agent_array
         infos = {}
         for i, agent in enumerate(self.possible_agents):
+            near = order[i, : sensed[i]]
             infos[agent] = {
                 **self._static_infos[i],
                 **dynamic,
                 "pose": measured[i],
                 "neighbour_poses": neighbour_poses[i, : self._neighbour_counts[i]],
                 "obstacles": cells[i, : local[i]],
+                "nearby": tuple(names[near]),
+                "nearby_poses": measured[near],
                 "reward_terms": dict(zip(TERM_NAMES, term_rows[i], strict=True)),
                 "collisions": collisions[i],
                 "collisions_total": totals[i],

@@ -35,12 +35,22 @@ from vform_env.planning import NoPathError, plan_path
 from vform_env.scenario import Scenario
 from vform_env.trajectory import resample_polyline
 
-__all__ = ["PLANNING_CLEARANCE", "from_grid", "get_scenario", "names", "register"]
+__all__ = [
+    "PAPER_CLEARANCE",
+    "PLANNING_CLEARANCE",
+    "from_grid",
+    "get_scenario",
+    "names",
+    "register",
+]
 
 Builder = Callable[[int], Scenario]
 # The leader's path keeps this far from obstacle cells [map units]: the barrier's r_obs
 # (2.5) plus a margin, so the reference itself never asks a robot into the barrier band.
 PLANNING_CLEARANCE = 3.0
+# The paper scenario plans for the whole V: the barrier radius plus the V's half-width
+# (2.83 for the default five robots), so that only the extra obstacles make it deviate.
+PAPER_CLEARANCE = 5.0
 
 
 def from_grid(
@@ -101,8 +111,8 @@ def _paper(seed: int) -> Scenario:
     for row0, col0, row1, col1 in clutter:
         grid[row0:row1, col0:col1] = True
     base = GridMap(grid)
-    start, goal = (6.0, 12.0), (94.0, 60.0)
-    planned = plan_path(base, start, goal, PLANNING_CLEARANCE)
+    start, goal = (12.0, 14.0), (94.0, 60.0)
+    planned = plan_path(base, start, goal, PAPER_CLEARANCE)
     path = resample_polyline(planned.smooth, 0.1)
     # The four extra obstacles: (fraction of arc length, lateral shift of the centre from
     # the path to its left [map units], height, width [cells]) — a square on the path, a bar

@@ -38,17 +38,18 @@ def test_paper_scenario_has_four_extra_obstacles_on_or_beside_the_planned_path()
     for row0, col0, row1, col1 in paper.extra_obstacles:
         assert base[row0:row1, col0:col1].all()
     # Without the extras, the path keeps the planning clearance; each extra lies within
-    # 2 map units of it, and at least one overlaps it.
+    # the barrier radius r_obs = 2.5 of it (the leader must react to every one), and at
+    # least one overlaps it.
     extras = np.zeros_like(base)
     for row0, col0, row1, col1 in paper.extra_obstacles:
         extras[row0:row1, col0:col1] = True
     clean = GridMap(base & ~extras)
-    assert obstacle_distance(clean, paper.path).min() >= scenarios.PLANNING_CLEARANCE - 1e-6
+    assert obstacle_distance(clean, paper.path).min() >= scenarios.PAPER_CLEARANCE - 1e-6
     assert GridMap(extras).clearance(paper.path).min() < 0  # the path runs into an extra
     for row0, col0, row1, col1 in paper.extra_obstacles:
         one = np.zeros_like(base)
         one[row0:row1, col0:col1] = True
-        assert GridMap(one).clearance(paper.path).min() < 2.0
+        assert GridMap(one).clearance(paper.path).min() < 2.5  # inside the barrier radius
 
 
 def test_env_accepts_name_or_scenario_and_defaults_to_paper():

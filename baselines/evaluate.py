@@ -1,0 +1,240 @@
+"""Roll out any policy on the env and record what happened: the one scoring path for all.
+
+A *policy* is anything with ``reset()`` and ``act(observations, infos) -> actions`` (the
+:class:`controllers.policy.DMPCPolicy`, the classical controllers, SB3 models through
+:class:`baselines.sb3.SB3Policy`). :func:`record_episode` drives one episode and returns an
+:class:`EpisodeRecord` of plain arrays; :func:`episode_metrics` scores it. Every number is a
+function of the record alone, which is what ``run.npz`` stores.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, fields
+from typing import Any, Protocol
+
+import numpy as np
+from tqdm import tqdm
+
+from vform_env.env import VFormationEnv
+from vform_env.gridmap import GridMap
+from vform_env.metrics import episode_metrics as _episode_metrics
+
+__all__ = ["EpisodeRecord", "Policy", "episode_metrics", "record_episode"]
+
+
+class Policy(Protocol):
+    """What :func:`record_episode` drives."""
+
+    def reset(self) -> None: ...
+
+    def act(self, observations: dict, infos: dict) -> dict: ...
+
+
+@dataclass
+class EpisodeRecord:
+    """One episode, as arrays (``T`` control steps, ``N`` robots).
+
+    Attributes:
+        t: ``(T + 1,)`` times [s].
+        poses: ``(T + 1, N, 3)`` true poses.
+        measured: ``(T + 1, N, 3)`` measured poses the policy saw.
+        targets: ``(T + 1, N, 3)`` desired poses (errors are measured against these).
+        commands: ``(T, N, 3)`` applied (clipped) commands.
+        reference: ``(T + 1, 3)`` the leader's reference pose.
+        collisions: ``(T, N)`` contacts that began at each step.
+        rewards: ``(T, N)`` rewards.
+        act_time: ``(T,)`` wall time of each ``policy.act`` call [s].
+        solve_time: ``(T, N)`` per-robot solver time [s] (zeros for policies without one).
+        cycle_time: ``(T,)`` DMPC cycle time [s] (``act_time`` for other policies).
+        iterations: ``(T, N)`` solver iterations (zeros for policies without one).
+        grid: The map.
+        robot_radius: Disc radius [map units].
+        agents: Agent names.
+        leader: Leader index.
+        goal: ``(2,)`` the leader's goal.
+        reference_duration: When the reference ends [s].
+        goal_tolerance: Termination tolerance of the leader [map units].
+        slot_tolerance: Termination tolerance of the followers [map units].
+        terminated: Whether the episode ended at the goal.
+        meta: Free-form facts (scenario, seed, policy, fallbacks, content hash).
+    """
+
+    t: np.ndarray
+    poses: np.ndarray
+    measured: np.ndarray
+    targets: np.ndarray
+    commands: np.ndarray
+    reference: np.ndarray
+    collisions: np.ndarray
+    rewards: np.ndarray
+    act_time: np.ndarray
+    solve_time: np.ndarray
+    cycle_time: np.ndarray
+    iterations: np.ndarray
+    grid: GridMap
+    robot_radius: float
+    agents: list[str]
+    leader: int
+    goal: np.ndarray
+    reference_duration: float
+    goal_tolerance: float
+    slot_tolerance: float
+    terminated: bool
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Everything as named arrays (the layout of ``run.npz``)."""
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "grid":
+                out["grid"] = value.occupancy
+                out["resolution"] = np.float64(value.resolution)
+                out["origin"] = np.asarray(value.origin, dtype=float)
+            elif f.name == "meta":
+                continue
+            else:
+                out[f.name] = np.asarray(value)
+        return out
+
+    @classmethod
+    def from_arrays(cls, data: dict[str, np.ndarray], meta: dict | None = None) -> EpisodeRecord:
+        """Inverse of :meth:`arrays`."""
+        values = {}
+        for f in fields(cls):
+            if f.name == "grid":
+                values["grid"] = GridMap(
+                    np.asarray(data["grid"], dtype=bool),
+                    float(data["resolution"]),
+                    tuple(np.asarray(data["origin"], dtype=float)),
+                )
+            elif f.name == "meta":
+                values["meta"] = dict(meta or {})
+            elif f.name == "agents":
+                values["agents"] = [str(a) for a in data["agents"]]
+            elif f.name in (
+                "robot_radius",
+                "reference_duration",
+                "goal_tolerance",
+                "slot_tolerance",
+            ):
+                values[f.name] = float(data[f.name])
+            elif f.name == "leader":
+                values["leader"] = int(data["leader"])
+            elif f.name == "terminated":
+                values["terminated"] = bool(data["terminated"])
+            else:
+                values[f.name] = np.asarray(data[f.name])
+        return cls(**values)
+
+
+def record_episode(
+    env: VFormationEnv,
+    policy: Policy,
+    seed: int | None = None,
+    progress: bool = False,
+    description: str = "",
+) -> EpisodeRecord:
+    """Runs ``policy`` on ``env`` for one episode and records it.
+
+    Args:
+        env: A :class:`VFormationEnv` (not a wrapper: the true state is read from it).
+        policy: Anything with ``reset()`` and ``act(observations, infos)``.
+        seed: Passed to ``env.reset``.
+        progress: Show a tqdm progress bar.
+        description: The progress bar's label.
+    """
+    n = len(env.possible_agents)
+    observations, infos = env.reset(seed=seed)
+    policy.reset()
+    poses, measured, targets = [env.true_poses], [env.measured_poses], [env.targets]
+    reference = [env.reference.sample(0.0)]
+    commands, collisions, rewards, act_time = [], [], [], []
+    solve_time, cycle_time, iterations = [], [], []
+    terminated = False
+    bar = None
+    if progress:
+        bar = tqdm(total=env.max_steps, desc=description or "episode", unit="step")
+    while env.agents:
+        start = time.perf_counter()
+        actions = policy.act(observations, infos)
+        elapsed = time.perf_counter() - start
+        observations, reward, terminations, _, infos = env.step(actions)
+        report = getattr(policy, "last_report", None)
+        commands.append(env.commands)
+        collisions.append([infos[a]["collisions"] for a in env.possible_agents])
+        rewards.append([reward[a] for a in env.possible_agents])
+        act_time.append(elapsed)
+        solve_time.append(np.zeros(n) if report is None else report.solve_time)
+        iterations.append(np.zeros(n, dtype=np.int64) if report is None else report.iterations)
+        cycle_time.append(elapsed if report is None else report.cycle_time)
+        poses.append(env.true_poses)
+        measured.append(env.measured_poses)
+        targets.append(env.targets)
+        reference.append(env.reference.sample(env.time))
+        terminated = any(terminations.values())
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    fallbacks = getattr(getattr(policy, "stats", None), "fallbacks", None)
+    meta = {
+        "scenario": env.scenario.name,
+        "content_hash": env.scenario.content_hash(),
+        "seed": seed,
+        "num_robots": n,
+        "noise": env.noise,
+        "steps": env.steps,
+        "fallbacks": dict(fallbacks) if fallbacks is not None else None,
+    }
+    return EpisodeRecord(
+        t=env.config.dt * np.arange(env.steps + 1),
+        poses=np.array(poses),
+        measured=np.array(measured),
+        targets=np.array(targets),
+        commands=np.array(commands).reshape(-1, n, 3),
+        reference=np.array(reference),
+        collisions=np.array(collisions, dtype=np.int64).reshape(-1, n),
+        rewards=np.array(rewards).reshape(-1, n),
+        act_time=np.array(act_time),
+        solve_time=np.array(solve_time).reshape(-1, n),
+        cycle_time=np.array(cycle_time),
+        iterations=np.array(iterations, dtype=np.int64).reshape(-1, n),
+        grid=env.grid,
+        robot_radius=env.config.robot_radius,
+        agents=list(env.possible_agents),
+        leader=env.formation.leader,
+        goal=env.reference.poses[-1, :2].copy(),
+        reference_duration=env.reference.duration,
+        goal_tolerance=env.config.goal_tolerance,
+        slot_tolerance=env.config.slot_tolerance,
+        terminated=terminated,
+        meta=meta,
+    )
+
+
+def episode_metrics(record: EpisodeRecord) -> dict:
+    """Every metric of one episode (see :func:`vform_env.metrics.episode_metrics`), plus
+    ``compute_time_per_step_s`` (mean wall time of ``policy.act``)."""
+    metrics = _episode_metrics(
+        t=record.t,
+        poses=record.poses,
+        targets=record.targets,
+        collisions=record.collisions,
+        grid=record.grid,
+        robot_radius=record.robot_radius,
+        agents=record.agents,
+        leader=record.leader,
+        goal=record.goal,
+        reference_duration=record.reference_duration,
+        goal_tolerance=record.goal_tolerance,
+        slot_tolerance=record.slot_tolerance,
+        commands=record.commands,
+        solve_time=record.solve_time,
+        cycle_time=record.cycle_time,
+    )
+    metrics["compute_time_per_step_s"] = (
+        float(np.mean(record.act_time)) if len(record.act_time) else 0.0
+    )
+    return metrics

@@ -1,0 +1,216 @@
+"""A run folder: ``run.npz``, ``metrics.json``, the paper's tables, and the figures.
+
+:func:`save_run` writes a recorded episode; :func:`write_report` (``vform report``)
+recomputes ``metrics.json`` and the tables from ``run.npz`` alone. A folder is assembled
+under a temporary name and renamed only when complete, so a failed run never leaves a
+folder that looks finished.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from baselines.evaluate import EpisodeRecord, episode_metrics
+from vform_env.metrics import heading_error_deg, position_error
+from vform_env.plots import plot_errors, plot_trajectories
+from vform_env.render import Renderer
+
+__all__ = ["PAPER_TABLE2", "PAPER_TABLE3", "load_run", "save_run", "write_report"]
+
+# The paper's Table 2 (leader, then F1..F4) and Table 3, for side-by-side reading.
+PAPER_TABLE2 = {
+    "Leader": (0.0227, 4.5327, 0.4284, -32.0948, 68.2998, 1.1102),
+    "F1": (0.0009, 2.1725, 0.2064, -14.0287, 27.1414, 0.5154),
+    "F2": (0.0066, 3.4554, 0.2941, -30.0047, 48.8564, 0.3915),
+    "F3": (0.0305, 5.5310, 0.5606, -33.8092, 73.4396, 1.2931),
+    "F4": (0.0058, 2.5944, 0.3350, -37.3614, 31.1505, -0.6190),
+}
+PAPER_TABLE3 = {
+    "mean_solve_s": 0.009835,
+    "max_solve_s": 0.048408,
+    "std_solve_s": 0.004150,
+    "peak_mean_solve_s": 0.035190,
+    "peak_step": 1031,
+    "mean_cycle_s": 0.051994,
+}
+
+
+def role_names(agents: list[str], leader: int) -> list[str]:
+    """The paper's labels: ``Leader`` and ``F1..F{N-1}`` for the followers in index order."""
+    names, follower = [], 0
+    for i in range(len(agents)):
+        if i == leader:
+            names.append("Leader")
+        else:
+            follower += 1
+            names.append(f"F{follower}")
+    return names
+
+
+def table2_markdown(metrics: dict, agents: list[str], leader: int) -> str:
+    """Table 2: min / max / avg position and heading error per robot."""
+    roles = role_names(agents, leader)
+    lines = [
+        "# Table 2 — position and heading errors (true state)",
+        "",
+        "| Robot | Role | Min pos error | Max pos error | Avg pos error | Min heading error [deg]"
+        " | Max heading error [deg] | Avg heading error [deg] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, role in zip(agents, roles, strict=True):
+        row = metrics["robots"][name]
+        p, h = row["pos_error"], row["heading_error_deg"]
+        lines.append(
+            f"| {name} | {role} | {p['min']:.4f} | {p['max']:.4f} | {p['avg']:.4f} | "
+            f"{h['min']:.4f} | {h['max']:.4f} | {h['avg']:.4f} |"
+        )
+    if len(agents) == len(PAPER_TABLE2):
+        lines += [
+            "",
+            "The paper's Table 2, for comparison:",
+            "",
+            "| Role | Min pos | Max pos | Avg pos | Min heading | Max heading | Avg heading |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for role, values in PAPER_TABLE2.items():
+            lines.append(f"| {role} | " + " | ".join(f"{v:.4f}" for v in values) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def table3_markdown(metrics: dict) -> str:
+    """Table 3: solver statistics beside the paper's."""
+    solver = metrics.get("solver", {})
+    rows = [
+        ("Mean solve time per robot [s]", "mean_solve_s"),
+        ("Max solve time per robot [s]", "max_solve_s"),
+        ("Std deviation [s]", "std_solve_s"),
+        ("Peak mean time over robots [s]", "peak_mean_solve_s"),
+        ("Step of the peak", "peak_step"),
+        ("Mean total DMPC cycle time [s]", "mean_cycle_s"),
+    ]
+    lines = [
+        "# Table 3 — solver statistics",
+        "",
+        "| Statistic | This run | Paper |",
+        "|---|---|---|",
+    ]
+    for label, key in rows:
+        ours = solver.get(key)
+        fmt = (lambda v: f"{v}") if key == "peak_step" else (lambda v: f"{v:.6f}")
+        lines.append(
+            f"| {label} | {'n/a' if ours is None else fmt(ours)} | {fmt(PAPER_TABLE3[key])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _write_tables(folder: Path, record: EpisodeRecord) -> dict:
+    metrics = episode_metrics(record)
+    metrics["meta"] = record.meta
+    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (folder / "table2.md").write_text(table2_markdown(metrics, record.agents, record.leader))
+    (folder / "table3.md").write_text(table3_markdown(metrics))
+    return metrics
+
+
+def _write_figures(folder: Path, record: EpisodeRecord, extra_obstacles=()) -> None:
+    plot_trajectories(
+        folder / "trajectories.png",
+        record.grid,
+        record.reference,
+        record.poses,
+        record.agents,
+        record.leader,
+        record.robot_radius,
+        extra_obstacles,
+    )
+    plot_errors(
+        folder / "position_error.png",
+        record.t,
+        position_error(record.poses, record.targets),
+        record.agents,
+        "position error [map units]",
+        "Position error of each robot",
+    )
+    plot_errors(
+        folder / "heading_error.png",
+        record.t,
+        heading_error_deg(record.poses, record.targets),
+        record.agents,
+        "heading error [deg]",
+        "Heading error of each robot",
+    )
+
+
+def _write_video(folder: Path, record: EpisodeRecord, every: int = 5) -> Path:
+    renderer = Renderer(record.grid, record.reference[:, :2], max_pixels=600)
+    frames = [
+        Image.fromarray(renderer.frame(record.poses[k], record.targets[k], record.robot_radius))
+        for k in range(0, len(record.poses), every)
+    ]
+    path = folder / "animation.gif"
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=50, loop=0)
+    return path
+
+
+def save_run(
+    record: EpisodeRecord,
+    out: Path,
+    extra_obstacles=(),
+    video: bool = False,
+    overwrite: bool = False,
+) -> dict:
+    """Writes a complete run folder at ``out`` and returns its metrics.
+
+    Raises:
+        FileExistsError: ``out`` exists and ``overwrite`` is False.
+    """
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} already exists (pass --overwrite to replace it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        arrays = record.arrays()
+        arrays["extra_obstacles"] = np.asarray(extra_obstacles, dtype=np.int64).reshape(-1, 4)
+        np.savez_compressed(staging / "run.npz", **arrays)
+        (staging / "meta.json").write_text(json.dumps(record.meta, indent=2) + "\n")
+        metrics = _write_tables(staging, record)
+        _write_figures(staging, record, extra_obstacles)
+        if video:
+            _write_video(staging, record)
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return metrics
+
+
+def load_run(folder: Path) -> tuple[EpisodeRecord, np.ndarray]:
+    """The record and extra obstacles saved in ``folder/run.npz``."""
+    folder = Path(folder)
+    path = folder / "run.npz"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: not a run folder")
+    meta_path = folder / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    with np.load(path, allow_pickle=False) as data:
+        arrays = dict(data)
+    return EpisodeRecord.from_arrays(arrays, meta), arrays["extra_obstacles"]
+
+
+def write_report(folder: Path, figures: bool = True) -> dict:
+    """Recomputes ``metrics.json``, the tables (and figures) from ``run.npz`` alone."""
+    record, extra_obstacles = load_run(folder)
+    metrics = _write_tables(Path(folder), record)
+    if figures:
+        _write_figures(Path(folder), record, [tuple(r) for r in extra_obstacles])
+    return metrics

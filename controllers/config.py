@@ -1,0 +1,285 @@
+"""Configuration of the DMPC-SQP controller (paper Table 1).
+
+Every default below is the paper's Table 1 value unless its field doc says otherwise. The
+dataclass is frozen; :meth:`DMPCConfig.replace` and :meth:`DMPCConfig.from_dict` reject
+unknown keys instead of silently ignoring them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+__all__ = ["PARAM_NAMES", "DMPCConfig"]
+
+SOLVERS = ("sqp", "slsqp", "slsqp-fd")
+HESSIANS = ("bfgs", "gauss-newton", "bfgs-identity")
+SECOND_LAYER_MODES = ("virtual_leader", "none")
+NEIGHBOUR_MODES = ("in", "undirected")
+
+# Order of the packed cost-parameter vector handed to the compiled cost (controllers.cost).
+PARAM_NAMES = (
+    "dt",
+    "formation_weight",
+    "formation_heading_weight",
+    "consensus_distance_weight",
+    "consensus_heading_weight",
+    "effort_weight",
+    "terminal_weight_x",
+    "terminal_weight_y",
+    "terminal_weight_theta",
+    "obstacle_radius",
+    "safety_radius",
+    "barrier_weight",
+    "collision_cost",
+    "rho_clip",
+    "barrier_smoothing_rho",
+    "separation_radius",
+    "separation_safety_radius",
+    "separation_weight",
+)
+
+
+@dataclass(frozen=True)
+class DMPCConfig:
+    """Parameters of one robot's local DMPC problem and of its solver.
+
+    Two points where the paper is ambiguous are switches here:
+
+    * ``second_layer_formation``: eq. (7) sets ``J_form = 0`` for a follower whose neighbour
+      set does not contain "the leader", yet the title and section 4.1.1 say every follower
+      tracks its *virtual* leader. ``"virtual_leader"`` (default) makes each follower track
+      the offset slot of its parent (its virtual leader) with the formation term;
+      ``"none"`` is the paper-literal reading where only the physical leader's children have
+      a formation term and deeper followers rely on consensus and the terminal cost.
+    * ``consensus_neighbours``: eq. (8) sums over ``N_i`` without saying whether edges are
+      directed. ``"in"`` (default) uses the robots robot ``i`` receives from (``a_ij = 1``);
+      ``"undirected"`` also uses the robots it sends to (this needs their predictions from
+      the previous cycle in a Gauss-Seidel sweep).
+
+    Attributes:
+        horizon: Prediction horizon ``H`` [steps], >= 1.
+        dt: Sampling time ``T_s`` of the Euler prediction model [s].
+        formation_weight: ``lambda_f`` of eq. (7), weight on the squared distance to the
+            (virtual) leader's offset slot [1/m^2]; Table 1's "formation/position tracking
+            weight" (50).
+        formation_heading_weight: Weight on the squared wrapped heading error to the
+            anchor's heading [1/rad^2]; Table 1's "heading tracking weight" (30).
+        consensus_distance_weight: ``lambda_d`` of eq. (8), on ``(||p_i - p_j|| - d_ref)^2``
+            [1/m^2].
+        consensus_heading_weight: ``lambda_theta`` of eq. (8), on the squared wrapped heading
+            difference to each neighbour [1/rad^2].
+        effort_weight: ``lambda_v`` of eq. (10), on ``||v||^2`` [s^2/m^2].
+        terminal_weight: Diagonal of ``Q_f`` in eq. (11), ``(x, y, theta)``
+            [1/m^2, 1/m^2, 1/rad^2].
+        obstacle_radius: ``r_obs``: inside it the barrier is the constant collision cost
+            [map units].
+        safety_radius: ``r_safe``: beyond it the barrier is zero; must exceed
+            ``obstacle_radius`` [map units]. Table 1: ``r_obs + 1.5``.
+        obstacle_filter_radius: ``r_filter``: obstacle cells farther than this from the
+            robot's measured position are ignored [map units].
+        max_obstacles: ``K_near``: at most this many nearest cells enter the cost.
+        barrier_weight: ``mu_barr`` of section 4.1.3 [cost units].
+        collision_cost: Constant cost inside ``r_obs`` (the ``10^6`` plateau) [cost units].
+        rho_clip: ``rho`` is clipped to ``[rho_clip, 1 - rho_clip]`` (paper: 1e-9).
+        barrier_smoothing_rho: ``rho_0`` of the solver-internal barrier: below it ``-log``
+            is continued by its second-order Taylor polynomial so the merit keeps a gradient
+            into ``d < r_obs`` (not in the paper; must lie in ``(rho_clip, 1)``).
+        separation_weight: Weight of the robot-robot separation barrier [cost units]. Not in
+            the paper, whose cost has no term between robots that do not communicate; without
+            it, siblings of the V squeezed together by an obstacle collide. 0 turns it off
+            (the paper-literal cost).
+        separation_radius: Centre distance to another robot where the separation barrier's
+            ``-log`` would diverge (two robot radii plus a margin) [map units]; the barrier is
+            continued quadratically below ``rho = 0.1`` so it stays finite and keeps pushing.
+        separation_safety_radius: Beyond this centre distance another robot costs nothing;
+            must exceed ``separation_radius`` and stay below the V's spacing [map units].
+        v_max: Box bound on ``|vx|`` and ``|vy|`` [m/s]. Table 1 gives a box, eq. (13) a
+            norm; we use Table 1's box.
+        w_max: Bound on ``|w|`` [rad/s].
+        solver: ``"sqp"`` (compiled box SQP, default), ``"slsqp"`` (SciPy SLSQP with the
+            analytic gradient) or ``"slsqp-fd"`` (SLSQP with finite differences on the
+            paper's cost: the paper's fmincon recipe).
+        hessian: Hessian model of ``"sqp"``: ``"bfgs"`` (damped BFGS, as the paper, started
+            from the Gauss-Newton model at the warm start instead of fmincon's identity:
+            within 5 iterations the identity start leaves some problems >10 % above the
+            optimum), ``"gauss-newton"`` (Gauss-Newton model at every iterate) or
+            ``"bfgs-identity"`` (fmincon's identity start, Shanno-Phua scaled).
+        max_iterations: Maximum SQP iterations per solve (all backends).
+        optimality_tolerance: Stop when the projected gradient's inf-norm is below this.
+        step_tolerance: Stop when a step's inf-norm is below this [input units].
+        second_layer_formation: ``"virtual_leader"`` or ``"none"``; see above.
+        consensus_neighbours: ``"in"`` or ``"undirected"``; see above.
+    """
+
+    horizon: int = 5
+    dt: float = 0.1
+    formation_weight: float = 50.0
+    formation_heading_weight: float = 30.0
+    consensus_distance_weight: float = 50.0
+    consensus_heading_weight: float = 30.0
+    effort_weight: float = 0.1
+    terminal_weight: tuple[float, float, float] = (20.0, 20.0, 2.0)
+    obstacle_radius: float = 2.5
+    safety_radius: float = 4.0
+    obstacle_filter_radius: float = 6.0
+    max_obstacles: int = 60
+    barrier_weight: float = 8.0
+    collision_cost: float = 1e6
+    rho_clip: float = 1e-9
+    barrier_smoothing_rho: float = 1e-3
+    separation_weight: float = 8.0
+    separation_radius: float = 0.8
+    separation_safety_radius: float = 1.6
+    v_max: float = 1.0
+    w_max: float = math.pi / 4
+    solver: str = "sqp"
+    hessian: str = "bfgs"
+    max_iterations: int = 5
+    optimality_tolerance: float = 5e-3
+    step_tolerance: float = 1e-4
+    second_layer_formation: str = "virtual_leader"
+    consensus_neighbours: str = "in"
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "max_iterations", "max_obstacles"):
+            _check_int(name, getattr(self, name), minimum=0 if name == "max_obstacles" else 1)
+        for name in (
+            "formation_weight",
+            "formation_heading_weight",
+            "consensus_distance_weight",
+            "consensus_heading_weight",
+            "effort_weight",
+            "barrier_weight",
+            "collision_cost",
+            "separation_weight",
+        ):
+            _check_real(name, getattr(self, name), positive=False)
+        for name in (
+            "dt",
+            "obstacle_radius",
+            "obstacle_filter_radius",
+            "v_max",
+            "w_max",
+            "optimality_tolerance",
+            "step_tolerance",
+        ):
+            _check_real(name, getattr(self, name), positive=True)
+        _check_real("safety_radius", self.safety_radius, positive=True)
+        if self.safety_radius <= self.obstacle_radius:
+            raise ValueError(
+                f"safety_radius must exceed obstacle_radius={self.obstacle_radius}, "
+                f"got {self.safety_radius!r}"
+            )
+        _check_real("separation_radius", self.separation_radius, positive=True)
+        _check_real("separation_safety_radius", self.separation_safety_radius, positive=True)
+        if self.separation_safety_radius <= self.separation_radius:
+            raise ValueError(
+                f"separation_safety_radius must exceed separation_radius="
+                f"{self.separation_radius}, got {self.separation_safety_radius!r}"
+            )
+        tw = self.terminal_weight
+        if not isinstance(tw, tuple | list | np.ndarray) or len(tw) != 3:
+            raise ValueError(f"terminal_weight must be 3 numbers (x, y, theta), got {tw!r}")
+        for k, value in enumerate(tw):
+            _check_real(f"terminal_weight[{k}]", value, positive=False)
+        object.__setattr__(self, "terminal_weight", tuple(float(v) for v in tw))
+        _check_real("rho_clip", self.rho_clip, positive=True)
+        if not self.rho_clip < 0.5:
+            raise ValueError(f"rho_clip must lie in (0, 0.5), got {self.rho_clip!r}")
+        _check_real("barrier_smoothing_rho", self.barrier_smoothing_rho, positive=True)
+        if not self.rho_clip < self.barrier_smoothing_rho < 1.0:
+            raise ValueError(
+                f"barrier_smoothing_rho must lie in (rho_clip={self.rho_clip}, 1), "
+                f"got {self.barrier_smoothing_rho!r}"
+            )
+        for name, allowed in (
+            ("solver", SOLVERS),
+            ("hessian", HESSIANS),
+            ("second_layer_formation", SECOND_LAYER_MODES),
+            ("consensus_neighbours", NEIGHBOUR_MODES),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> DMPCConfig:
+        """Builds a config from a mapping of overrides on top of the defaults.
+
+        Raises:
+            ValueError: On an unknown key (naming it and listing the valid ones) or an
+                invalid value.
+        """
+        _check_keys(values)
+        return cls(**dict(values))
+
+    def replace(self, **overrides: Any) -> DMPCConfig:
+        """Returns a copy with some fields changed; unknown names raise ``ValueError``."""
+        _check_keys(overrides)
+        return dataclasses.replace(self, **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as a plain dict (``from_dict(to_dict())`` round-trips)."""
+        return dataclasses.asdict(self)
+
+    @property
+    def num_variables(self) -> int:
+        """Length ``3 H`` of the decision vector."""
+        return 3 * self.horizon
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Box bounds of the stacked decision vector ``[vx0, vy0, w0, vx1, ...]``.
+
+        Returns:
+            ``(lower, upper)``, each a fresh ``(3 H,)`` float64 array.
+        """
+        upper = np.tile([self.v_max, self.v_max, self.w_max], self.horizon).astype(np.float64)
+        return -upper, upper
+
+    def cost_parameters(self) -> np.ndarray:
+        """The numeric cost parameters packed in :data:`PARAM_NAMES` order (a fresh array)."""
+        return self._packed_parameters.copy()
+
+    @cached_property
+    def _packed_parameters(self) -> np.ndarray:
+        # Cached because the controller packs it for every robot at every step; never handed
+        # out without copying so the cache cannot be corrupted.
+        values = {name: getattr(self, name, None) for name in PARAM_NAMES}
+        values["terminal_weight_x"], values["terminal_weight_y"] = self.terminal_weight[:2]
+        values["terminal_weight_theta"] = self.terminal_weight[2]
+        return np.array([float(values[name]) for name in PARAM_NAMES], dtype=np.float64)
+
+    @cached_property
+    def _bounds_cache(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.bounds()
+
+
+def _check_keys(values: Mapping[str, Any]) -> None:
+    valid = [f.name for f in dataclasses.fields(DMPCConfig)]
+    unknown = [key for key in values if key not in valid]
+    if unknown:
+        raise ValueError(f"unknown DMPCConfig key(s) {unknown}; valid keys are: {', '.join(valid)}")
+
+
+def _check_int(name: str, value: Any, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
+
+
+def _check_real(name: str, value: Any, positive: bool) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if positive and value <= 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    if not positive and value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")

@@ -1,0 +1,777 @@
+"""Robot i's local DMPC cost ``J_i(V)`` (paper eq. 6-12, section 4.1.3), its gradient, and the
+glue that solves one local problem.
+
+Decision variable: ``V`` = ``(H, 3)`` body-frame commands ``[vx, vy, w]`` flattened to
+``(3 H,)``. The prediction is the forward-Euler rollout of eq. (12) from the measured pose
+``z[0] = z0``; the state is never wrapped, heading *errors* are wrapped to ``[-pi, pi)``.
+
+Summation convention: state terms (formation, consensus, obstacle) are summed over the
+predicted states ``h = 1..H`` (``z[0]`` is fixed, it cannot be changed by ``V``); the effort
+term over the commands ``h = 0..H-1``; the terminal term is evaluated once at ``z[H]``.
+
+Terms (``p`` position, ``theta`` heading, ``T[h] = anchor[h,:2] + R(anchor[h,2]) offset``):
+
+* formation: ``track * (lambda_f ||p - T||^2 + lambda_ft wrap(theta - theta_anchor)^2)``;
+* consensus: ``sum_j lambda_d (||p - p_j|| - d_ref_j)^2 + lambda_theta wrap(theta - theta_j)^2``;
+* obstacle: ``sum_m barrier(||p - c_m||)`` (section 4.1.3, see :func:`barrier`);
+* separation: ``sum_r sep(||p - q_r||)`` over other robots' positions ``q_r[h]`` (predicted
+  when received, else their measured pose held), a log barrier between
+  ``separation_radius`` and ``separation_safety_radius`` (see :func:`separation_barrier`;
+  not in the paper, ``separation_weight = 0`` removes it);
+* effort: ``lambda_v sum_h ||v[h]||^2``;
+* terminal: ``(z[H] - z_ref)' Q_f (z[H] - z_ref)`` with ``z_ref = (T[H], theta_anchor[H])``
+  and the heading component wrapped. It is kept when ``track`` is False: the paper gives
+  second-layer followers "terminal stability" without a formation term, and the slot of
+  the robot at the end of the horizon is the only terminal reference it defines.
+
+Two implementations agree to rounding: a readable numpy reference
+(:func:`cost_numpy`, :func:`cost_and_grad_numpy`) and the compiled hot path
+(:func:`cost_and_grad`, which can also return a Gauss-Newton Hessian model). Gradients are
+exact adjoints (backpropagation through the Euler rollout).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import numpy as np
+from numba import njit
+
+from controllers.config import DMPCConfig
+from controllers.sqp import (
+    HESSIAN_BFGS,
+    HESSIAN_BFGS_FROM_MODEL,
+    HESSIAN_MODEL,
+    REQUEST_DONE,
+    REQUEST_HESSIAN,
+    REQUEST_VALUE_GRADIENT,
+    STATUS_NAMES,
+    SolveResult,
+    minimize_box,
+    sqp_continue,
+    sqp_start,
+    sqp_summary,
+    sqp_views,
+    sqp_workspace,
+)
+
+__all__ = [
+    "TERM_NAMES",
+    "LocalProblem",
+    "barrier",
+    "cost_and_grad",
+    "cost_and_grad_numpy",
+    "cost_numpy",
+    "rollout",
+    "select_obstacles",
+    "separation_barrier",
+    "solve_local",
+    "warm_up",
+]
+
+TERM_NAMES = ("formation", "consensus", "obstacle", "effort", "terminal", "separation")
+
+# Indices into DMPCConfig.cost_parameters() (same order as config.PARAM_NAMES).
+_DT, _WF, _WFT, _WD, _WDT, _WV, _QX, _QY, _QT, _ROBS, _RSAFE, _MU, _COLL, _CLIP, _RHO0 = range(15)
+_SIN, _SOUT, _SMU = 15, 16, 17
+# Below this rho the separation barrier is continued quadratically: gentler than the
+# obstacle barrier's 1e-3, because robots push each other and a near-vertical wall between
+# two moving robots makes their coupled solves oscillate.
+SEPARATION_RHO0 = 0.1
+_HESSIAN_MODES = MappingProxyType(
+    {"bfgs": HESSIAN_BFGS_FROM_MODEL, "gauss-newton": HESSIAN_MODEL, "bfgs-identity": HESSIAN_BFGS}
+)
+_TINY = 1e-12  # below this a distance has no direction: its gradient is taken as zero
+
+
+@dataclass(frozen=True, eq=False)
+class LocalProblem:
+    """Data of one robot's local problem at one control step (arrays are float64, treat
+    them as immutable).
+
+    Attributes:
+        config: Cost parameters (and default solver settings).
+        z0: ``(3,)`` measured pose.
+        anchor: ``(H+1, 3)`` predicted states of the robot's (virtual) leader for
+            ``h = 0..H``; for the physical leader its reference trajectory samples.
+        offset: ``(2,)`` desired position in the anchor's body frame (zeros for the leader).
+        track: Whether the formation term is active (False: paper-literal second layer).
+        neighbours: ``(K, H+1, 3)`` predicted states of the consensus neighbours (K >= 0).
+        neighbour_distance: ``(K,)`` desired distances ``d_ref,ij`` [map units].
+        obstacles: ``(M, 2)`` centres of the nearest obstacle cells, ``M <= max_obstacles``.
+        others: ``(R, H+1, 3)`` positions of other nearby robots over the horizon, for the
+            separation term (R >= 0).
+    """
+
+    config: DMPCConfig
+    z0: np.ndarray
+    anchor: np.ndarray
+    offset: np.ndarray | None = None
+    track: bool = True
+    neighbours: np.ndarray | None = None
+    neighbour_distance: np.ndarray | None = None
+    obstacles: np.ndarray | None = None
+    others: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        H = self.config.horizon
+        defaults = {
+            "offset": np.zeros(2),
+            "neighbours": np.zeros((0, H + 1, 3)),
+            "neighbour_distance": np.zeros(0),
+            "obstacles": np.zeros((0, 2)),
+            "others": np.zeros((0, H + 1, 3)),
+        }
+        names = (
+            "z0",
+            "anchor",
+            "offset",
+            "neighbours",
+            "neighbour_distance",
+            "obstacles",
+            "others",
+        )
+        for name in names:
+            value = getattr(self, name)
+            value = defaults[name] if value is None else value
+            arr = np.ascontiguousarray(value, dtype=np.float64)
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"LocalProblem.{name} contains non-finite values")
+            object.__setattr__(self, name, arr)
+        K = self.neighbours.shape[0] if self.neighbours.ndim == 3 else -1
+        expected = {
+            "z0": (3,),
+            "anchor": (H + 1, 3),
+            "offset": (2,),
+            "neighbours": (K, H + 1, 3),
+            "neighbour_distance": (K,),
+            "obstacles": (self.obstacles.shape[0] if self.obstacles.ndim else -1, 2),
+            "others": (self.others.shape[0] if self.others.ndim == 3 else -1, H + 1, 3),
+        }
+        for name, shape in expected.items():
+            if getattr(self, name).shape != shape:
+                raise ValueError(
+                    f"LocalProblem.{name} must have shape {shape} (H={H}), "
+                    f"got {getattr(self, name).shape}"
+                )
+        if self.obstacles.shape[0] > self.config.max_obstacles:
+            raise ValueError(
+                f"LocalProblem.obstacles has {self.obstacles.shape[0]} cells, more than "
+                f"max_obstacles={self.config.max_obstacles}; use select_obstacles()"
+            )
+        object.__setattr__(self, "track", bool(self.track))
+        a, (ox, oy) = self.anchor, self.offset
+        c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+        target = np.stack((a[:, 0] + c * ox - s * oy, a[:, 1] + s * ox + c * oy, a[:, 2]), 1)
+        object.__setattr__(self, "_target", np.ascontiguousarray(target))
+
+    @property
+    def target(self) -> np.ndarray:
+        """``(H+1, 3)`` formation reference: slot position ``T[h]`` and anchor heading."""
+        return self._target
+
+    def arrays(self) -> tuple:
+        """The arguments of :func:`cost_and_grad` between ``V`` and ``smooth``."""
+        return (
+            self.z0,
+            self._target,
+            self.track,
+            self.neighbours,
+            self.neighbour_distance,
+            self.obstacles,
+            self.others,
+            self.config._packed_parameters,
+        )
+
+
+def select_obstacles(cells: np.ndarray, position: np.ndarray, config: DMPCConfig) -> np.ndarray:
+    """The at most ``K_near`` cells nearest ``position`` within ``r_filter`` (section 4.1.3).
+
+    Args:
+        cells: ``(N, 2)`` obstacle cell centres.
+        position: ``(2,)`` the robot's measured position.
+        config: Supplies ``obstacle_filter_radius`` and ``max_obstacles``.
+
+    Returns:
+        ``(M, 2)`` cells sorted by distance, ``M <= max_obstacles``.
+    """
+    cells = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
+    dist2 = np.sum((cells - np.asarray(position, dtype=np.float64)[:2]) ** 2, axis=1)
+    inside = np.flatnonzero(dist2 <= config.obstacle_filter_radius**2)
+    order = inside[np.argsort(dist2[inside], kind="stable")][: config.max_obstacles]
+    return np.ascontiguousarray(cells[order])
+
+
+def rollout(z0: np.ndarray, V: np.ndarray, dt: float) -> np.ndarray:
+    """Eq. (12) iterated: ``(H+1, 3)`` predicted states (never wrapped) from ``z0`` under ``V``."""
+    V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
+    z = np.empty((V.shape[0] + 1, 3))
+    z[0] = z0
+    for h, (vx, vy, w) in enumerate(V):
+        c, s = math.cos(z[h, 2]), math.sin(z[h, 2])
+        z[h + 1] = z[h] + dt * np.array([c * vx - s * vy, s * vx + c * vy, w])
+    return z
+
+
+# --------------------------------------------------------------------------- numpy reference
+
+
+def _wrap_np(angle: np.ndarray) -> np.ndarray:
+    # Same as vform_env.geometry.wrap_to_pi; copied so that the cost never imports the env
+    # package (whose __init__ may load the simulator).
+    return np.mod(angle + np.pi, 2.0 * np.pi) - np.pi
+
+
+def barrier(d: np.ndarray, config: DMPCConfig, smooth: bool = False):
+    """Log barrier of section 4.1.3 and its derivative with respect to the distance ``d``.
+
+    Paper version (``smooth=False``): ``0`` for ``d >= r_safe``, ``collision_cost`` for
+    ``d <= r_obs``, else ``mu * -log(rho)`` with ``rho = (d - r_obs)/(r_safe - r_obs)`` clipped
+    to ``[rho_clip, 1 - rho_clip]`` (zero slope where clipped).
+
+    Solver merit (``smooth=True``): identical for ``rho >= rho_0``
+    (``barrier_smoothing_rho``, 1e-3: ``d >= r_obs + 1.5 mm`` at Table 1 radii); below it
+    ``-log`` is replaced by its second-order Taylor polynomial at ``rho_0`` (C2 there), which
+    keeps growing as ``d`` falls through ``r_obs`` so the gradient always points out of the
+    obstacle; ``collision_cost`` is *added* for ``d <= r_obs`` so a line search still sees the
+    plateau's height and rejects steps onto it.
+
+    Returns:
+        ``(value, slope)`` arrays shaped like ``d``.
+    """
+    d = np.asarray(d, dtype=np.float64)
+    width = config.safety_radius - config.obstacle_radius
+    mu, clip, rho0 = config.barrier_weight, config.rho_clip, config.barrier_smoothing_rho
+    rho = (d - config.obstacle_radius) / width
+    rho_c = np.clip(rho, clip, 1.0 - clip)
+    value = mu * -np.log(rho_c)
+    slope = np.where(rho == rho_c, -mu / (rho_c * width), 0.0)
+    inside = d <= config.obstacle_radius
+    if smooth:
+        t = rho - rho0
+        low = rho < rho0
+        value = np.where(low, mu * (-math.log(rho0) - t / rho0 + t * t / (2 * rho0**2)), value)
+        slope = np.where(low, mu * (-1.0 / rho0 + t / rho0**2) / width, slope)
+        value = value + np.where(inside, config.collision_cost, 0.0)
+    else:
+        value = np.where(inside, config.collision_cost, value)
+        slope = np.where(inside, 0.0, slope)
+    outside = d >= config.safety_radius
+    return np.where(outside, 0.0, value), np.where(outside, 0.0, slope)
+
+
+def separation_barrier(d: np.ndarray, config: DMPCConfig):
+    """Robot-robot separation barrier and its slope with respect to the distance ``d``.
+
+    ``mu_s * -log(rho)`` with ``rho = (d - r_sep) / (r_sep_safe - r_sep)``, zero for
+    ``d >= r_sep_safe``, continued by its second-order Taylor polynomial below
+    :data:`SEPARATION_RHO0` (so it is finite and C2 everywhere, one definition for the
+    reported cost and the solver).
+
+    Returns:
+        ``(value, slope)`` arrays shaped like ``d``.
+    """
+    d = np.asarray(d, dtype=np.float64)
+    width = config.separation_safety_radius - config.separation_radius
+    mu, rho0 = config.separation_weight, SEPARATION_RHO0
+    rho = (d - config.separation_radius) / width
+    safe = np.maximum(rho, rho0)
+    t = rho - rho0
+    value = np.where(
+        rho < rho0, mu * (-math.log(rho0) - t / rho0 + t * t / (2 * rho0**2)), mu * -np.log(safe)
+    )
+    slope = np.where(rho < rho0, mu * (-1.0 / rho0 + t / rho0**2), -mu / safe) / width
+    outside = d >= config.separation_safety_radius
+    return np.where(outside, 0.0, value), np.where(outside, 0.0, slope)
+
+
+def cost_and_grad_numpy(
+    V: np.ndarray, problem: LocalProblem, smooth: bool = False, want_grad: bool = True
+):
+    """Reference cost, its adjoint gradient and the named terms.
+
+    Args:
+        V: ``(H, 3)`` or ``(3 H,)`` commands.
+        problem: The local problem.
+        smooth: Use the solver's barrier merit instead of the paper's barrier.
+        want_grad: Skip the adjoint sweep when False (``grad`` is then None).
+
+    Returns:
+        ``(total, grad (3 H,), terms)`` with ``terms`` keyed by :data:`TERM_NAMES`.
+    """
+    cfg = problem.config
+    V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
+    H, dt = V.shape[0], cfg.dt
+    z = rollout(problem.z0, V, dt)
+    ref = problem.target
+    lam = np.zeros((H + 1, 3))  # dJ/dz[h] from the state terms, h = 1..H
+    terms = dict.fromkeys(TERM_NAMES, 0.0)
+
+    if problem.track:
+        e = z[1:] - ref[1:]
+        e[:, 2] = _wrap_np(e[:, 2])
+        w = np.array([cfg.formation_weight, cfg.formation_weight, cfg.formation_heading_weight])
+        terms["formation"] = float(np.sum(w * e**2))
+        lam[1:] += 2 * w * e
+
+    for nbr, d_ref in zip(problem.neighbours, problem.neighbour_distance, strict=True):
+        diff = z[1:, :2] - nbr[1:, :2]
+        dist = np.linalg.norm(diff, axis=1)
+        unit = np.where(dist[:, None] > _TINY, diff / np.maximum(dist, _TINY)[:, None], 0.0)
+        eth = _wrap_np(z[1:, 2] - nbr[1:, 2])
+        terms["consensus"] += float(
+            cfg.consensus_distance_weight * np.sum((dist - d_ref) ** 2)
+            + cfg.consensus_heading_weight * np.sum(eth**2)
+        )
+        lam[1:, :2] += 2 * cfg.consensus_distance_weight * (dist - d_ref)[:, None] * unit
+        lam[1:, 2] += 2 * cfg.consensus_heading_weight * eth
+
+    if len(problem.obstacles):
+        diff = z[1:, None, :2] - problem.obstacles[None, :, :]  # (H, M, 2)
+        dist = np.linalg.norm(diff, axis=2)
+        value, slope = barrier(dist, cfg, smooth)
+        unit = np.where(dist[..., None] > _TINY, diff / np.maximum(dist, _TINY)[..., None], 0.0)
+        terms["obstacle"] = float(np.sum(value))
+        lam[1:, :2] += np.sum(slope[..., None] * unit, axis=1)
+
+    if len(problem.others):
+        diff = z[None, 1:, :2] - problem.others[:, 1:, :2]  # (R, H, 2)
+        dist = np.linalg.norm(diff, axis=2)
+        value, slope = separation_barrier(dist, cfg)
+        unit = np.where(dist[..., None] > _TINY, diff / np.maximum(dist, _TINY)[..., None], 0.0)
+        terms["separation"] = float(np.sum(value))
+        lam[1:, :2] += np.sum(slope[..., None] * unit, axis=0)
+
+    terms["effort"] = float(cfg.effort_weight * np.sum(V**2))
+    eH = z[H] - ref[H]
+    eH[2] = _wrap_np(eH[2])
+    qf = np.asarray(cfg.terminal_weight)
+    terms["terminal"] = float(np.sum(qf * eH**2))
+    lam[H] += 2 * qf * eH
+
+    if not want_grad:
+        return sum(terms.values()), None, terms
+    # Adjoint sweep: mu = dJ/dz[h+1] including every later state's influence.
+    grad = 2 * cfg.effort_weight * V
+    mu = lam[H].copy()
+    for h in range(H - 1, -1, -1):
+        c, s = math.cos(z[h, 2]), math.sin(z[h, 2])
+        vx, vy, _ = V[h]
+        grad[h] += dt * np.array([c * mu[0] + s * mu[1], -s * mu[0] + c * mu[1], mu[2]])
+        if h >= 1:
+            mu[2] += dt * (mu[0] * (-s * vx - c * vy) + mu[1] * (c * vx - s * vy))
+            mu += lam[h]
+    return sum(terms.values()), grad.ravel(), terms
+
+
+def cost_numpy(V: np.ndarray, problem: LocalProblem, smooth: bool = False):
+    """Reference cost ``J_i(V)``: ``(total, terms)`` (see :func:`cost_and_grad_numpy`)."""
+    total, _, terms = cost_and_grad_numpy(V, problem, smooth, want_grad=False)
+    return total, terms
+
+
+# --------------------------------------------------------------------------- compiled hot path
+# One monolithic kernel on purpose: numba passes each array argument as a refcounted struct,
+# so a helper called per stage with eight arrays cost more than the maths it did.
+
+
+@njit(cache=True, error_model="numpy")
+def _wrap(a):
+    return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
+
+
+@njit(cache=True, error_model="numpy")
+def _barrier_scalar(d, p, smooth):
+    """``(value, slope, curvature)`` of :func:`barrier` at one distance ``d < r_safe``."""
+    width = p[_RSAFE] - p[_ROBS]
+    mu = p[_MU]
+    rho = (d - p[_ROBS]) / width
+    rho0 = p[_RHO0]
+    if smooth and rho < rho0:
+        t = rho - rho0
+        value = mu * (-math.log(rho0) - t / rho0 + t * t / (2.0 * rho0 * rho0))
+        if d <= p[_ROBS]:
+            value += p[_COLL]
+        return value, mu * (-1.0 / rho0 + t / (rho0 * rho0)) / width, mu / (rho0 * width) ** 2
+    if d <= p[_ROBS]:
+        return p[_COLL], 0.0, 0.0
+    if rho < p[_CLIP]:
+        return -mu * math.log(p[_CLIP]), 0.0, 0.0
+    if rho > 1.0 - p[_CLIP]:
+        return -mu * math.log(1.0 - p[_CLIP]), 0.0, 0.0
+    return -mu * math.log(rho), -mu / (rho * width), mu / (rho * width) ** 2
+
+
+@njit(cache=True, error_model="numpy")
+def _separation_scalar(d, p):
+    """``(value, slope, curvature)`` of :func:`separation_barrier` at ``d < r_sep_safe``."""
+    width = p[_SOUT] - p[_SIN]
+    mu, rho0 = p[_SMU], SEPARATION_RHO0
+    rho = (d - p[_SIN]) / width
+    if rho < rho0:
+        t = rho - rho0
+        value = mu * (-math.log(rho0) - t / rho0 + t * t / (2.0 * rho0 * rho0))
+        return value, mu * (-1.0 / rho0 + t / (rho0 * rho0)) / width, mu / (rho0 * width) ** 2
+    return -mu * math.log(rho), -mu / (rho * width), mu / (rho * width) ** 2
+
+
+@njit(cache=True, error_model="numpy")
+def cost_and_grad(
+    V,
+    z0,
+    target,
+    track,
+    neighbours,
+    neighbour_distance,
+    obstacles,
+    others,
+    params,
+    smooth,
+    grad,
+    terms,
+    hess,
+):
+    """Compiled cost, adjoint gradient and optionally a Gauss-Newton Hessian model.
+
+    Same maths as :func:`cost_and_grad_numpy`. The Hessian model is
+    ``sum_h S_h' W_h S_h + 2 lambda_v I`` with ``S_h = dz[h]/dV`` the rollout's forward
+    sensitivities and ``W_h`` the state-space curvature: exact ``J'J`` for the least-squares
+    terms and the barrier's radial curvature ``phi''(d) n n'`` (its tangential part
+    ``phi'(d)/d`` is negative and dropped so the model stays positive definite).
+
+    Args:
+        V: ``(3 H,)`` commands.
+        z0: ``(3,)`` measured pose.
+        target: ``(H+1, 3)`` formation reference ``(T[h], theta_anchor[h])``
+            (:attr:`LocalProblem.target`).
+        track: Whether the formation term is active.
+        neighbours, neighbour_distance, obstacles, others: As in :class:`LocalProblem`.
+        params: ``DMPCConfig.cost_parameters()``.
+        smooth: Use the solver's barrier merit (see :func:`barrier`).
+        grad: ``(3 H,)`` output gradient.
+        terms: ``(6,)`` output, the terms in :data:`TERM_NAMES` order.
+        hess: ``(3 H, 3 H)`` output for the Gauss-Newton Hessian model, or an empty
+            ``(0, 0)`` array to skip it (one signature keeps numba's compile time down).
+
+    Returns:
+        The total cost.
+    """
+    if terms.shape[0] != 6:
+        raise ValueError("terms must have one slot per name in TERM_NAMES (6)")
+    n = V.size
+    H = n // 3
+    p = params
+    dt = p[_DT]
+    z = np.empty((H + 1, 3))
+    cs = np.empty((H, 2))
+    lam = np.empty((H + 1, 3))
+    for k in range(6):
+        terms[k] = 0.0
+    z[0, 0], z[0, 1], z[0, 2] = z0[0], z0[1], z0[2]
+    for h in range(H):
+        c, s = math.cos(z[h, 2]), math.sin(z[h, 2])
+        cs[h, 0], cs[h, 1] = c, s
+        vx, vy, w = V[3 * h], V[3 * h + 1], V[3 * h + 2]
+        z[h + 1, 0] = z[h, 0] + dt * (c * vx - s * vy)
+        z[h + 1, 1] = z[h, 1] + dt * (s * vx + c * vy)
+        z[h + 1, 2] = z[h, 2] + dt * w
+        terms[3] += p[_WV] * (vx * vx + vy * vy + w * w)
+    want_hess = hess.shape[0] > 0
+    S = np.zeros((3, n if want_hess else 0))
+    if want_hess:
+        hess[:, :] = 0.0
+    rs2 = p[_RSAFE] * p[_RSAFE]
+    ss2 = p[_SOUT] * p[_SOUT]
+    separate = p[_SMU] > 0.0
+    for h in range(1, H + 1):
+        x, y, th = z[h, 0], z[h, 1], z[h, 2]
+        gx = gy = gt = wxx = wxy = wyy = wtt = 0.0
+        ex, ey, et = x - target[h, 0], y - target[h, 1], _wrap(th - target[h, 2])
+        if track:
+            terms[0] += p[_WF] * (ex * ex + ey * ey) + p[_WFT] * et * et
+            gx, gy, gt = 2.0 * p[_WF] * ex, 2.0 * p[_WF] * ey, 2.0 * p[_WFT] * et
+            wxx, wyy, wtt = 2.0 * p[_WF], 2.0 * p[_WF], 2.0 * p[_WFT]
+        if h == H:
+            terms[4] = p[_QX] * ex * ex + p[_QY] * ey * ey + p[_QT] * et * et
+            gx += 2.0 * p[_QX] * ex
+            gy += 2.0 * p[_QY] * ey
+            gt += 2.0 * p[_QT] * et
+            wxx += 2.0 * p[_QX]
+            wyy += 2.0 * p[_QY]
+            wtt += 2.0 * p[_QT]
+        for j in range(neighbours.shape[0]):
+            dx, dy = x - neighbours[j, h, 0], y - neighbours[j, h, 1]
+            dist = math.sqrt(dx * dx + dy * dy)
+            e = dist - neighbour_distance[j]
+            ejt = _wrap(th - neighbours[j, h, 2])
+            terms[1] += p[_WD] * e * e + p[_WDT] * ejt * ejt
+            gt += 2.0 * p[_WDT] * ejt
+            wtt += 2.0 * p[_WDT]
+            if dist > _TINY:
+                ux, uy = dx / dist, dy / dist
+                gx += 2.0 * p[_WD] * e * ux
+                gy += 2.0 * p[_WD] * e * uy
+                wxx += 2.0 * p[_WD] * ux * ux
+                wxy += 2.0 * p[_WD] * ux * uy
+                wyy += 2.0 * p[_WD] * uy * uy
+        for m in range(obstacles.shape[0]):
+            dx, dy = x - obstacles[m, 0], y - obstacles[m, 1]
+            d2 = dx * dx + dy * dy
+            if d2 >= rs2:
+                continue  # most cells are beyond r_safe: skip the sqrt and the log
+            dist = math.sqrt(d2)
+            value, slope, curv = _barrier_scalar(dist, p, smooth)
+            terms[2] += value
+            if dist > _TINY:
+                ux, uy = dx / dist, dy / dist
+                gx += slope * ux
+                gy += slope * uy
+                wxx += curv * ux * ux
+                wxy += curv * ux * uy
+                wyy += curv * uy * uy
+        for r in range(others.shape[0] if separate else 0):
+            dx, dy = x - others[r, h, 0], y - others[r, h, 1]
+            d2 = dx * dx + dy * dy
+            if d2 >= ss2:
+                continue
+            dist = math.sqrt(d2)
+            value, slope, curv = _separation_scalar(dist, p)
+            terms[5] += value
+            if dist > _TINY:
+                ux, uy = dx / dist, dy / dist
+                gx += slope * ux
+                gy += slope * uy
+                wxx += curv * ux * ux
+                wxy += curv * ux * uy
+                wyy += curv * uy * uy
+        lam[h, 0], lam[h, 1], lam[h, 2] = gx, gy, gt
+        if want_hess:
+            # S_h = A S_{h-1} + B E_{h-1}; then add S_h' W_h S_h on the non-zero block.
+            c, s = cs[h - 1, 0], cs[h - 1, 1]
+            vx, vy = V[3 * h - 3], V[3 * h - 2]
+            ax, ay = dt * (-s * vx - c * vy), dt * (c * vx - s * vy)
+            for k in range(3 * h - 3):
+                S[0, k] += ax * S[2, k]
+                S[1, k] += ay * S[2, k]
+            S[0, 3 * h - 3], S[0, 3 * h - 2] = dt * c, -dt * s
+            S[1, 3 * h - 3], S[1, 3 * h - 2] = dt * s, dt * c
+            S[2, 3 * h - 1] = dt
+            for a in range(3 * h):
+                ra = wxx * S[0, a] + wxy * S[1, a]
+                rb = wxy * S[0, a] + wyy * S[1, a]
+                rc = wtt * S[2, a]
+                for b in range(a, 3 * h):
+                    hess[a, b] += ra * S[0, b] + rb * S[1, b] + rc * S[2, b]
+    # Adjoint sweep: (m0, m1, m2) = dJ/dz[h+1] including every later state's influence.
+    m0, m1, m2 = lam[H, 0], lam[H, 1], lam[H, 2]
+    for h in range(H - 1, -1, -1):
+        c, s = cs[h, 0], cs[h, 1]
+        vx, vy = V[3 * h], V[3 * h + 1]
+        grad[3 * h] = dt * (c * m0 + s * m1) + 2.0 * p[_WV] * vx
+        grad[3 * h + 1] = dt * (-s * m0 + c * m1) + 2.0 * p[_WV] * vy
+        grad[3 * h + 2] = dt * m2 + 2.0 * p[_WV] * V[3 * h + 2]
+        if h >= 1:
+            m2 += dt * (m0 * (-s * vx - c * vy) + m1 * (c * vx - s * vy)) + lam[h, 2]
+            m0 += lam[h, 0]
+            m1 += lam[h, 1]
+    if want_hess:
+        for a in range(n):
+            hess[a, a] += 2.0 * p[_WV] + 1e-9  # PD even when lambda_v = 0
+            for b in range(a + 1, n):
+                hess[b, a] = hess[a, b]
+    return terms[0] + terms[1] + terms[2] + terms[3] + terms[4] + terms[5]
+
+
+# --------------------------------------------------------------------------- solving
+
+
+@njit(cache=True, error_model="numpy")
+def _reachable_obstacles(obstacles, z0, lower, upper, p):
+    """The cells some feasible command sequence can bring within ``r_safe``: dropping the
+    others is exact for every iterate, and most of the ``r_filter`` disc is out of reach."""
+    H = lower.size // 3
+    reach = 0.0
+    for h in range(H):
+        vx = max(abs(lower[3 * h]), abs(upper[3 * h]))
+        vy = max(abs(lower[3 * h + 1]), abs(upper[3 * h + 1]))
+        reach += p[_DT] * math.sqrt(vx * vx + vy * vy)
+    limit = (p[_RSAFE] + reach) * (1.0 + 1e-9)
+    keep = np.empty(obstacles.shape[0], dtype=np.int64)
+    count = 0
+    for m in range(obstacles.shape[0]):
+        dx, dy = obstacles[m, 0] - z0[0], obstacles[m, 1] - z0[1]
+        if dx * dx + dy * dy < limit * limit:
+            keep[count] = m
+            count += 1
+    out = np.empty((count, 2))
+    for k in range(count):
+        out[k, 0], out[k, 1] = obstacles[keep[k], 0], obstacles[keep[k], 1]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _solve_sqp(
+    x0,
+    lower,
+    upper,
+    max_iterations,
+    opt_tol,
+    step_tol,
+    hessian_mode,
+    z0,
+    target,
+    track,
+    neighbours,
+    neighbour_distance,
+    all_obstacles,
+    others,
+    params,
+    x_out,
+):
+    """The compiled solve of one local problem: SQP on the smooth merit, paper cost at the
+    end. Returns ``(paper_cost, iterations, status_code)``."""
+    n = x0.size
+    obstacles = _reachable_obstacles(all_obstacles, z0, lower, upper, params)
+    w, iw = sqp_workspace(n)
+    x, _, xt, gt, B = sqp_views(w, n)
+    terms = np.empty(6)
+    no_hess = np.empty((0, 0))
+    scratch = np.empty(n)
+    request = sqp_start(w, iw, x0, lower, upper, max_iterations, opt_tol, step_tol, hessian_mode)
+    cost = 0.0
+    while True:
+        # One call site for the cost kernel (see sqp_continue); the final pass evaluates
+        # the paper's cost at the solution.
+        done = request == REQUEST_DONE
+        if done:
+            x_out[:] = x
+        point = x_out if done else (xt if request == REQUEST_VALUE_GRADIENT else x)
+        grad_out = gt if request == REQUEST_VALUE_GRADIENT else scratch
+        hess_out = B if request == REQUEST_HESSIAN else no_hess
+        cost = cost_and_grad(
+            point,
+            z0,
+            target,
+            track,
+            neighbours,
+            neighbour_distance,
+            obstacles,
+            others,
+            params,
+            not done,
+            grad_out,
+            terms,
+            hess_out,
+        )
+        if done:
+            break
+        request = sqp_continue(w, iw, cost if request == REQUEST_VALUE_GRADIENT else 0.0)
+    _, iterations, status, _ = sqp_summary(w, iw)
+    return cost, iterations, status
+
+
+def solve_local(
+    problem: LocalProblem,
+    config: DMPCConfig | None = None,
+    warm_start: np.ndarray | None = None,
+) -> SolveResult:
+    """Solves one robot's local problem; what the DMPC layer calls every step.
+
+    Args:
+        problem: The local problem (its ``config`` supplies the cost parameters).
+        config: Solver settings (``solver``, ``hessian``, iterations, tolerances, bounds);
+            defaults to ``problem.config``.
+        warm_start: ``(H, 3)`` initial commands, e.g. ``shift_warm_start(previous.x)``;
+            zeros when omitted. Clipped into the bounds; a non-finite one gives an
+            ``"error"`` result (``success`` False) rather than an exception.
+
+    Returns:
+        A :class:`SolveResult` with ``x`` of shape ``(H, 3)`` and ``cost`` the paper's cost
+        (``smooth=False``) at ``x``.
+    """
+    cfg = problem.config if config is None else config
+    H = problem.config.horizon
+    if cfg.horizon != H:
+        raise ValueError(f"config.horizon={cfg.horizon} differs from the problem's H={H}")
+    lower, upper = cfg._bounds_cache
+    if warm_start is None:
+        x0 = np.zeros(3 * H)
+    else:
+        x0 = np.ascontiguousarray(warm_start, dtype=np.float64).reshape(-1)
+        if x0.size != 3 * H:
+            raise ValueError(f"warm_start must have shape ({H}, 3), got {np.shape(warm_start)}")
+    args = problem.arrays()
+    if cfg.solver == "sqp":
+        # The kernel clips x0 and reports a non-finite one as "error"; checking here in numpy
+        # would cost more than the solve.
+        x = np.empty(3 * H)
+        start = time.perf_counter()
+        cost, iterations, code = _solve_sqp(
+            x0,
+            lower,
+            upper,
+            cfg.max_iterations,
+            cfg.optimality_tolerance,
+            cfg.step_tolerance,
+            _HESSIAN_MODES[cfg.hessian],
+            *args,
+            x,
+        )
+        elapsed = time.perf_counter() - start
+        status = STATUS_NAMES[code]
+        return SolveResult(x.reshape(H, 3), cost, iterations, status, elapsed, status != "error")
+    if not np.all(np.isfinite(x0)):
+        return SolveResult(
+            np.clip(np.nan_to_num(x0), lower, upper).reshape(H, 3), math.nan, 0, "error", 0.0, False
+        )
+    x0 = np.clip(x0, lower, upper)
+
+    grad, terms, no_hess = np.empty(3 * H), np.empty(6), np.empty((0, 0))
+    smooth = cfg.solver == "slsqp"  # slsqp-fd is the paper's recipe: the paper's cost
+
+    def fun(v):
+        f = cost_and_grad(np.ascontiguousarray(v), *args, smooth, grad, terms, no_hess)
+        return f, grad.copy()
+
+    def value(v):
+        return cost_and_grad(np.ascontiguousarray(v), *args, False, grad, terms, no_hess)
+
+    result = minimize_box(
+        fun,
+        x0.reshape(H, 3),
+        lower,
+        upper,
+        method=cfg.solver,
+        value=value,
+        max_iterations=cfg.max_iterations,
+    )
+    cost = value(result.x.ravel())
+    return SolveResult(
+        result.x, float(cost), result.iterations, result.status, result.time_s, result.success
+    )
+
+
+def warm_up(config: DMPCConfig | None = None) -> None:
+    """Compiles (or loads from numba's cache) every kernel so the control loop never does."""
+    cfg = DMPCConfig() if config is None else config
+    H = cfg.horizon
+    anchor = np.zeros((H + 1, 3))
+    anchor[:, 0] = np.linspace(0.0, 0.5, H + 1)
+    problem = LocalProblem(
+        cfg,
+        np.zeros(3),
+        anchor,
+        np.array([-1.0, 1.0]),
+        True,
+        np.zeros((1, H + 1, 3)),
+        np.ones(1),
+        np.array([[0.0, 3.0]]),
+    )
+    for hessian in ("bfgs", "gauss-newton"):
+        solve_local(problem, cfg.replace(solver="sqp", hessian=hessian))
+    cost_and_grad(
+        np.zeros(3 * H), *problem.arrays(), False, np.empty(3 * H), np.empty(6), np.empty((0, 0))
+    )

@@ -1,0 +1,108 @@
+"""``vform run``: one episode of a policy on a scenario, written as a run folder.
+
+vform run --scenario paper --policy dmpc --out runs/paper
+vform run --map my_map.png --start 5,5 --goal 90,40 --policy dmpc --out runs/mine
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import vform_env
+from baselines.evaluate import record_episode
+from baselines.policies import POLICY_NAMES, make_policy
+from baselines.run_folder import save_run
+from vform_cli.errors import UsageError
+from vform_env import scenarios
+
+SOLVERS = ("sqp", "slsqp", "slsqp-fd")
+
+
+def _point(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y (two numbers), got {text!r}") from None
+    return x, y
+
+
+def add_parser(commands) -> None:
+    parser = commands.add_parser(
+        "run", help="run one episode and write a run folder (tables, figures, arrays)"
+    )
+    parser.add_argument("--scenario", default="paper", help=", ".join(scenarios.names()))
+    parser.add_argument("--policy", default="dmpc", help=", ".join(POLICY_NAMES))
+    parser.add_argument("--out", type=Path, required=True, help="run folder to create")
+    parser.add_argument("--seed", type=int, default=0, help="scenario and noise seed")
+    parser.add_argument("--robots", type=int, default=None, help="number of robots N")
+    parser.add_argument("--solver", default="sqp", help="DMPC backend: " + ", ".join(SOLVERS))
+    parser.add_argument(
+        "--noise",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="measurement noise (default: the scenario's, on)",
+    )
+    parser.add_argument("--steps", type=int, default=None, help="max control steps")
+    parser.add_argument(
+        "--map",
+        type=Path,
+        default=None,
+        help="your own map (.npy, .png, .pgm, ROS .yaml) instead of --scenario",
+    )
+    parser.add_argument("--start", type=_point, default=None, help="leader start X,Y (--map)")
+    parser.add_argument("--goal", type=_point, default=None, help="leader goal X,Y (--map)")
+    parser.add_argument("--video", action="store_true", help="also write animation.gif")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(handler=run)
+
+
+def build_env(args: argparse.Namespace):
+    if args.solver not in SOLVERS:
+        raise UsageError(f"unknown solver {args.solver!r}; choose from {', '.join(SOLVERS)}")
+    if args.map is not None:
+        if args.start is None or args.goal is None:
+            raise UsageError("--map needs --start X,Y and --goal X,Y")
+        scenario = scenarios.from_grid(
+            args.map, args.start, args.goal, name=args.map.stem, seed=args.seed
+        )
+    else:
+        if args.start is not None or args.goal is not None:
+            raise UsageError("--start/--goal go with --map")
+        scenario = scenarios.get_scenario(args.scenario, args.seed)
+    overrides = {"num_robots": args.robots, "noise": args.noise, "max_steps": args.steps}
+    return vform_env.parallel_env(scenario, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and not args.overwrite:
+        raise UsageError(f"{args.out} already exists (pass --overwrite to replace it)")
+    env = build_env(args)
+    policy = make_policy(args.policy, env, solver=args.solver, seed=args.seed)
+    record = record_episode(
+        env,
+        policy,
+        seed=args.seed,
+        progress=not args.quiet,
+        description=f"{args.policy} on {env.scenario.name}",
+    )
+    record.meta.update(
+        {"policy": args.policy, "solver": args.solver if args.policy == "dmpc" else None}
+    )
+    metrics = save_run(
+        record, args.out, env.scenario.extra_obstacles, video=args.video, overwrite=args.overwrite
+    )
+    summary = {
+        "out": str(args.out),
+        "goal_reached": metrics["goal_reached"],
+        "time_to_goal_s": metrics["time_to_goal_s"],
+        "collisions": metrics["collisions"],
+        "min_clearance": round(metrics["min_clearance"], 4),
+        "avg_pos_error": {k: round(v["pos_error"]["avg"], 4) for k, v in metrics["robots"].items()},
+    }
+    if "solver" in metrics:
+        summary["mean_solve_s"] = metrics["solver"]["mean_solve_s"]
+    print(json.dumps(summary))
+    return 0
