@@ -27,182 +27,82 @@ Terms (``p`` position, ``theta`` heading, ``T[h] = anchor[h,:2] + R(anchor[h,2])
 Two implementations agree to rounding: a readable numpy reference
 (:func:`cost_numpy`, :func:`cost_and_grad_numpy`) and the compiled hot path
 (:func:`cost_and_grad`, which can also return a Gauss-Newton Hessian model). Gradients are
-exact adjoints (backpropagation through the Euler rollout).
+exact adjoints (backpropagation through the Euler rollout). The problem data is
+:class:`controllers.problem.LocalProblem`; :mod:`controllers.local` solves it.
 """
 
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import dataclass
-from types import MappingProxyType
 
 import numpy as np
 from numba import njit
 
-from controllers.config import DMPCConfig
-from controllers.sqp import (
-    HESSIAN_BFGS,
-    HESSIAN_BFGS_FROM_MODEL,
-    HESSIAN_MODEL,
-    REQUEST_DONE,
-    REQUEST_HESSIAN,
-    REQUEST_VALUE_GRADIENT,
-    STATUS_NAMES,
-    SolveResult,
-    minimize_box,
-    sqp_continue,
-    sqp_start,
-    sqp_summary,
-    sqp_views,
-    sqp_workspace,
-)
+from controllers.config import PARAM_NAMES, DMPCConfig
+from controllers.problem import LocalProblem
 
 __all__ = [
+    "SEPARATION_RHO0",
     "TERM_NAMES",
-    "LocalProblem",
     "barrier",
     "cost_and_grad",
     "cost_and_grad_numpy",
     "cost_numpy",
     "rollout",
-    "select_obstacles",
     "separation_barrier",
-    "solve_local",
-    "warm_up",
 ]
 
 TERM_NAMES = ("formation", "consensus", "obstacle", "effort", "terminal", "separation")
 
-# Indices into DMPCConfig.cost_parameters() (same order as config.PARAM_NAMES).
-_DT, _WF, _WFT, _WD, _WDT, _WV, _QX, _QY, _QT, _ROBS, _RSAFE, _MU, _COLL, _CLIP, _RHO0 = range(15)
-_SIN, _SOUT, _SMU = 15, 16, 17
+# Indices into DMPCConfig.cost_parameters(), taken from its names so the order lives in
+# one place (numba reads these module constants at compile time).
+(
+    _DT,
+    _WF,
+    _WFT,
+    _WD,
+    _WDT,
+    _WV,
+    _QX,
+    _QY,
+    _QT,
+    _ROBS,
+    _RSAFE,
+    _MU,
+    _COLL,
+    _CLIP,
+    _RHO0,
+    _SIN,
+    _SOUT,
+    _SMU,
+) = (
+    PARAM_NAMES.index(name)
+    for name in (
+        "dt",
+        "formation_weight",
+        "formation_heading_weight",
+        "consensus_distance_weight",
+        "consensus_heading_weight",
+        "effort_weight",
+        "terminal_weight_x",
+        "terminal_weight_y",
+        "terminal_weight_theta",
+        "obstacle_radius",
+        "safety_radius",
+        "barrier_weight",
+        "collision_cost",
+        "rho_clip",
+        "barrier_smoothing_rho",
+        "separation_radius",
+        "separation_safety_radius",
+        "separation_weight",
+    )
+)
 # Below this rho the separation barrier is continued quadratically: gentler than the
 # obstacle barrier's 1e-3, because robots push each other and a near-vertical wall between
 # two moving robots makes their coupled solves oscillate.
 SEPARATION_RHO0 = 0.1
-_HESSIAN_MODES = MappingProxyType(
-    {"bfgs": HESSIAN_BFGS_FROM_MODEL, "gauss-newton": HESSIAN_MODEL, "bfgs-identity": HESSIAN_BFGS}
-)
 _TINY = 1e-12  # below this a distance has no direction: its gradient is taken as zero
-
-
-@dataclass(frozen=True, eq=False)
-class LocalProblem:
-    """Data of one robot's local problem at one control step (arrays are float64, treat
-    them as immutable).
-
-    Attributes:
-        config: Cost parameters (and default solver settings).
-        z0: ``(3,)`` measured pose.
-        anchor: ``(H+1, 3)`` predicted states of the robot's (virtual) leader for
-            ``h = 0..H``; for the physical leader its reference trajectory samples.
-        offset: ``(2,)`` desired position in the anchor's body frame (zeros for the leader).
-        track: Whether the formation term is active (False: paper-literal second layer).
-        neighbours: ``(K, H+1, 3)`` predicted states of the consensus neighbours (K >= 0).
-        neighbour_distance: ``(K,)`` desired distances ``d_ref,ij`` [map units].
-        obstacles: ``(M, 2)`` centres of the nearest obstacle cells, ``M <= max_obstacles``.
-        others: ``(R, H+1, 3)`` positions of other nearby robots over the horizon, for the
-            separation term (R >= 0).
-    """
-
-    config: DMPCConfig
-    z0: np.ndarray
-    anchor: np.ndarray
-    offset: np.ndarray | None = None
-    track: bool = True
-    neighbours: np.ndarray | None = None
-    neighbour_distance: np.ndarray | None = None
-    obstacles: np.ndarray | None = None
-    others: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        H = self.config.horizon
-        defaults = {
-            "offset": np.zeros(2),
-            "neighbours": np.zeros((0, H + 1, 3)),
-            "neighbour_distance": np.zeros(0),
-            "obstacles": np.zeros((0, 2)),
-            "others": np.zeros((0, H + 1, 3)),
-        }
-        names = (
-            "z0",
-            "anchor",
-            "offset",
-            "neighbours",
-            "neighbour_distance",
-            "obstacles",
-            "others",
-        )
-        for name in names:
-            value = getattr(self, name)
-            value = defaults[name] if value is None else value
-            arr = np.ascontiguousarray(value, dtype=np.float64)
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"LocalProblem.{name} contains non-finite values")
-            object.__setattr__(self, name, arr)
-        K = self.neighbours.shape[0] if self.neighbours.ndim == 3 else -1
-        expected = {
-            "z0": (3,),
-            "anchor": (H + 1, 3),
-            "offset": (2,),
-            "neighbours": (K, H + 1, 3),
-            "neighbour_distance": (K,),
-            "obstacles": (self.obstacles.shape[0] if self.obstacles.ndim else -1, 2),
-            "others": (self.others.shape[0] if self.others.ndim == 3 else -1, H + 1, 3),
-        }
-        for name, shape in expected.items():
-            if getattr(self, name).shape != shape:
-                raise ValueError(
-                    f"LocalProblem.{name} must have shape {shape} (H={H}), "
-                    f"got {getattr(self, name).shape}"
-                )
-        if self.obstacles.shape[0] > self.config.max_obstacles:
-            raise ValueError(
-                f"LocalProblem.obstacles has {self.obstacles.shape[0]} cells, more than "
-                f"max_obstacles={self.config.max_obstacles}; use select_obstacles()"
-            )
-        object.__setattr__(self, "track", bool(self.track))
-        a, (ox, oy) = self.anchor, self.offset
-        c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
-        target = np.stack((a[:, 0] + c * ox - s * oy, a[:, 1] + s * ox + c * oy, a[:, 2]), 1)
-        object.__setattr__(self, "_target", np.ascontiguousarray(target))
-
-    @property
-    def target(self) -> np.ndarray:
-        """``(H+1, 3)`` formation reference: slot position ``T[h]`` and anchor heading."""
-        return self._target
-
-    def arrays(self) -> tuple:
-        """The arguments of :func:`cost_and_grad` between ``V`` and ``smooth``."""
-        return (
-            self.z0,
-            self._target,
-            self.track,
-            self.neighbours,
-            self.neighbour_distance,
-            self.obstacles,
-            self.others,
-            self.config._packed_parameters,
-        )
-
-
-def select_obstacles(cells: np.ndarray, position: np.ndarray, config: DMPCConfig) -> np.ndarray:
-    """The at most ``K_near`` cells nearest ``position`` within ``r_filter`` (section 4.1.3).
-
-    Args:
-        cells: ``(N, 2)`` obstacle cell centres.
-        position: ``(2,)`` the robot's measured position.
-        config: Supplies ``obstacle_filter_radius`` and ``max_obstacles``.
-
-    Returns:
-        ``(M, 2)`` cells sorted by distance, ``M <= max_obstacles``.
-    """
-    cells = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
-    dist2 = np.sum((cells - np.asarray(position, dtype=np.float64)[:2]) ** 2, axis=1)
-    inside = np.flatnonzero(dist2 <= config.obstacle_filter_radius**2)
-    order = inside[np.argsort(dist2[inside], kind="stable")][: config.max_obstacles]
-    return np.ascontiguousarray(cells[order])
 
 
 def rollout(z0: np.ndarray, V: np.ndarray, dt: float) -> np.ndarray:
@@ -583,195 +483,3 @@ def cost_and_grad(
             for b in range(a + 1, n):
                 hess[b, a] = hess[a, b]
     return terms[0] + terms[1] + terms[2] + terms[3] + terms[4] + terms[5]
-
-
-# --------------------------------------------------------------------------- solving
-
-
-@njit(cache=True, error_model="numpy")
-def _reachable_obstacles(obstacles, z0, lower, upper, p):
-    """The cells some feasible command sequence can bring within ``r_safe``: dropping the
-    others is exact for every iterate, and most of the ``r_filter`` disc is out of reach."""
-    H = lower.size // 3
-    reach = 0.0
-    for h in range(H):
-        vx = max(abs(lower[3 * h]), abs(upper[3 * h]))
-        vy = max(abs(lower[3 * h + 1]), abs(upper[3 * h + 1]))
-        reach += p[_DT] * math.sqrt(vx * vx + vy * vy)
-    limit = (p[_RSAFE] + reach) * (1.0 + 1e-9)
-    keep = np.empty(obstacles.shape[0], dtype=np.int64)
-    count = 0
-    for m in range(obstacles.shape[0]):
-        dx, dy = obstacles[m, 0] - z0[0], obstacles[m, 1] - z0[1]
-        if dx * dx + dy * dy < limit * limit:
-            keep[count] = m
-            count += 1
-    out = np.empty((count, 2))
-    for k in range(count):
-        out[k, 0], out[k, 1] = obstacles[keep[k], 0], obstacles[keep[k], 1]
-    return out
-
-
-@njit(cache=True, error_model="numpy")
-def _solve_sqp(
-    x0,
-    lower,
-    upper,
-    max_iterations,
-    opt_tol,
-    step_tol,
-    hessian_mode,
-    z0,
-    target,
-    track,
-    neighbours,
-    neighbour_distance,
-    all_obstacles,
-    others,
-    params,
-    x_out,
-):
-    """The compiled solve of one local problem: SQP on the smooth merit, paper cost at the
-    end. Returns ``(paper_cost, iterations, status_code)``."""
-    n = x0.size
-    obstacles = _reachable_obstacles(all_obstacles, z0, lower, upper, params)
-    w, iw = sqp_workspace(n)
-    x, _, xt, gt, B = sqp_views(w, n)
-    terms = np.empty(6)
-    no_hess = np.empty((0, 0))
-    scratch = np.empty(n)
-    request = sqp_start(w, iw, x0, lower, upper, max_iterations, opt_tol, step_tol, hessian_mode)
-    cost = 0.0
-    while True:
-        # One call site for the cost kernel (see sqp_continue); the final pass evaluates
-        # the paper's cost at the solution.
-        done = request == REQUEST_DONE
-        if done:
-            x_out[:] = x
-        point = x_out if done else (xt if request == REQUEST_VALUE_GRADIENT else x)
-        grad_out = gt if request == REQUEST_VALUE_GRADIENT else scratch
-        hess_out = B if request == REQUEST_HESSIAN else no_hess
-        cost = cost_and_grad(
-            point,
-            z0,
-            target,
-            track,
-            neighbours,
-            neighbour_distance,
-            obstacles,
-            others,
-            params,
-            not done,
-            grad_out,
-            terms,
-            hess_out,
-        )
-        if done:
-            break
-        request = sqp_continue(w, iw, cost if request == REQUEST_VALUE_GRADIENT else 0.0)
-    _, iterations, status, _ = sqp_summary(w, iw)
-    return cost, iterations, status
-
-
-def solve_local(
-    problem: LocalProblem,
-    config: DMPCConfig | None = None,
-    warm_start: np.ndarray | None = None,
-) -> SolveResult:
-    """Solves one robot's local problem; what the DMPC layer calls every step.
-
-    Args:
-        problem: The local problem (its ``config`` supplies the cost parameters).
-        config: Solver settings (``solver``, ``hessian``, iterations, tolerances, bounds);
-            defaults to ``problem.config``.
-        warm_start: ``(H, 3)`` initial commands, e.g. ``shift_warm_start(previous.x)``;
-            zeros when omitted. Clipped into the bounds; a non-finite one gives an
-            ``"error"`` result (``success`` False) rather than an exception.
-
-    Returns:
-        A :class:`SolveResult` with ``x`` of shape ``(H, 3)`` and ``cost`` the paper's cost
-        (``smooth=False``) at ``x``.
-    """
-    cfg = problem.config if config is None else config
-    H = problem.config.horizon
-    if cfg.horizon != H:
-        raise ValueError(f"config.horizon={cfg.horizon} differs from the problem's H={H}")
-    lower, upper = cfg._bounds_cache
-    if warm_start is None:
-        x0 = np.zeros(3 * H)
-    else:
-        x0 = np.ascontiguousarray(warm_start, dtype=np.float64).reshape(-1)
-        if x0.size != 3 * H:
-            raise ValueError(f"warm_start must have shape ({H}, 3), got {np.shape(warm_start)}")
-    args = problem.arrays()
-    if cfg.solver == "sqp":
-        # The kernel clips x0 and reports a non-finite one as "error"; checking here in numpy
-        # would cost more than the solve.
-        x = np.empty(3 * H)
-        start = time.perf_counter()
-        cost, iterations, code = _solve_sqp(
-            x0,
-            lower,
-            upper,
-            cfg.max_iterations,
-            cfg.optimality_tolerance,
-            cfg.step_tolerance,
-            _HESSIAN_MODES[cfg.hessian],
-            *args,
-            x,
-        )
-        elapsed = time.perf_counter() - start
-        status = STATUS_NAMES[code]
-        return SolveResult(x.reshape(H, 3), cost, iterations, status, elapsed, status != "error")
-    if not np.all(np.isfinite(x0)):
-        return SolveResult(
-            np.clip(np.nan_to_num(x0), lower, upper).reshape(H, 3), math.nan, 0, "error", 0.0, False
-        )
-    x0 = np.clip(x0, lower, upper)
-
-    grad, terms, no_hess = np.empty(3 * H), np.empty(6), np.empty((0, 0))
-    smooth = cfg.solver == "slsqp"  # slsqp-fd is the paper's recipe: the paper's cost
-
-    def fun(v):
-        f = cost_and_grad(np.ascontiguousarray(v), *args, smooth, grad, terms, no_hess)
-        return f, grad.copy()
-
-    def value(v):
-        return cost_and_grad(np.ascontiguousarray(v), *args, False, grad, terms, no_hess)
-
-    result = minimize_box(
-        fun,
-        x0.reshape(H, 3),
-        lower,
-        upper,
-        method=cfg.solver,
-        value=value,
-        max_iterations=cfg.max_iterations,
-    )
-    cost = value(result.x.ravel())
-    return SolveResult(
-        result.x, float(cost), result.iterations, result.status, result.time_s, result.success
-    )
-
-
-def warm_up(config: DMPCConfig | None = None) -> None:
-    """Compiles (or loads from numba's cache) every kernel so the control loop never does."""
-    cfg = DMPCConfig() if config is None else config
-    H = cfg.horizon
-    anchor = np.zeros((H + 1, 3))
-    anchor[:, 0] = np.linspace(0.0, 0.5, H + 1)
-    problem = LocalProblem(
-        cfg,
-        np.zeros(3),
-        anchor,
-        np.array([-1.0, 1.0]),
-        True,
-        np.zeros((1, H + 1, 3)),
-        np.ones(1),
-        np.array([[0.0, 3.0]]),
-    )
-    for hessian in ("bfgs", "gauss-newton"):
-        solve_local(problem, cfg.replace(solver="sqp", hessian=hessian))
-    cost_and_grad(
-        np.zeros(3 * H), *problem.arrays(), False, np.empty(3 * H), np.empty(6), np.empty((0, 0))
-    )

@@ -27,7 +27,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers.config import DMPCConfig
-from controllers.cost import LocalProblem, rollout, select_obstacles, solve_local
+from controllers.cost import rollout
+from controllers.local import solve_local
+from controllers.problem import LocalProblem, select_obstacles
 from controllers.sqp import SolveResult, shift_warm_start
 from vform_env.formation import Formation
 

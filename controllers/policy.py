@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers.config import DMPCConfig
-from controllers.cost import solve_local, warm_up
 from controllers.dmpc import DMPCTeam, Solver, StepReport
+from controllers.local import solve_local, warm_up
 
 __all__ = ["DMPCPolicy", "PolicyStats"]
 

@@ -16,6 +16,7 @@ from baselines.policies import POLICY_NAMES, make_policy
 from baselines.run_folder import save_run
 from vform_cli.errors import UsageError
 from vform_env import scenarios
+from vform_env.formation import FormationSpec
 
 SOLVERS = ("sqp", "slsqp", "slsqp-fd")
 
@@ -71,7 +72,8 @@ def build_env(args: argparse.Namespace):
     else:
         if args.start is not None or args.goal is not None:
             raise UsageError("--start/--goal go with --map")
-        scenario = scenarios.get_scenario(args.scenario, args.seed)
+        formation = FormationSpec() if args.robots is None else FormationSpec(args.robots)
+        scenario = scenarios.get_scenario(args.scenario, args.seed, formation)
     overrides = {"num_robots": args.robots, "noise": args.noise, "max_steps": args.steps}
     return vform_env.parallel_env(scenario, **{k: v for k, v in overrides.items() if v is not None})
 

@@ -126,10 +126,9 @@ class VFormationEnv(ParallelEnv, EzPickle):
             )
         self.render_mode = render_mode
         self.config = config = EnvConfig.from_overrides(overrides)
-        self.scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
-        if not isinstance(self.scenario, Scenario):
+        if not isinstance(scenario, str | Scenario):
             raise ValueError(f"scenario must be a name or a Scenario, got {type(scenario)!r}")
-        base = self.scenario.formation
+        base = FormationSpec() if isinstance(scenario, str) else scenario.formation
         self.formation_spec = FormationSpec(
             num_robots=base.num_robots if config.num_robots is None else config.num_robots,
             spacing=base.spacing if config.spacing is None else config.spacing,
@@ -137,6 +136,12 @@ class VFormationEnv(ParallelEnv, EzPickle):
             if config.half_angle_deg is None
             else config.half_angle_deg,
             leader_index=base.leader_index if config.leader_index is None else config.leader_index,
+        )
+        # A named scenario is built for the formation flown (``open`` sizes its map to it).
+        self.scenario = (
+            get_scenario(scenario, formation=self.formation_spec)
+            if isinstance(scenario, str)
+            else scenario
         )
         self.formation: Formation = self.formation_spec.build()
         self.noise = self.scenario.noise if config.noise is None else config.noise

@@ -1,9 +1,9 @@
 """Built-in scenarios, the registry that names them, and user maps.
 
-``get_scenario(name, seed=None)`` builds a registered scenario and ``names()`` lists them.
-Every builder is a pure function of its seed, so a (name, seed) pair always gives the same
-:class:`~vform_env.scenario.Scenario` — checked by its content hash in the frozen suites
-(:mod:`vform_env.suites`).
+``get_scenario(name, seed=None, formation=None)`` builds a registered scenario and
+``names()`` lists them. Every builder is a pure function of its seed and the formation to
+fly, so a (name, seed) pair always gives the same :class:`~vform_env.scenario.Scenario` —
+checked by its content hash in the frozen suites (:mod:`vform_env.suites`).
 
 Families:
 
@@ -11,7 +11,8 @@ Families:
   leader's path planned by A* + CHOMP, then four extra obstacles of different sizes and
   shapes dropped on or right next to that path, so the formation must avoid what its
   reference runs into;
-* ``open`` — no obstacles: a straight run, a left and a right curve;
+* ``open`` — no obstacles: a straight run, a left and a right curve; the map grows with the
+  formation, so any number of robots fits;
 * ``corridor`` — a walled passage narrower than the V with its safety margins, so the
   formation must squeeze through;
 * ``forest`` — seeded random blocks; the path is planned through them;
@@ -44,7 +45,7 @@ __all__ = [
     "register",
 ]
 
-Builder = Callable[[int], Scenario]
+Builder = Callable[[int, FormationSpec], Scenario]
 # The leader's path keeps this far from obstacle cells [map units]: the barrier's r_obs
 # (2.5) plus a margin, so the reference itself never asks a robot into the barrier band.
 PLANNING_CLEARANCE = 3.0
@@ -92,7 +93,7 @@ def from_grid(
     )
 
 
-def _paper(seed: int) -> Scenario:
+def _paper(seed: int, formation: FormationSpec) -> Scenario:
     """Figure 2 in spirit: clutter, an A* + CHOMP path, four extra obstacles on/near it."""
     grid = np.zeros((70, 100), dtype=bool)
     grid[0, :] = grid[-1, :] = True
@@ -138,6 +139,7 @@ def _paper(seed: int) -> Scenario:
     )
     return Scenario(
         name="paper",
+        formation=formation,
         grid=base.with_cells(cells),
         path=path,
         raw_path=planned.astar.points,
@@ -146,23 +148,33 @@ def _paper(seed: int) -> Scenario:
     )
 
 
-def _open(seed: int) -> Scenario:
-    """No obstacles: a straight run, then a wide left curve and a right curve."""
-    grid = GridMap(np.zeros((60, 100), dtype=bool))
+def _open(seed: int, formation: FormationSpec) -> Scenario:
+    """No obstacles: a straight run, then a wide left curve and a right curve.
+
+    The 100x60 map gains a margin of the V's size on every side, so the whole formation
+    starts and stays inside it for any number of robots.
+    """
+    offsets = formation.build().offsets
+    margin = int(np.ceil(np.abs(offsets).max()))
+    grid = GridMap(np.zeros((60 + 2 * margin, 100 + 2 * margin), dtype=bool))
     waypoints = np.array([[8.0, 20.0], [40.0, 20.0], [60.0, 35.0], [80.0, 35.0], [92.0, 25.0]])
-    return Scenario.from_waypoints(grid, waypoints, name="open", seed=seed)
+    return Scenario.from_waypoints(
+        grid, waypoints + margin, name="open", seed=seed, formation=formation
+    )
 
 
-def _corridor(seed: int) -> Scenario:
+def _corridor(seed: int, formation: FormationSpec) -> Scenario:
     """A 9-cell-wide walled passage: narrower than the V plus its barrier margins."""
     grid = np.zeros((50, 90), dtype=bool)
     grid[:20, 30:60] = True
     grid[29:, 30:60] = True  # free rows 20..28: 9 cells
     waypoints = np.array([[6.0, 24.5], [84.0, 24.5]])
-    return Scenario.from_waypoints(GridMap(grid), waypoints, name="corridor", seed=seed)
+    return Scenario.from_waypoints(
+        GridMap(grid), waypoints, name="corridor", seed=seed, formation=formation
+    )
 
 
-def _forest(seed: int) -> Scenario:
+def _forest(seed: int, formation: FormationSpec) -> Scenario:
     """Seeded random blocks on a 90x60 map, path planned through them."""
     for attempt in range(100):
         rng = np.random.default_rng([seed, attempt])
@@ -172,13 +184,15 @@ def _forest(seed: int) -> Scenario:
             row, col = rng.integers(0, 60 - h), rng.integers(12, 78 - w)
             grid[row : row + h, col : col + w] = True
         try:
-            return from_grid(grid, (6.0, 30.0), (84.0, 30.0), name="forest", seed=seed)
+            return from_grid(
+                grid, (6.0, 30.0), (84.0, 30.0), name="forest", seed=seed, formation=formation
+            )
         except NoPathError:
             continue
     raise RuntimeError(f"forest seed {seed}: no passable map in 100 attempts")
 
 
-def _maze(seed: int) -> Scenario:
+def _maze(seed: int, formation: FormationSpec) -> Scenario:
     """Three walls with gaps on alternating sides: a zig-zag route."""
     grid = np.zeros((60, 100), dtype=bool)
     grid[0, :] = grid[-1, :] = True
@@ -186,10 +200,10 @@ def _maze(seed: int) -> Scenario:
     grid[:42, 26:29] = True
     grid[18:, 50:53] = True
     grid[:42, 74:77] = True
-    return from_grid(grid, (8.0, 12.0), (92.0, 48.0), name="maze", seed=seed)
+    return from_grid(grid, (8.0, 12.0), (92.0, 48.0), name="maze", seed=seed, formation=formation)
 
 
-def _cluttered(seed: int) -> Scenario:
+def _cluttered(seed: int, formation: FormationSpec) -> Scenario:
     """A fixed 100x60 map with blocks on both sides of a hand-drawn S route."""
     grid = np.zeros((60, 100), dtype=bool)
     blocks = [
@@ -206,7 +220,9 @@ def _cluttered(seed: int) -> Scenario:
     waypoints = np.array(
         [[6.0, 22.0], [36.0, 22.0], [50.0, 36.0], [64.0, 36.0], [80.0, 22.0], [94.0, 18.0]]
     )
-    return Scenario.from_waypoints(GridMap(grid), waypoints, name="cluttered", seed=seed)
+    return Scenario.from_waypoints(
+        GridMap(grid), waypoints, name="cluttered", seed=seed, formation=formation
+    )
 
 
 _BUILDERS: dict[str, Builder] = {
@@ -225,14 +241,23 @@ def names() -> list[str]:
 
 
 def register(name: str, builder: Builder) -> None:
-    """Adds a scenario builder ``seed -> Scenario`` under ``name`` (which must be new)."""
+    """Adds a builder ``(seed, formation) -> Scenario`` under ``name`` (which must be new)."""
     if name in _BUILDERS:
         raise ValueError(f"scenario {name!r} is already registered")
     _BUILDERS[name] = builder
 
 
-def get_scenario(name: str, seed: int | None = None) -> Scenario:
-    """Builds the registered scenario ``name`` for ``seed`` (default 0)."""
+def get_scenario(
+    name: str, seed: int | None = None, formation: FormationSpec | None = None
+) -> Scenario:
+    """Builds the registered scenario ``name``.
+
+    Args:
+        name: A name from :func:`names`.
+        seed: Build seed (default 0); only procedural maps (``forest``) depend on it.
+        formation: The V to fly (default :class:`FormationSpec`); ``open`` sizes its map
+            to it.
+    """
     if name not in _BUILDERS:
         raise ValueError(f"unknown scenario {name!r}; registered: {', '.join(names())}")
-    return _BUILDERS[name](0 if seed is None else int(seed))
+    return _BUILDERS[name](0 if seed is None else int(seed), formation or FormationSpec())

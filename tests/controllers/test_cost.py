@@ -11,16 +11,15 @@ from controllers import DMPCConfig
 from controllers.cost import (
     SEPARATION_RHO0,
     TERM_NAMES,
-    LocalProblem,
     barrier,
     cost_and_grad,
     cost_and_grad_numpy,
     cost_numpy,
     rollout,
-    select_obstacles,
     separation_barrier,
-    solve_local,
 )
+from controllers.local import solve_local
+from controllers.problem import LocalProblem, select_obstacles
 from vform_env.geometry import euler_rollout
 
 CFG = DMPCConfig()

@@ -9,22 +9,16 @@ import pytest
 from scipy.optimize import Bounds, lsq_linear, minimize
 
 from controllers import DMPCConfig
-from controllers.cost import (
-    TERM_NAMES,
-    LocalProblem,
-    cost_and_grad,
-    rollout,
-    select_obstacles,
-    solve_local,
-)
+from controllers.boxqp import box_qp, damped_bfgs_update
+from controllers.cost import TERM_NAMES, cost_and_grad, rollout
+from controllers.local import solve_local
+from controllers.problem import LocalProblem, select_obstacles
 from controllers.sqp import (
     HESSIAN_MODEL,
     REQUEST_DONE,
     REQUEST_VALUE_GRADIENT,
     STATUS_NAMES,
     SolveResult,
-    _damped_bfgs_update,
-    box_qp,
     minimize_box,
     shift_warm_start,
     sqp_continue,
@@ -77,12 +71,12 @@ def test_damped_bfgs_keeps_the_model_positive_definite():
     B = random_spd(rng, 6, cond=10.0)
     for _ in range(50):
         s, y = rng.normal(size=6), rng.normal(size=6)
-        _damped_bfgs_update(B, s, y, False)  # s'y is often negative here
+        damped_bfgs_update(B, s, y, False)  # s'y is often negative here
         assert np.linalg.eigvalsh(B).min() > 0
     # an ordinary pair (s'y > 0.2 s'Bs) gets the exact BFGS secant condition B s = y
     s = rng.normal(size=6)
     y = B @ s * 2.0
-    _damped_bfgs_update(B, s, y, False)
+    damped_bfgs_update(B, s, y, False)
     np.testing.assert_allclose(B @ s, y, rtol=1e-10)
 
 

@@ -1,43 +1,38 @@
-"""Times the local-problem solver backends side by side on the same representative problems.
+"""The DMPC solver: backends side by side on recorded problems, and the cycle time vs N.
 
-Problems come from a short seeded closed loop: a leader tracks a curved reference past a
-block of obstacle cells (so the barrier band is active) and a follower tracks its slot
-behind it, exchanging predicted states; every step contributes the leader's and the
-follower's local problem with the shifted previous solution as warm start, so the
-benchmark sees transients, obstacle passes and steady tracking, like the controller does.
+1. A closed-loop DMPC run on the paper scenario records every robot's local problem with
+   its warm start (the shifted previous solution); a sample spread evenly over the run is
+   solved by every backend with the paper's 5 iterations. The reference optimum is the best
+   of a fully converged SLSQP and a fully converged Gauss-Newton SQP. Reported: median and
+   p99 time per solve, median and p95 relative cost gap to that optimum, one compiled cost +
+   gradient evaluation, and the slsqp-fd / sqp median-time ratio (goals: >= 150x at a median
+   gap < 0.1 %).
+2. The full DMPC cycle (all robots, one control step, messaging included) on the ``open``
+   scenario, whose map grows with the formation, for N = 5, 11, 51, 201 (goals: linear in N,
+   201 robots inside one 0.1 s control period).
 
-For every problem each backend runs with the paper's 5 iterations; the reference optimum is
-the best of a fully converged SLSQP and a fully converged Gauss-Newton SQP. Reported: median
-and p99 time per solve, median and p95 relative cost gap to that optimum, the median of one
-compiled cost + gradient evaluation, and the slsqp-fd / sqp median-time ratio. The last line
-of output is one JSON object with those figures.
+The last line of output is one JSON object with every figure.
 
-Usage: ``python -m benchmarks.solver_backends [--problems 200] [--seed 0] [--repeats 5]``.
+Usage: ``python benchmarks/solver.py [--problems 300] [--seed 0] [--repeats 5]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 
 import numpy as np
 from numba import njit
 
+import vform_env
+from baselines.evaluate import record_episode
 from controllers.config import DMPCConfig
-from controllers.cost import (
-    TERM_NAMES,
-    LocalProblem,
-    cost_and_grad,
-    cost_and_grad_numpy,
-    cost_numpy,
-    rollout,
-    select_obstacles,
-    solve_local,
-    warm_up,
-)
-from controllers.sqp import minimize_box, shift_warm_start
+from controllers.cost import TERM_NAMES, cost_and_grad, cost_and_grad_numpy, cost_numpy
+from controllers.local import solve_local, warm_up
+from controllers.policy import DMPCPolicy
+from controllers.problem import LocalProblem
+from controllers.sqp import minimize_box
 
 BACKENDS = (  # (name, DMPCConfig overrides)
     ("sqp", (("solver", "sqp"), ("hessian", "bfgs"))),
@@ -48,68 +43,43 @@ BACKENDS = (  # (name, DMPCConfig overrides)
 )
 
 
-def reference_path(t: np.ndarray, radius: float, speed: float) -> np.ndarray:
-    """Poses on a circular arc through the origin heading +x, travelled at ``speed``."""
-    phi = speed * t / radius
-    return np.stack((radius * np.sin(phi), radius * (1 - np.cos(phi)), phi), axis=-1)
+def record_paper_problems(count: int, seed: int, config: DMPCConfig):
+    """Local problems of a closed-loop DMPC run on the paper scenario, with their warm starts.
+
+    Every robot's problem at every step is captured through the team's solver hook; ``count``
+    of them, evenly spread over the run, are returned.
+    """
+    captured = []
+
+    def recording_solver(problem, cfg, warm):
+        captured.append((problem, np.array(warm, dtype=float)))
+        return solve_local(problem, cfg, warm)
+
+    env = vform_env.parallel_env("paper")
+    policy = DMPCPolicy.from_env(env, config, solver=recording_solver)
+    record_episode(env, policy, seed=seed)
+    pick = np.linspace(0, len(captured) - 1, min(count, len(captured))).astype(int)
+    return [captured[k] for k in pick], len(captured)
 
 
-def obstacle_block(rng: np.random.Generator, radius: float, speed: float) -> np.ndarray:
-    """Unit cells of a rectangular block just outside the arc, at a random place along it."""
-    pose = reference_path(np.array(rng.uniform(3.0, 8.0)), radius, speed)
-    normal = np.array([np.sin(pose[2]), -np.cos(pose[2])])  # right of the path
-    along = np.array([np.cos(pose[2]), np.sin(pose[2])])
-    gap = rng.uniform(2.9, 3.6)
-    cells = [pose[:2] + (gap + i) * normal + j * along for i in range(3) for j in range(-3, 4)]
-    return np.array(cells)
-
-
-def generate_problems(count: int, seed: int, config: DMPCConfig):
-    """``count`` (problem, warm_start) pairs from seeded leader/follower closed loops."""
-    rng = np.random.default_rng(seed)
-    H, dt = config.horizon, config.dt
-    offset = np.array([-2.0 * math.cos(math.pi / 4), 2.0 * math.sin(math.pi / 4)])
-    exact = config.replace(solver="sqp", hessian="gauss-newton", max_iterations=30)
-    problems = []
-    while len(problems) < count:
-        radius, speed = rng.uniform(6.0, 15.0), rng.uniform(0.5, 0.9)
-        cells = obstacle_block(rng, radius, speed)
-        lead = reference_path(np.array(0.0), radius, speed) + rng.normal(0, [0.3, 0.3, 0.1])
-        slot = reference_path(np.array(0.0), radius, speed)
-        foll = np.r_[slot[:2] + _rot(slot[2]) @ offset, slot[2]] + rng.normal(0, [0.4, 0.4, 0.1])
-        V_lead = np.zeros((H, 3))
-        V_foll = np.zeros((H, 3))
-        for step in range(40):
-            ref = reference_path(dt * (step + np.arange(H + 1)), radius, speed)
-            noisy = lead + rng.normal(0, [0.01, 0.01, math.radians(0.1)])
-            p_lead = LocalProblem(
-                config, noisy, ref, obstacles=select_obstacles(cells, noisy, config)
-            )
-            w_lead = shift_warm_start(V_lead)
-            V_lead = solve_local(p_lead, exact, w_lead).x
-            pred = rollout(noisy, V_lead, dt)
-            noisy_f = foll + rng.normal(0, [0.01, 0.01, math.radians(0.1)])
-            p_foll = LocalProblem(
-                config,
-                noisy_f,
-                pred,
-                offset,
-                True,
-                pred[None],
-                np.array([2.0]),
-                select_obstacles(cells, noisy_f, config),
-            )
-            w_foll = shift_warm_start(V_foll)
-            V_foll = solve_local(p_foll, exact, w_foll).x
-            problems += [(p_lead, w_lead), (p_foll, w_foll)]
-            lead = rollout(lead, V_lead[:1], dt)[1]
-            foll = rollout(foll, V_foll[:1], dt)[1]
-    return problems[:count]
-
-
-def _rot(theta: float) -> np.ndarray:
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s], [s, c]])
+def cycle_scaling(sizes: tuple[int, ...], steps: int, config: DMPCConfig) -> dict[str, float]:
+    """Median DMPC cycle time (all robots, one control step) on ``open`` for each N."""
+    out = {}
+    for n in sizes:
+        env = vform_env.parallel_env("open", num_robots=n, noise=True)
+        policy = DMPCPolicy.from_env(env, config)
+        observations, infos = env.reset(seed=0)
+        policy.reset()
+        for _ in range(steps):
+            observations, *_, infos = env.step(policy.act(observations, infos))
+        cycles = np.array(policy.stats.cycle_time[5:])  # the first steps start from rest
+        out[f"cycle_ms_n{n}"] = round(1e3 * float(np.median(cycles)), 3)
+        out[f"cycle_us_per_robot_n{n}"] = round(1e6 * float(np.median(cycles)) / n, 2)
+        print(
+            f"N = {n:4d}: DMPC cycle median {1e3 * np.median(cycles):8.2f} ms "
+            f"({1e6 * np.median(cycles) / n:6.1f} us per robot)"
+        )
+    return out
 
 
 def converged_cost(problem: LocalProblem, warm: np.ndarray, config: DMPCConfig) -> float:
@@ -141,13 +111,25 @@ def converged_cost(problem: LocalProblem, warm: np.ndarray, config: DMPCConfig) 
 
 @njit
 def _evaluate_many(
-    count, V, z0, target, track, neighbours, distance, obstacles, params, grad, terms, hess
+    count, V, z0, target, track, neighbours, distance, obstacles, others, params, grad, terms, hess
 ):
     total = 0.0
     for k in range(count):
         V[0] = 1e-3 * (k % 7)  # keep the compiler from hoisting the call out of the loop
         total += cost_and_grad(
-            V, z0, target, track, neighbours, distance, obstacles, params, True, grad, terms, hess
+            V,
+            z0,
+            target,
+            track,
+            neighbours,
+            distance,
+            obstacles,
+            others,
+            params,
+            True,
+            grad,
+            terms,
+            hess,
         )
     return total
 
@@ -173,19 +155,22 @@ def time_cost_eval(problems, repeats: int = 20000) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--problems", type=int, default=200)
+    parser.add_argument("--problems", type=int, default=300)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=5, help="timed solves per problem")
+    parser.add_argument("--sizes", default="5,11,51,201", help="team sizes for the cycle time")
+    parser.add_argument("--cycle-steps", type=int, default=40)
     args = parser.parse_args()
 
     config = DMPCConfig()
     warm_up(config)
-    problems = generate_problems(args.problems, args.seed, config)
+    problems, recorded = record_paper_problems(args.problems, args.seed, config)
+    print(f"{recorded} local problems recorded on the paper run; timing {len(problems)}")
     for _name, overrides in BACKENDS:  # warm SciPy and numba on every path
         solve_local(problems[0][0], config.replace(**dict(overrides)), problems[0][1])
     optimum = np.array([converged_cost(p, w, config) for p, w in problems])
 
-    figures: dict[str, float | int] = {"problems": len(problems)}
+    figures: dict[str, float | int] = {"problems": len(problems), "recorded": recorded}
     medians = {}
     for name, overrides in BACKENDS:
         cfg = config.replace(**dict(overrides))
@@ -241,6 +226,16 @@ def main() -> None:
     figures["ratio_slsqp_fd_numpy_over_sqp"] = round(
         float(np.median(numpy_times)) / medians["sqp"], 1
     )
+    sizes = tuple(int(n) for n in args.sizes.split(","))
+    figures.update(cycle_scaling(sizes, args.cycle_steps, config))
+    largest, smallest = max(sizes), min(sizes)
+    per_robot = (
+        figures[f"cycle_us_per_robot_n{largest}"] / figures[f"cycle_us_per_robot_n{smallest}"]
+    )
+    figures["per_robot_cycle_ratio_largest_over_smallest"] = round(per_robot, 3)
+    figures[f"n{largest}_within_control_period"] = figures[f"cycle_ms_n{largest}"] < 100.0
+    figures["goal_ratio_150x_met"] = figures["ratio_slsqp_fd_over_sqp"] >= 150.0
+    figures["goal_gap_below_0.1pct_met"] = figures["sqp_median_gap_pct"] < 0.1
     print(json.dumps(figures))
 
 
