@@ -1,24 +1,26 @@
 # Set-up and the two jobs a new user runs: `make demo` (the paper experiment) and `make test`.
-# Both create .venv with the project and its extras installed; nothing outside it is touched.
+# Both create .venv with the project and every extra installed; nothing outside it is touched.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-EXTRAS ?= dev,bench
-STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
-comma := ,
+# torch is pinned first so that pip takes the CPU build where one is available (a plain
+# `torch` requirement may resolve to a multi-GB CUDA build); override to choose another.
+TORCH ?= torch==2.13.0
+STAMP := $(VENV)/.installed
 
 .PHONY: install demo test lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]"
+	$(BIN)/python -m pip install --quiet "$(TORCH)"
+	$(BIN)/python -m pip install --quiet -e ".[dev,bench,rl]"
 	touch $@
 
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python examples/quickstart.py --out runs/quickstart
+	$(BIN)/vform run --scenario paper --policy dmpc --out runs/paper --overwrite
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

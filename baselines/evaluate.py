@@ -52,6 +52,8 @@ class EpisodeRecord:
         robot_radius: Disc radius [map units].
         agents: Agent names.
         leader: Leader index.
+        layer: ``(N,)`` each robot's layer in the topology (0 for the leader).
+        branch: ``(N,)`` +1 left branch, -1 right branch, 0 leader.
         goal: ``(2,)`` the leader's goal.
         reference_duration: When the reference ends [s].
         goal_tolerance: Termination tolerance of the leader [map units].
@@ -76,6 +78,8 @@ class EpisodeRecord:
     robot_radius: float
     agents: list[str]
     leader: int
+    layer: np.ndarray
+    branch: np.ndarray
     goal: np.ndarray
     reference_duration: float
     goal_tolerance: float
@@ -205,6 +209,8 @@ def record_episode(
         robot_radius=env.config.robot_radius,
         agents=list(env.possible_agents),
         leader=env.formation.leader,
+        layer=np.asarray(env.formation.layer),
+        branch=np.asarray(env.formation.branch),
         goal=env.reference.poses[-1, :2].copy(),
         reference_duration=env.reference.duration,
         goal_tolerance=env.config.goal_tolerance,

@@ -42,21 +42,25 @@ PAPER_TABLE3 = {
 }
 
 
-def role_names(agents: list[str], leader: int) -> list[str]:
-    """The paper's labels: ``Leader`` and ``F1..F{N-1}`` for the followers in index order."""
-    names, follower = [], 0
-    for i in range(len(agents)):
-        if i == leader:
-            names.append("Leader")
-        else:
-            follower += 1
-            names.append(f"F{follower}")
+def role_names(layer: np.ndarray, branch: np.ndarray) -> list[str]:
+    """The paper's labels: ``Leader`` and ``F1..F{N-1}``.
+
+    The paper does not say which follower is which ``F``; its text says robot 1 "serves as
+    a virtual leader", i.e. sits in the first layer, so followers are numbered by layer and,
+    within a layer, left branch first: for five robots F1 = robot_1, F2 = robot_3 (first
+    layer), F3 = robot_0, F4 = robot_4 (second layer).
+    """
+    order = sorted(
+        (i for i in range(len(layer)) if layer[i] > 0), key=lambda i: (layer[i], -branch[i])
+    )
+    names = ["Leader"] * len(layer)
+    for number, robot in enumerate(order, start=1):
+        names[robot] = f"F{number}"
     return names
 
 
-def table2_markdown(metrics: dict, agents: list[str], leader: int) -> str:
+def table2_markdown(metrics: dict, agents: list[str], roles: list[str]) -> str:
     """Table 2: min / max / avg position and heading error per robot."""
-    roles = role_names(agents, leader)
     lines = [
         "# Table 2 — position and heading errors (true state)",
         "",
@@ -114,7 +118,10 @@ def _write_tables(folder: Path, record: EpisodeRecord) -> dict:
     metrics = episode_metrics(record)
     metrics["meta"] = record.meta
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    (folder / "table2.md").write_text(table2_markdown(metrics, record.agents, record.leader))
+    roles = role_names(record.layer, record.branch)
+    for name, role in zip(record.agents, roles, strict=True):
+        metrics["robots"][name]["paper_role"] = role
+    (folder / "table2.md").write_text(table2_markdown(metrics, record.agents, roles))
     (folder / "table3.md").write_text(table3_markdown(metrics))
     return metrics
 
@@ -185,6 +192,7 @@ def save_run(
         _write_figures(staging, record, extra_obstacles)
         if video:
             _write_video(staging, record)
+        staging.chmod(0o755)  # mkdtemp makes it private; a run folder is meant to be shared
         if out.exists():
             shutil.rmtree(out)
         os.replace(staging, out)

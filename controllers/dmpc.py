@@ -166,8 +166,9 @@ class RobotController:
         if self.plan is not None and self.plan_age + 1 < H:
             self.plan, self.plan_age = shift_warm_start(self.plan), self.plan_age + 1
             return self.plan, result, "shifted"
-        self.plan, self.plan_age = np.zeros((H, 3)), 0
-        return self.plan, result, "stopped"
+        # No plan left: stand still, and keep stopping until a solve succeeds again.
+        self.plan, self.plan_age = None, 0
+        return np.zeros((H, 3)), result, "stopped"
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,185 @@
+"""The distributed layer and the policy, open and closed loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import vform_env
+from baselines.evaluate import episode_metrics, record_episode
+from baselines.run_folder import role_names
+from controllers.config import DMPCConfig
+from controllers.cost import TERM_NAMES, cost_and_grad
+from controllers.dmpc import DMPCTeam, MessageBus, shift_states
+from controllers.local import solve_local
+from controllers.policy import DMPCPolicy
+from controllers.sqp import SolveResult, minimize_box
+from vform_env.formation import FormationSpec
+
+# The paper's Table 2 average position errors, by role.
+PAPER_AVG_POS_ERROR = {"Leader": 0.4284, "F1": 0.2064, "F2": 0.2941, "F3": 0.5606, "F4": 0.3350}
+
+
+def run(scenario="paper", seed=0, config=None, solver=solve_local, **overrides):
+    env = vform_env.parallel_env(scenario, **overrides)
+    policy = DMPCPolicy.from_env(env, config, solver=solver)
+    record = record_episode(env, policy, seed=seed)
+    return env, policy, record, episode_metrics(record)
+
+
+def test_bus_delivers_only_along_the_topology_and_aligns_old_messages():
+    formation = FormationSpec(5).build()
+    bus = MessageBus(formation, "in")
+    states = np.arange(18, dtype=float).reshape(6, 3)
+    bus.publish(2, step=3, states=states)
+    assert bus.receive(1, 2, step=3) is states
+    assert np.array_equal(bus.receive(3, 2, step=4), shift_states(states))
+    assert bus.receive(0, 1, step=3) is None  # robot_1 has not published yet
+    with pytest.raises(ValueError, match="does not receive from"):
+        bus.receive(0, 2, step=3)  # robot_0 hears only robot_1
+    with pytest.raises(ValueError, match="does not receive from"):
+        bus.receive(2, 1, step=3)  # the leader hears nobody in "in" mode
+    assert MessageBus(formation, "undirected").receive(2, 1, step=0) is None
+
+
+def test_team_updates_layer_by_layer_from_the_leader():
+    formation = FormationSpec(7).build()
+    team = DMPCTeam(formation)
+    assert team.order[0] == formation.leader
+    layers = formation.layer[team.order]
+    assert np.all(np.diff(layers) >= 0)
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    return run("paper", seed=0, noise=True)
+
+
+def test_paper_closed_loop_reaches_the_goal_without_collisions(paper_run):
+    env, policy, record, metrics = paper_run
+    assert env.noise
+    assert metrics["goal_reached"] and record.terminated
+    assert metrics["collisions"] == 0
+    assert metrics["min_clearance"] > 0
+    # Every robot ends in its slot at the goal.
+    final = np.hypot(*(record.poses[-1, :, :2] - record.targets[-1, :, :2]).T)
+    assert np.all(final <= env.config.slot_tolerance)
+    assert np.hypot(*(record.poses[-1, env.formation.leader, :2] - record.goal)) <= 0.5
+    assert policy.stats.fallbacks == {"shifted": 0, "stopped": 0}
+
+
+def test_paper_closed_loop_errors_are_below_the_papers_table_2(paper_run):
+    env, _, record, metrics = paper_run
+    roles = role_names(record.layer, record.branch)
+    for agent, role in zip(record.agents, roles, strict=True):
+        assert metrics["robots"][agent]["pos_error"]["avg"] < PAPER_AVG_POS_ERROR[role], (
+            agent,
+            role,
+        )
+
+
+def test_paper_run_records_solver_statistics(paper_run):
+    _, policy, record, metrics = paper_run
+    assert record.solve_time.shape == record.collisions.shape
+    assert np.all(record.solve_time > 0) and np.all(record.iterations >= 1)
+    assert metrics["solver"]["max_solve_s"] >= metrics["solver"]["mean_solve_s"] > 0
+    assert len(policy.stats.status) == len(record.t) - 1
+    assert all(status != "error" for step in policy.stats.status for status in step)
+
+
+@pytest.mark.parametrize(("scenario", "n"), [("paper", 3), ("paper", 4), ("open", 9)])
+def test_other_team_sizes(scenario, n):
+    env, _, record, metrics = run(scenario, num_robots=n)
+    assert len(record.agents) == n
+    assert metrics["goal_reached"] and metrics["collisions"] == 0
+
+
+def test_forced_solver_failures_are_survived_and_counted():
+    calls = {"count": 0}
+    order = [2, 1, 3, 0, 4]  # Gauss-Seidel: the leader, then layer 1, then layer 2
+
+    def flaky(problem, config, warm):
+        calls["count"] += 1
+        step, position = divmod(calls["count"] - 1, 5)
+        robot = order[position]
+        if robot == 1 and 20 <= step < 23:  # three failures in a row: shifted plans suffice
+            return SolveResult(warm, float("nan"), 0, "error", 0.0, False)
+        if robot == 3 and 40 <= step < 50:  # longer than the horizon: the robot stops
+            raise ArithmeticError("forced failure")
+        return solve_local(problem, config, warm)
+
+    env, policy, record, metrics = run("open", solver=flaky, max_steps=80)
+    assert policy.team.order == order
+    assert len(record.t) == 81  # the loop never stopped
+    assert policy.stats.fallbacks["shifted"] == 3 + 4
+    assert policy.stats.fallbacks["stopped"] == 10 - 4
+    assert policy.stats.status[45][3] == "error: forced failure"
+    stopped_steps = [k for k in range(40, 50) if np.allclose(record.commands[k, 3], 0.0)]
+    assert len(stopped_steps) == 6
+    assert metrics["collisions"] == 0
+
+
+def test_policy_checks_that_it_fits_the_env():
+    env = vform_env.parallel_env("open")
+    with pytest.raises(ValueError, match="dt"):
+        DMPCPolicy.from_env(env, DMPCConfig(dt=0.05), warm=False)
+    with pytest.raises(ValueError, match="reference_horizon"):
+        DMPCPolicy.from_env(env, DMPCConfig(horizon=8), warm=False)
+    with pytest.raises(ValueError, match="exceed the env"):
+        DMPCPolicy.from_env(env, DMPCConfig(v_max=2.0), warm=False)
+    longer = vform_env.parallel_env("open", reference_horizon=8)
+    assert DMPCPolicy.from_env(longer, DMPCConfig(horizon=8), warm=False).team.config.horizon == 8
+
+
+@pytest.mark.parametrize("solver", ["slsqp", "slsqp-fd"])
+def test_scipy_backends_drive_the_same_loop(solver):
+    env, policy, record, metrics = run("open", config=DMPCConfig(solver=solver), max_steps=15)
+    assert metrics["collisions"] == 0
+    assert np.all(record.solve_time > 0)
+    reference_env, _, reference, _ = run("open", max_steps=15)
+    # Different solvers, same problem: the first steps agree closely.
+    assert np.allclose(record.poses[:15], reference.poses[:15], atol=0.02)
+
+
+def test_paper_literal_switches_run():
+    config = DMPCConfig(second_layer_formation="none", consensus_neighbours="undirected")
+    env, policy, record, metrics = run("open", config=config, max_steps=60)
+    tracks = [robot.track for robot in policy.team.robots]
+    assert tracks == [False, True, True, True, False]  # second-layer robots: no J_form
+    assert metrics["collisions"] == 0
+
+
+def test_sqp_is_near_scipys_converged_optimum_on_recorded_closed_loop_problems():
+    recorded = []
+
+    def recording(problem, config, warm):
+        result = solve_local(problem, config, warm)
+        recorded.append((problem, np.array(warm), result.cost))
+        return result
+
+    # 500 steps of the paper run: free tracking and the first extra obstacle.
+    run("paper", solver=recording, max_steps=500)
+    sample = recorded[::25]
+    config = DMPCConfig()
+    lower, upper = config.bounds()
+    gaps = []
+    for problem, warm, cost in sample:
+        args = problem.arrays()
+        grad, terms, none = (
+            np.empty(3 * config.horizon),
+            np.empty(len(TERM_NAMES)),
+            np.empty((0, 0)),
+        )
+
+        def fun(v, args=args, grad=grad, terms=terms, none=none):
+            return cost_and_grad(
+                np.ascontiguousarray(v), *args, False, grad, terms, none
+            ), grad.copy()
+
+        best = minimize_box(
+            fun, warm, lower, upper, method="slsqp", max_iterations=500, slsqp_ftol=1e-14
+        )
+        optimum = min(fun(best.x.ravel())[0], cost)
+        gaps.append((cost - optimum) / max(abs(optimum), 1e-12))
+    assert len(gaps) >= 80
+    assert np.median(gaps) < 0.005

@@ -1,0 +1,271 @@
+"""The ``vform`` command: run, report, plan, scenarios, and bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from baselines import run_folder
+from vform_cli.main import main
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN_FILES = {
+    "run.npz",
+    "meta.json",
+    "metrics.json",
+    "table2.md",
+    "table3.md",
+    "trajectories.png",
+    "position_error.png",
+    "heading_error.png",
+}
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "paper"
+    code = main(
+        [
+            "run",
+            "--scenario",
+            "paper",
+            "--policy",
+            "dmpc",
+            "--out",
+            str(out),
+            "--steps",
+            "40",
+            "--quiet",
+            "--video",
+        ]
+    )
+    assert code == 0
+    return out
+
+
+def test_run_writes_every_file(short_run):
+    assert RUN_FILES | {"animation.gif"} <= {p.name for p in short_run.iterdir()}
+    with np.load(short_run / "run.npz") as data:
+        t, poses = data["t"], data["poses"]
+        assert t.shape == (41,) and poses.shape == (41, 5, 3)
+        assert data["measured"].shape == data["targets"].shape == (41, 5, 3)
+        assert data["commands"].shape == (40, 5, 3) and data["solve_time"].shape == (40, 5)
+        assert data["reference"].shape == (41, 3)
+        assert data["grid"].dtype == bool and data["origin"].shape == (2,)
+        assert data["agents"].tolist() == [f"robot_{i}" for i in range(5)]
+        assert int(data["leader"]) == 2 and float(data["robot_radius"]) > 0
+    metrics = json.loads((short_run / "metrics.json").read_text())
+    robot = metrics["robots"]["robot_0"]
+    assert set(robot["pos_error"]) == set(robot["heading_error_deg"]) == {"min", "max", "avg"}
+    assert {"collisions", "min_clearance"} <= set(robot)
+    assert {
+        "mean_solve_s",
+        "max_solve_s",
+        "std_solve_s",
+        "peak_mean_solve_s",
+        "peak_step",
+        "mean_cycle_s",
+    } <= set(metrics["solver"])
+    assert {"collisions", "min_clearance", "goal_reached", "time_to_goal_s"} <= set(metrics)
+    assert "| robot_2 | Leader |" in (short_run / "table2.md").read_text()
+    assert "Mean total DMPC cycle time" in (short_run / "table3.md").read_text()
+
+
+def test_metrics_are_recomputable_from_the_arrays(short_run):
+    with np.load(short_run / "run.npz") as data:
+        error = np.hypot(*(data["poses"][:, 0, :2] - data["targets"][:, 0, :2]).T)
+        solve = data["solve_time"]
+    metrics = json.loads((short_run / "metrics.json").read_text())
+    assert metrics["robots"]["robot_0"]["pos_error"]["avg"] == pytest.approx(error.mean())
+    assert metrics["solver"]["max_solve_s"] == pytest.approx(solve.max())
+
+
+def test_report_recomputes_what_run_wrote(short_run, tmp_path):
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    (copy / "run.npz").write_bytes((short_run / "run.npz").read_bytes())
+    (copy / "meta.json").write_bytes((short_run / "meta.json").read_bytes())
+    assert main(["report", str(copy)]) == 0
+    assert json.loads((copy / "metrics.json").read_text()) == json.loads(
+        (short_run / "metrics.json").read_text()
+    )
+    assert (copy / "table2.md").read_text() == (short_run / "table2.md").read_text()
+    assert (copy / "table3.md").read_text() == (short_run / "table3.md").read_text()
+
+
+def test_figures_are_real_images(short_run):
+    for name in ("trajectories.png", "position_error.png", "heading_error.png"):
+        with Image.open(short_run / name) as image:
+            pixels = np.asarray(image.convert("L"))
+            assert image.size[0] > 400 and pixels.std() > 5  # not blank
+
+
+def _fails(args, capsys, message):
+    code = main(args)
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and message in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--scenario", "moon"], "unknown scenario 'moon'"),
+        (["--policy", "magic"], "unknown policy 'magic'"),
+        (["--solver", "ipopt"], "unknown solver 'ipopt'"),
+        (["--map", "nowhere.png", "--start", "1,1", "--goal", "5,5"], "map file not found"),
+        (["--map", "m.npy"], "--map needs --start"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_leaves_no_folder(tmp_path, capsys, extra, message):
+    out = tmp_path / "run"
+    _fails(["run", "--out", str(out), "--steps", "5", "--quiet", *extra], capsys, message)
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_maps_and_points(tmp_path, capsys):
+    (tmp_path / "junk.png").write_bytes(b"garbage")
+    _fails(
+        [
+            "run",
+            "--out",
+            str(tmp_path / "a"),
+            "--map",
+            str(tmp_path / "junk.png"),
+            "--start",
+            "1,1",
+            "--goal",
+            "5,5",
+            "--quiet",
+        ],
+        capsys,
+        "not a readable image",
+    )
+    grid = np.zeros((30, 40), dtype=bool)
+    grid[10:20, 10:20] = True
+    np.save(tmp_path / "map.npy", grid)
+    err = _fails(
+        [
+            "run",
+            "--out",
+            str(tmp_path / "b"),
+            "--map",
+            str(tmp_path / "map.npy"),
+            "--start",
+            "15,15",
+            "--goal",
+            "35,25",
+            "--quiet",
+        ],
+        capsys,
+        "start",
+    )
+    assert "obstacle" in err
+    _fails(
+        [
+            "run",
+            "--out",
+            str(tmp_path / "c"),
+            "--map",
+            str(tmp_path / "map.npy"),
+            "--start",
+            "3,3",
+            "--goal",
+            "3,99",
+            "--quiet",
+        ],
+        capsys,
+        "goal",
+    )
+    assert not any(p.is_dir() for p in tmp_path.iterdir())
+
+
+def test_existing_folder_is_not_overwritten(short_run, capsys):
+    _fails(["run", "--out", str(short_run), "--steps", "5", "--quiet"], capsys, "already exists")
+    assert (short_run / "metrics.json").is_file()
+
+
+def test_a_failure_while_writing_leaves_no_folder(tmp_path, monkeypatch, short_run):
+    record, extras = run_folder.load_run(short_run)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(run_folder, "plot_errors", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        run_folder.save_run(record, tmp_path / "run", extras)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_user_map_run(tmp_path):
+    grid = np.zeros((40, 60), dtype=bool)
+    grid[15:25, 28:32] = True
+    Image.fromarray(np.where(np.flipud(grid), 0, 255).astype(np.uint8)).save(tmp_path / "m.png")
+    out = tmp_path / "mine"
+    assert (
+        main(
+            [
+                "run",
+                "--map",
+                str(tmp_path / "m.png"),
+                "--start",
+                "8,20",
+                "--goal",
+                "52,20",
+                "--steps",
+                "20",
+                "--quiet",
+                "--out",
+                str(out),
+                "--no-noise",
+            ]
+        )
+        == 0
+    )
+    assert json.loads((out / "meta.json").read_text())["noise"] is False
+
+
+def test_plan_and_scenarios_commands(tmp_path, capsys):
+    assert main(["plan", "--scenario", "maze", "--out", str(tmp_path / "plan.png")]) == 0
+    with Image.open(tmp_path / "plan.png") as image:
+        assert image.size[0] > 400
+    assert main(["scenarios"]) == 0
+    assert "paper" in capsys.readouterr().out
+
+
+def test_console_script_help():
+    result = subprocess.run(
+        [sys.executable, "-m", "vform_cli.main", "--help"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    for command in ("run", "report", "plan", "scenarios"):
+        assert command in result.stdout
+
+
+def test_paper_experiment_example(tmp_path):
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "examples" / "paper_experiment.py"),
+            "--out",
+            str(tmp_path / "api"),
+            "--steps",
+            "30",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=600,
+    )
+    assert '"goal_reached": false' in result.stdout  # 30 steps are not enough to arrive
+    assert {p.name for p in (tmp_path / "api").iterdir()} >= RUN_FILES
