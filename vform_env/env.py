@@ -96,7 +96,7 @@ from pettingzoo import ParallelEnv
 
 from vform_env.config import EnvConfig
 from vform_env.formation import Formation, FormationSpec
-from vform_env.observation import fill_observations
+from vform_env.observation import fill_observations, nearby_robots
 from vform_env.rewards import TERM_NAMES, stage_terms
 from vform_env.scenario import Scenario
 from vform_env.scenarios import get_scenario
@@ -176,6 +176,8 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self._cells_per_robot = max(config.local_obstacles, config.obs_obstacles)
         self._obs_buffer = np.zeros((n, self.obs_size), dtype=np.float32)
         self._terms_buffer = np.zeros((n, len(TERM_NAMES)))
+        self._nearby_index = np.zeros((n, n - 1), dtype=np.int64)
+        self._nearby_count = np.zeros(n, dtype=np.int64)
         # The env only ever asks for the reference at multiples of dt: tabulate it once, up
         # to a horizon past its end, after which it stands still and the last rows repeat.
         rows = math.ceil(self.reference.duration / config.dt) + 2 * config.reference_horizon + 2
@@ -400,11 +402,8 @@ class VFormationEnv(ParallelEnv, EzPickle):
             "reference_velocity": reference_velocity,
             "time": self.time,
         }
-        gaps = measured[:, None, :2] - measured[None, :, :2]
-        separation = np.hypot(gaps[..., 0], gaps[..., 1])
-        np.fill_diagonal(separation, np.inf)
-        order = np.argsort(separation, axis=1, kind="stable")
-        sensed = (np.take_along_axis(separation, order, axis=1) <= cfg.sensing_radius).sum(axis=1)
+        order, sensed = self._nearby_index, self._nearby_count
+        nearby_robots(measured, cfg.sensing_radius, order, sensed)
         names = self._agent_array
         infos = {}
         for i, agent in enumerate(self.possible_agents):

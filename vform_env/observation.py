@@ -10,7 +10,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["fill_observations"]
+__all__ = ["fill_observations", "nearby_robots"]
 
 
 @numba.njit(cache=True, inline="always")
@@ -104,3 +104,34 @@ def fill_observations(
         out[i, d - 3] = role[i, 0]
         out[i, d - 2] = role[i, 1]
         out[i, d - 1] = role[i, 2]
+
+
+@numba.njit(cache=True)
+def nearby_robots(poses: np.ndarray, radius: float, index: np.ndarray, count: np.ndarray) -> None:
+    """For each robot, the other robots within ``radius``, nearest first (ties by index).
+
+    Args:
+        poses: ``(N, 3)`` poses.
+        radius: Sensing radius [map units].
+        index: ``(N, N - 1)`` output; row ``i`` starts with the ``count[i]`` robots found.
+        count: ``(N,)`` output.
+    """
+    n = poses.shape[0]
+    distance = np.empty(max(n - 1, 1))
+    for i in range(n):
+        found = 0
+        for j in range(n):
+            if j == i:
+                continue
+            d = np.hypot(poses[j, 0] - poses[i, 0], poses[j, 1] - poses[i, 1])
+            if d > radius:
+                continue
+            slot = found
+            while slot > 0 and distance[slot - 1] > d:
+                distance[slot] = distance[slot - 1]
+                index[i, slot] = index[i, slot - 1]
+                slot -= 1
+            distance[slot] = d
+            index[i, slot] = j
+            found += 1
+        count[i] = found

@@ -278,3 +278,28 @@ def test_rgb_array_render():
     assert np.any(np.all(frame == [220, 60, 50], axis=-1))
     assert np.any(np.all(frame == [30, 30, 30], axis=-1))
     assert vform_env.parallel_env("cluttered").render() is None
+
+
+def test_nearby_robots_are_those_within_sensing_radius_nearest_first():
+    env = vform_env.parallel_env("open", num_robots=7, noise=False, sensing_radius=2.5)
+    _, infos = env.reset(seed=0)
+    poses = env.true_poses
+    for i, agent in enumerate(env.possible_agents):
+        distance = np.hypot(*(poses[:, :2] - poses[i, :2]).T)
+        expected = [f"robot_{j}" for j in np.argsort(distance, kind="stable")
+                    if j != i and distance[j] <= 2.5]
+        assert list(infos[agent]["nearby"]) == expected
+        assert np.allclose(infos[agent]["nearby_poses"],
+                           poses[[int(name.split("_")[1]) for name in expected]])
+    assert infos["robot_3"]["nearby"] and "robot_0" not in infos["robot_3"]["nearby"]
+
+
+def test_human_render_opens_a_pygame_window(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")  # a window without a screen
+    env = vform_env.parallel_env("cluttered", render_mode="human", max_steps=3)
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(dict.fromkeys(env.possible_agents, np.zeros(3)))
+    assert env._renderer is not None and env._renderer._window is not None
+    env.close()
+    assert env._renderer is None
