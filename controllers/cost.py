@@ -107,13 +107,21 @@ _TINY = 1e-12  # below this a distance has no direction: its gradient is taken a
 
 def rollout(z0: np.ndarray, V: np.ndarray, dt: float) -> np.ndarray:
     """Eq. (12) iterated: ``(H+1, 3)`` predicted states (never wrapped) from ``z0`` under ``V``."""
-    V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
+    V = np.ascontiguousarray(V, dtype=np.float64).reshape(-1, 3)
     z = np.empty((V.shape[0] + 1, 3))
-    z[0] = z0
-    for h, (vx, vy, w) in enumerate(V):
-        c, s = math.cos(z[h, 2]), math.sin(z[h, 2])
-        z[h + 1] = z[h] + dt * np.array([c * vx - s * vy, s * vx + c * vy, w])
+    _rollout_kernel(np.asarray(z0, dtype=np.float64), V, float(dt), z)
     return z
+
+
+@njit(cache=True, error_model="numpy")
+def _rollout_kernel(z0, V, dt, z):
+    # Compiled because every robot publishes its rollout every step.
+    z[0, 0], z[0, 1], z[0, 2] = z0[0], z0[1], z0[2]
+    for h in range(V.shape[0]):
+        c, s = math.cos(z[h, 2]), math.sin(z[h, 2])
+        z[h + 1, 0] = z[h, 0] + dt * (c * V[h, 0] - s * V[h, 1])
+        z[h + 1, 1] = z[h, 1] + dt * (s * V[h, 0] + c * V[h, 1])
+        z[h + 1, 2] = z[h, 2] + dt * V[h, 2]
 
 
 # --------------------------------------------------------------------------- numpy reference

@@ -67,7 +67,8 @@ class LocalProblem:
             value = getattr(self, name)
             value = defaults[name] if value is None else value
             arr = np.ascontiguousarray(value, dtype=np.float64)
-            if not np.all(np.isfinite(arr)):
+            # One reduction: NaN and inf survive a sum (inf - inf is NaN).
+            if not np.isfinite(arr.sum()):
                 raise ValueError(f"LocalProblem.{name} contains non-finite values")
             object.__setattr__(self, name, arr)
         K = self.neighbours.shape[0] if self.neighbours.ndim == 3 else -1
