@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
 import tempfile
 from pathlib import Path
 
@@ -156,13 +157,43 @@ def _write_figures(folder: Path, record: EpisodeRecord, extra_obstacles=()) -> N
 
 
 def _write_video(folder: Path, record: EpisodeRecord, every: int = 5) -> Path:
+    """``animation.mp4`` when ffmpeg is on the PATH, else ``animation.gif`` (every 5th step)."""
     renderer = Renderer(record.grid, record.reference[:, :2], max_pixels=600)
     frames = [
-        Image.fromarray(renderer.frame(record.poses[k], record.targets[k], record.robot_radius))
+        renderer.frame(record.poses[k], record.targets[k], record.robot_radius)
         for k in range(0, len(record.poses), every)
     ]
-    path = folder / "animation.gif"
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=50, loop=0)
+    ffmpeg = shutil.which("ffmpeg")
+    if ffmpeg is None:
+        path = folder / "animation.gif"
+        images = [Image.fromarray(frame) for frame in frames]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=50, loop=0)
+        return path
+    path = folder / "animation.mp4"
+    height, width = frames[0].shape[:2]
+    command = [
+        ffmpeg,
+        "-loglevel",
+        "error",
+        "-y",
+        "-f",
+        "rawvideo",
+        "-pix_fmt",
+        "rgb24",
+        "-s",
+        f"{width}x{height}",
+        "-r",
+        "20",
+        "-i",
+        "-",
+        # H.264 needs even dimensions; pad by at most one pixel.
+        "-vf",
+        "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+        "-pix_fmt",
+        "yuv420p",
+        str(path),
+    ]
+    subprocess.run(command, input=np.stack(frames).tobytes(), check=True)
     return path
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -269,3 +270,24 @@ def test_paper_experiment_example(tmp_path):
     )
     assert '"goal_reached": false' in result.stdout  # 30 steps are not enough to arrive
     assert {p.name for p in (tmp_path / "api").iterdir()} >= RUN_FILES
+
+
+def test_video_is_mp4_where_ffmpeg_exists(short_run, tmp_path, monkeypatch):
+    # A stand-in ffmpeg that checks the raw frames it is fed and writes the output file.
+    fake = tmp_path / "bin" / "ffmpeg"
+    fake.parent.mkdir()
+    fake.write_text(
+        "#!/usr/bin/env python3\n"
+        "import sys\n"
+        "args = sys.argv[1:]\n"
+        "w, h = map(int, args[args.index('-s') + 1].split('x'))\n"
+        "data = sys.stdin.buffer.read()\n"
+        "assert data and len(data) % (w * h * 3) == 0\n"
+        "open(args[-1], 'wb').write(b'mp4:%d' % (len(data) // (w * h * 3)))\n"
+    )
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake.parent}:{os.environ['PATH']}")
+    record, extras = run_folder.load_run(short_run)
+    run_folder.save_run(record, tmp_path / "run", extras, video=True)
+    assert (tmp_path / "run" / "animation.mp4").read_bytes() == b"mp4:%d" % len(range(0, 41, 5))
+    assert not (tmp_path / "run" / "animation.gif").exists()
