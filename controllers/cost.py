@@ -313,6 +313,17 @@ def _barrier_scalar(d, p, smooth):
     return -mu * math.log(rho), -mu / (rho * width), mu / (rho * width) ** 2
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _radial(dx, dy, dist, slope, curv):
+    """Position gradient and Gauss-Newton curvature ``phi'' n n'`` of a penalty ``phi(|d|)``
+    with slope ``phi'`` and curvature ``phi''`` at ``|d| = dist``; zero when ``d`` has no
+    direction."""
+    if dist <= _TINY:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    ux, uy = dx / dist, dy / dist
+    return slope * ux, slope * uy, curv * ux * ux, curv * ux * uy, curv * uy * uy
+
+
 @njit(cache=True, error_model="numpy")
 def _separation_scalar(d, p):
     """``(value, slope, curvature)`` of :func:`separation_barrier` at ``d < r_sep_safe``."""
@@ -433,13 +444,8 @@ def cost_and_grad(
             dist = math.sqrt(d2)
             value, slope, curv = _barrier_scalar(dist, p, smooth)
             terms[2] += value
-            if dist > _TINY:
-                ux, uy = dx / dist, dy / dist
-                gx += slope * ux
-                gy += slope * uy
-                wxx += curv * ux * ux
-                wxy += curv * ux * uy
-                wyy += curv * uy * uy
+            ax, ay, axx, axy, ayy = _radial(dx, dy, dist, slope, curv)
+            gx, gy, wxx, wxy, wyy = gx + ax, gy + ay, wxx + axx, wxy + axy, wyy + ayy
         for r in range(others.shape[0] if separate else 0):
             dx, dy = x - others[r, h, 0], y - others[r, h, 1]
             d2 = dx * dx + dy * dy
@@ -448,13 +454,8 @@ def cost_and_grad(
             dist = math.sqrt(d2)
             value, slope, curv = _separation_scalar(dist, p)
             terms[5] += value
-            if dist > _TINY:
-                ux, uy = dx / dist, dy / dist
-                gx += slope * ux
-                gy += slope * uy
-                wxx += curv * ux * ux
-                wxy += curv * ux * uy
-                wyy += curv * uy * uy
+            ax, ay, axx, axy, ayy = _radial(dx, dy, dist, slope, curv)
+            gx, gy, wxx, wxy, wyy = gx + ax, gy + ay, wxx + axx, wxy + axy, wyy + ayy
         lam[h, 0], lam[h, 1], lam[h, 2] = gx, gy, gt
         if want_hess:
             # S_h = A S_{h-1} + B E_{h-1}; then add S_h' W_h S_h on the non-zero block.

@@ -93,11 +93,21 @@ def from_grid(
     )
 
 
+def _block_map(
+    shape: tuple[int, int], blocks: list[tuple[int, int, int, int]], walled: bool = False
+) -> np.ndarray:
+    """An occupancy grid with ``(row0, col0, row1, col1)`` blocks, optionally walled in."""
+    grid = np.zeros(shape, dtype=bool)
+    if walled:
+        grid[0, :] = grid[-1, :] = True
+        grid[:, 0] = grid[:, -1] = True
+    for row0, col0, row1, col1 in blocks:
+        grid[row0:row1, col0:col1] = True
+    return grid
+
+
 def _paper(seed: int, formation: FormationSpec) -> Scenario:
     """Figure 2 in spirit: clutter, an A* + CHOMP path, four extra obstacles on/near it."""
-    grid = np.zeros((70, 100), dtype=bool)
-    grid[0, :] = grid[-1, :] = True
-    grid[:, 0] = grid[:, -1] = True
     clutter = [
         (0, 22, 30, 28),
         (42, 22, 70, 28),  # a wall with a gap the path must find
@@ -109,9 +119,7 @@ def _paper(seed: int, formation: FormationSpec) -> Scenario:
         (56, 6, 70, 14),
         (8, 40, 12, 58),
     ]
-    for row0, col0, row1, col1 in clutter:
-        grid[row0:row1, col0:col1] = True
-    base = GridMap(grid)
+    base = GridMap(_block_map((70, 100), clutter, walled=True))
     start, goal = (12.0, 14.0), (94.0, 60.0)
     planned = plan_path(base, start, goal, PAPER_CLEARANCE)
     path = resample_polyline(planned.smooth, 0.1)
@@ -194,18 +202,12 @@ def _forest(seed: int, formation: FormationSpec) -> Scenario:
 
 def _maze(seed: int, formation: FormationSpec) -> Scenario:
     """Three walls with gaps on alternating sides: a zig-zag route."""
-    grid = np.zeros((60, 100), dtype=bool)
-    grid[0, :] = grid[-1, :] = True
-    grid[:, 0] = grid[:, -1] = True
-    grid[:42, 26:29] = True
-    grid[18:, 50:53] = True
-    grid[:42, 74:77] = True
+    grid = _block_map((60, 100), [(0, 26, 42, 29), (18, 50, 60, 53), (0, 74, 42, 77)], walled=True)
     return from_grid(grid, (8.0, 12.0), (92.0, 48.0), name="maze", seed=seed, formation=formation)
 
 
 def _cluttered(seed: int, formation: FormationSpec) -> Scenario:
     """A fixed 100x60 map with blocks on both sides of a hand-drawn S route."""
-    grid = np.zeros((60, 100), dtype=bool)
     blocks = [
         (0, 20, 12, 26),
         (30, 22, 44, 28),
@@ -215,8 +217,7 @@ def _cluttered(seed: int, formation: FormationSpec) -> Scenario:
         (0, 84, 12, 90),
         (24, 86, 30, 100),
     ]
-    for row0, col0, row1, col1 in blocks:
-        grid[row0:row1, col0:col1] = True
+    grid = _block_map((60, 100), blocks)
     waypoints = np.array(
         [[6.0, 22.0], [36.0, 22.0], [50.0, 36.0], [64.0, 36.0], [80.0, 22.0], [94.0, 18.0]]
     )
