@@ -156,7 +156,6 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self.possible_agents = [f"robot_{i}" for i in range(n)]
         self.agent_name_mapping = {name: i for i, name in enumerate(self.possible_agents)}
         self._agent_set = frozenset(self.possible_agents)
-        self._agent_array = np.array(self.possible_agents, dtype=object)
         self.start_poses = self.formation.slot_poses(self.reference.sample(0.0))
         self._check_start()
         self._build_topology()
@@ -177,6 +176,8 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self._obs_buffer = np.zeros((n, self.obs_size), dtype=np.float32)
         self._terms_buffer = np.zeros((n, len(TERM_NAMES)))
         self._nearby_index = np.zeros((n, n - 1), dtype=np.int64)
+        self._cells_buffer = np.zeros((n, self._cells_per_robot, 2))
+        self._cells_count = np.zeros(n, dtype=np.int64)
         self._nearby_count = np.zeros(n, dtype=np.int64)
         # The env only ever asks for the reference at multiples of dt: tabulate it once, up
         # to a horizon past its end, after which it stands still and the last rows repeat.
@@ -184,6 +185,9 @@ class VFormationEnv(ParallelEnv, EzPickle):
         table_times = config.dt * np.arange(rows)
         self._reference_table = self.reference.sample(table_times)
         self._reference_velocity_table = self.reference.velocity(table_times)
+        # Infos hand out views of these: nobody may write through them.
+        self._reference_table.setflags(write=False)
+        self._reference_velocity_table.setflags(write=False)
         self._rng = np.random.default_rng()
         self.agents: list[str] = []
         self.world: World | None = None
@@ -354,10 +358,9 @@ class VFormationEnv(ParallelEnv, EzPickle):
         reference_velocity = self._reference_velocity_table[k : k + cfg.reference_horizon + 1]
         self._targets = f.virtual_leader_targets(true, reference[0])
         measured_targets = f.virtual_leader_targets(measured, reference[0])
-        cells, cell_mask = self.grid.nearest_cells(
-            measured[:, :2], self._cells_per_robot, cfg.local_radius
-        )
-        counts = cell_mask.sum(axis=1)
+        cells, counts = self._cells_buffer, self._cells_count
+        self.grid.nearest_cells_into(measured[:, :2], cfg.local_radius, cells, counts)
+        cells = cells.copy()  # infos hand out views of it: each step gets its own
         obs = self._obs_buffer
         fill_observations(
             measured,
@@ -404,17 +407,17 @@ class VFormationEnv(ParallelEnv, EzPickle):
         }
         order, sensed = self._nearby_index, self._nearby_count
         nearby_robots(measured, cfg.sensing_radius, order, sensed)
-        names = self._agent_array
+        names = self.possible_agents
         infos = {}
-        for i, agent in enumerate(self.possible_agents):
-            near = order[i, : sensed[i]]
+        for i, (agent, count) in enumerate(zip(names, sensed.tolist(), strict=True)):
+            near = order[i, :count]
             infos[agent] = {
                 **self._static_infos[i],
                 **dynamic,
                 "pose": measured[i],
                 "neighbour_poses": neighbour_poses[i, : self._neighbour_counts[i]],
                 "obstacles": cells[i, : local[i]],
-                "nearby": tuple(names[near]),
+                "nearby": tuple([names[j] for j in near.tolist()]),
                 "nearby_poses": measured[near],
                 "reward_terms": dict(zip(TERM_NAMES, term_rows[i], strict=True)),
                 "collisions": collisions[i],

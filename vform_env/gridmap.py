@@ -215,17 +215,7 @@ class GridMap:
             return centres, np.zeros((len(points), k), dtype=bool)
         if np.isfinite(max_distance):
             counts = np.zeros(len(points), dtype=np.int64)
-            ox, oy = self.origin
-            _window_nearest(
-                self.occupancy,
-                self.resolution,
-                ox,
-                oy,
-                points,
-                float(max_distance),
-                centres,
-                counts,
-            )
+            self.nearest_cells_into(points, float(max_distance), centres, counts)
             return centres, np.arange(k) < counts[:, None]
         dist, idx = self._tree.query(points, k=k)
         dist = dist.reshape(len(points), k)
@@ -233,6 +223,21 @@ class GridMap:
         mask = np.isfinite(dist)
         centres[mask] = self._centres[idx[mask]]
         return centres, mask
+
+    def nearest_cells_into(
+        self, points: np.ndarray, radius: float, centres: np.ndarray, counts: np.ndarray
+    ) -> None:
+        """:meth:`nearest_cells` into preallocated arrays, for hot loops.
+
+        Args:
+            points: ``(P, 2)`` float64 query points.
+            radius: Search radius [map units], finite.
+            centres: ``(P, k, 2)`` float64 output; row ``p`` starts with ``counts[p]``
+                centres, nearest first; the rest is left as it was.
+            counts: ``(P,)`` int64 output.
+        """
+        ox, oy = self.origin
+        _window_nearest(self.occupancy, self.resolution, ox, oy, points, radius, centres, counts)
 
     def clearance(self, points: np.ndarray, radius: float = 0.0) -> np.ndarray:
         """Distance from discs at ``points`` to the nearest occupied cell's square.
