@@ -118,7 +118,7 @@ def table3_markdown(metrics: dict) -> str:
 def _write_tables(folder: Path, record: EpisodeRecord) -> dict:
     metrics = episode_metrics(record)
     metrics["meta"] = record.meta
-    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     roles = role_names(record.layer, record.branch)
     for name, role in zip(record.agents, roles, strict=True):
         metrics["robots"][name]["paper_role"] = role

@@ -10,12 +10,12 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from vform_cli import plan_cmd, report_cmd, run_cmd, scenarios_cmd
+from vform_cli import compare_cmd, plan_cmd, report_cmd, run_cmd, scenarios_cmd, train_cmd
 from vform_cli.errors import UsageError
 
 __all__ = ["build_parser", "main"]
 
-_SUBCOMMANDS = (run_cmd, report_cmd, plan_cmd, scenarios_cmd)
+_SUBCOMMANDS = (run_cmd, report_cmd, plan_cmd, scenarios_cmd, train_cmd, compare_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:

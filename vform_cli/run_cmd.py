@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         "goal_reached": metrics["goal_reached"],
         "time_to_goal_s": metrics["time_to_goal_s"],
         "collisions": metrics["collisions"],
-        "min_clearance": round(metrics["min_clearance"], 4),
+        "min_clearance": metrics["min_clearance"],
         "avg_pos_error": {k: round(v["pos_error"]["avg"], 4) for k, v in metrics["robots"].items()},
     }
     if "solver" in metrics:

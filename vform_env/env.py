@@ -105,6 +105,13 @@ from vform_env.world import World
 __all__ = ["VFormationEnv"]
 
 
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """A read-only copy: infos hand the same constant arrays out every step."""
+    out = np.array(array, dtype=float)
+    out.setflags(write=False)
+    return out
+
+
 class VFormationEnv(ParallelEnv, EzPickle):
     """The parallel env; see the module docstring for its documentation."""
 
@@ -237,8 +244,8 @@ class VFormationEnv(ParallelEnv, EzPickle):
                 "neighbours": self._neighbour_names[i],
                 "layer": int(f.layer[i]),
                 "parent": self._parent_names[i],
-                "offset": f.relative_offset(i),
-                "formation_offset": f.offsets[i],
+                "offset": _read_only(f.relative_offset(i)),
+                "formation_offset": _read_only(f.offsets[i]),
             }
             for i in range(n)
         ]

@@ -6,7 +6,8 @@ Errors use the *true* state.
 
 Conventions: position error ``|p_i - p_target,i|`` [map units]; heading error
 ``wrap(theta_i - theta_target,i)`` in degrees, signed; clearance the distance from the
-robot's disc to the nearest occupied cell's square, negative on overlap [map units].
+robot's disc to the nearest occupied cell's square, negative on overlap, ``None`` on a map
+without obstacles [map units].
 """
 
 from __future__ import annotations
@@ -57,6 +58,11 @@ def goal_reached_step(
     done = at_goal & in_slot & (t >= reference_duration - 1e-9)
     hits = np.flatnonzero(done)
     return int(hits[0]) if len(hits) else None
+
+
+def _finite_or_none(value: float) -> float | None:
+    # A map without obstacles has infinite clearance, which JSON cannot hold: null.
+    return float(value) if np.isfinite(value) else None
 
 
 def _summary(values: np.ndarray) -> dict[str, float]:
@@ -134,7 +140,7 @@ def episode_metrics(
             "pos_error": _summary(pos[:, i]),
             "heading_error_deg": _summary(head[:, i]),
             "collisions": int(hits[i]),
-            "min_clearance": float(clearance[:, i].min()),
+            "min_clearance": _finite_or_none(clearance[:, i].min()),
         }
     reached = goal_reached_step(
         poses,
@@ -149,7 +155,7 @@ def episode_metrics(
     out = {
         "robots": robots,
         "collisions": int(hits.sum()),
-        "min_clearance": float(clearance.min()),
+        "min_clearance": _finite_or_none(clearance.min()),
         "goal_reached": reached is not None,
         "time_to_goal_s": None if reached is None else float(t[reached]),
         "steps": int(len(t) - 1),

@@ -286,11 +286,15 @@ def test_nearby_robots_are_those_within_sensing_radius_nearest_first():
     poses = env.true_poses
     for i, agent in enumerate(env.possible_agents):
         distance = np.hypot(*(poses[:, :2] - poses[i, :2]).T)
-        expected = [f"robot_{j}" for j in np.argsort(distance, kind="stable")
-                    if j != i and distance[j] <= 2.5]
+        expected = [
+            f"robot_{j}"
+            for j in np.argsort(distance, kind="stable")
+            if j != i and distance[j] <= 2.5
+        ]
         assert list(infos[agent]["nearby"]) == expected
-        assert np.allclose(infos[agent]["nearby_poses"],
-                           poses[[int(name.split("_")[1]) for name in expected]])
+        assert np.allclose(
+            infos[agent]["nearby_poses"], poses[[int(name.split("_")[1]) for name in expected]]
+        )
     assert infos["robot_3"]["nearby"] and "robot_0" not in infos["robot_3"]["nearby"]
 
 

@@ -1,0 +1,74 @@
+"""``vform compare``: every policy on the same frozen suite, scored by the same code.
+
+vform compare --suite smoke --policies dmpc,pf,random --out /tmp/cmp
+vform compare --suite standard --policies dmpc,ppo:/tmp/ppo/model.zip,pf,random \
+    --episodes 3 --max-steps 600 --out /tmp/cmp_standard
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from baselines.compare import compare
+from baselines.policies import POLICY_NAMES
+from vform_cli.errors import UsageError
+from vform_cli.train_cmd import count
+from vform_env import suites
+
+SOLVERS = ("sqp", "slsqp", "slsqp-fd")
+
+
+def add_parser(commands) -> None:
+    parser = commands.add_parser(
+        "compare",
+        help="compare policies on a frozen suite (tables, CIs, plots)",
+        description="Run every policy on the same (scenario, seed) entries of a suite and "
+        "write comparison.json, comparison.md and plots to --out.",
+    )
+    parser.add_argument("--suite", default="standard", help=", ".join(suites.suite_names()))
+    parser.add_argument(
+        "--policies",
+        default="dmpc,pf,random",
+        help="comma-separated: " + ", ".join(POLICY_NAMES) + " (default dmpc,pf,random)",
+    )
+    parser.add_argument("--episodes", type=count, default=1, help="episodes per entry")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--max-steps", type=count, default=None, help="cap on episode length")
+    parser.add_argument("--solver", default="sqp", help="DMPC backend: " + ", ".join(SOLVERS))
+    parser.add_argument("--no-plots", action="store_true", help="tables only")
+    parser.add_argument("--overwrite", action="store_true", help="replace a comparison")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    policies = [p.strip() for p in args.policies.split(",") if p.strip()]
+    if not policies:
+        raise UsageError("--policies is empty")
+    if args.solver not in SOLVERS:
+        raise UsageError(f"unknown solver {args.solver!r}; choose from {', '.join(SOLVERS)}")
+    result = compare(
+        args.suite,
+        policies,
+        episodes=args.episodes,
+        out=args.out,
+        max_steps=args.max_steps,
+        solver=args.solver,
+        command=shlex.join(["vform", *sys.argv[1:]]),
+        plots=not args.no_plots,
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+    )
+    summary = {
+        p: {
+            key: result["aggregates"][p][key]["mean"]
+            for key in ("mean_pos_error", "collisions", "goal_reached")
+        }
+        for p in policies
+    }
+    print(json.dumps({"out": str(args.out), "policies": summary}))
+    return 0
