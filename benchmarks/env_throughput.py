@@ -1,4 +1,4 @@
-"""Parallel-env steps per second: vform (5 robots, cluttered map) beside mpe2's simple_spread.
+"""Parallel-env steps per second: vform (5 robots, the paper map) beside mpe2's simple_spread.
 
 Both envs get pre-drawn random actions (sampling is not timed), run in interleaved rounds in
 the same process, and the median round gives each rate. The last line is a JSON object.
@@ -37,7 +37,7 @@ def main() -> None:
     from mpe2 import simple_spread_v3  # the `bench` extra
 
     rng = np.random.default_rng(0)
-    ours = vform_env.parallel_env("cluttered", num_robots=5, max_steps=10**9)
+    ours = vform_env.parallel_env("paper", num_robots=5, max_steps=10**9)
     ours.reset(seed=0)
     high = ours.action_space("robot_0").high
     our_actions = [
@@ -59,7 +59,7 @@ def main() -> None:
     vform_rate, mpe_rate = statistics.median(vform_rates), statistics.median(mpe_rates)
     shapes = ours.world.num_obstacle_shapes
     print(
-        f"vform  cluttered, 5 robots, {ours.grid.occupancy.sum()} occupied cells as {shapes} "
+        f"vform  paper map, 5 robots, {ours.grid.occupancy.sum()} occupied cells as {shapes} "
         f"boxes, {ours.config.physics_substeps} substeps: {vform_rate:8.0f} steps/s"
     )
     print(f"mpe2   simple_spread_v3, N=5, continuous:           {mpe_rate:8.0f} steps/s")
