@@ -52,7 +52,8 @@ class PotentialFieldConfig:
         heading_gain: Proportional gain on the heading error [1/s].
         repulsion_gain: Strength of the obstacle repulsion [map units^3/s].
         influence_radius: Obstacle cells farther than this do not repel [map units].
-        feedforward: Whether to add the target's own motion (reference or parent velocity).
+        feedforward: Whether the leader adds its reference velocity (followers have none:
+            infos carry their parent's pose, not its velocity).
     """
 
     position_gain: float = 1.5

@@ -45,7 +45,7 @@ class EpisodeRecord:
         collisions: ``(T, N)`` contacts that began at each step.
         rewards: ``(T, N)`` rewards.
         act_time: ``(T,)`` wall time of each ``policy.act`` call [s].
-        solve_time: ``(T, N)`` per-robot solver time [s] (zeros for policies without one).
+        solve_time: ``(T, N)`` per-robot solver time [s] (NaN for policies without one).
         cycle_time: ``(T,)`` DMPC cycle time [s] (``act_time`` for other policies).
         iterations: ``(T, N)`` solver iterations (zeros for policies without one).
         grid: The map.
@@ -170,7 +170,7 @@ def record_episode(
         collisions.append([infos[a]["collisions"] for a in env.possible_agents])
         rewards.append([reward[a] for a in env.possible_agents])
         act_time.append(elapsed)
-        solve_time.append(np.zeros(n) if report is None else report.solve_time)
+        solve_time.append(np.full(n, np.nan) if report is None else report.solve_time)
         iterations.append(np.zeros(n, dtype=np.int64) if report is None else report.iterations)
         cycle_time.append(elapsed if report is None else report.cycle_time)
         poses.append(env.true_poses)
@@ -237,7 +237,8 @@ def episode_metrics(record: EpisodeRecord) -> dict:
         goal_tolerance=record.goal_tolerance,
         slot_tolerance=record.slot_tolerance,
         commands=record.commands,
-        solve_time=record.solve_time,
+        # Table 3 only for policies that report solver times (the DMPC).
+        solve_time=record.solve_time if np.isfinite(record.solve_time).all() else None,
         cycle_time=record.cycle_time,
     )
     metrics["compute_time_per_step_s"] = (

@@ -25,6 +25,8 @@ def make_policy(spec: str, env, solver: str = "sqp", seed: int = 0):
         ValueError: Unknown policy or solver (the message lists the valid ones).
     """
     kind, _, path = spec.partition(":")
+    if path and kind in ("dmpc", "pf", "random"):
+        raise ValueError(f"policy {spec!r}: {kind} takes no path (only ppo:PATH / sac:PATH do)")
     if kind == "dmpc":
         return DMPCPolicy.from_env(env, DMPCConfig(solver=solver))
     if kind == "pf":

@@ -118,10 +118,10 @@ def table3_markdown(metrics: dict) -> str:
 def _write_tables(folder: Path, record: EpisodeRecord) -> dict:
     metrics = episode_metrics(record)
     metrics["meta"] = record.meta
-    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     roles = role_names(record.layer, record.branch)
     for name, role in zip(record.agents, roles, strict=True):
         metrics["robots"][name]["paper_role"] = role
+    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     (folder / "table2.md").write_text(table2_markdown(metrics, record.agents, roles))
     (folder / "table3.md").write_text(table3_markdown(metrics))
     return metrics

@@ -291,3 +291,77 @@ def test_video_is_mp4_where_ffmpeg_exists(short_run, tmp_path, monkeypatch):
     run_folder.save_run(record, tmp_path / "run", extras, video=True)
     assert (tmp_path / "run" / "animation.mp4").read_bytes() == b"mp4:%d" % len(range(0, 41, 5))
     assert not (tmp_path / "run" / "animation.gif").exists()
+
+
+def test_conflicting_or_misspelt_choices(tmp_path, capsys):
+    _fails(
+        [
+            "run",
+            "--out",
+            str(tmp_path / "a"),
+            "--scenario",
+            "open",
+            "--map",
+            "m.npy",
+            "--start",
+            "1,1",
+            "--goal",
+            "2,2",
+        ],
+        capsys,
+        "either --scenario or --map",
+    )
+    _fails(
+        ["run", "--out", str(tmp_path / "b"), "--policy", "pf:model.zip"],
+        capsys,
+        "pf takes no path",
+    )
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_changed_suite_scenario_is_a_one_line_error(tmp_path, capsys, monkeypatch):
+    from vform_env import suites
+
+    real = suites.suite("smoke")
+    changed = [suites.SuiteEntry(e.scenario, e.seed, "f" * 64, e.max_steps) for e in real]
+    monkeypatch.setattr(suites, "suite", lambda name: changed)
+    _fails(
+        [
+            "compare",
+            "--suite",
+            "smoke",
+            "--policies",
+            "pf",
+            "--out",
+            str(tmp_path / "c"),
+            "--quiet",
+        ],
+        capsys,
+        "differs from the frozen",
+    )
+
+
+def test_table3_is_not_applicable_without_a_solver(tmp_path):
+    out = tmp_path / "pf"
+    assert (
+        main(
+            [
+                "run",
+                "--scenario",
+                "open",
+                "--policy",
+                "pf",
+                "--steps",
+                "10",
+                "--quiet",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    assert "solver" not in json.loads((out / "metrics.json").read_text())
+    assert "| Mean solve time per robot [s] | n/a |" in (out / "table3.md").read_text()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["min_clearance"] is None  # no obstacles on the open map
+    assert metrics["robots"]["robot_1"]["paper_role"] == "F1"

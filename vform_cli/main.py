@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 from vform_cli import compare_cmd, plan_cmd, report_cmd, run_cmd, scenarios_cmd, train_cmd
 from vform_cli.errors import UsageError
+from vform_env.suites import ScenarioChangedError
 
 __all__ = ["build_parser", "main"]
 
@@ -38,7 +39,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         return int(args.handler(args) or 0)
-    except (UsageError, ValueError, FileNotFoundError, FileExistsError) as exc:
+    except (
+        UsageError,
+        ValueError,
+        FileNotFoundError,
+        FileExistsError,
+        ScenarioChangedError,
+    ) as exc:
         print(f"vform {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

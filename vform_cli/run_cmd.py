@@ -33,7 +33,9 @@ def add_parser(commands) -> None:
     parser = commands.add_parser(
         "run", help="run one episode and write a run folder (tables, figures, arrays)"
     )
-    parser.add_argument("--scenario", default="paper", help=", ".join(scenarios.names()))
+    parser.add_argument(
+        "--scenario", default=None, help="default paper; one of " + ", ".join(scenarios.names())
+    )
     parser.add_argument("--policy", default="dmpc", help=", ".join(POLICY_NAMES))
     parser.add_argument("--out", type=Path, required=True, help="run folder to create")
     parser.add_argument("--seed", type=int, default=0, help="scenario and noise seed")
@@ -54,7 +56,7 @@ def add_parser(commands) -> None:
     )
     parser.add_argument("--start", type=_point, default=None, help="leader start X,Y (--map)")
     parser.add_argument("--goal", type=_point, default=None, help="leader goal X,Y (--map)")
-    parser.add_argument("--video", action="store_true", help="also write animation.gif")
+    parser.add_argument("--video", action="store_true", help="also write an mp4 (ffmpeg) or gif")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run)
@@ -64,6 +66,8 @@ def build_env(args: argparse.Namespace):
     if args.solver not in SOLVERS:
         raise UsageError(f"unknown solver {args.solver!r}; choose from {', '.join(SOLVERS)}")
     if args.map is not None:
+        if args.scenario is not None:
+            raise UsageError("give either --scenario or --map, not both")
         if args.start is None or args.goal is None:
             raise UsageError("--map needs --start X,Y and --goal X,Y")
         scenario = scenarios.from_grid(
@@ -73,7 +77,7 @@ def build_env(args: argparse.Namespace):
         if args.start is not None or args.goal is not None:
             raise UsageError("--start/--goal go with --map")
         formation = FormationSpec() if args.robots is None else FormationSpec(args.robots)
-        scenario = scenarios.get_scenario(args.scenario, args.seed, formation)
+        scenario = scenarios.get_scenario(args.scenario or "paper", args.seed, formation)
     overrides = {"num_robots": args.robots, "noise": args.noise, "max_steps": args.steps}
     return vform_env.parallel_env(scenario, **{k: v for k, v in overrides.items() if v is not None})
 

@@ -46,6 +46,9 @@ def _window_nearest(
     """
     rows, cols = occupancy.shape
     k = centres.shape[1]
+    if k == 0:
+        counts[:] = 0
+        return
     reach = int(np.ceil(radius / resolution)) + 1
     best = np.empty(k)
     r2 = radius * radius

@@ -49,6 +49,16 @@ class Scenario:
     extra_obstacles: tuple[tuple[int, int, int, int], ...] = ()
 
     def __post_init__(self) -> None:
+        if not isinstance(self.grid, GridMap):
+            raise ValueError(
+                f"scenario {self.name!r}: grid must be a GridMap (wrap arrays with "
+                f"GridMap(occupancy)), got {type(self.grid).__name__}"
+            )
+        if not isinstance(self.formation, FormationSpec):
+            raise ValueError(
+                f"scenario {self.name!r}: formation must be a FormationSpec, "
+                f"got {type(self.formation).__name__}"
+            )
         path = np.asarray(self.path, dtype=float)
         if path.ndim != 2 or path.shape[1] != 2 or len(path) < 2:
             raise ValueError(f"scenario {self.name!r}: path must be (K >= 2, 2), got {path.shape}")
@@ -57,6 +67,14 @@ class Scenario:
         if not np.isfinite(self.nominal_speed) or self.nominal_speed <= 0:
             raise ValueError(
                 f"scenario {self.name!r}: nominal_speed must be > 0, got {self.nominal_speed!r}"
+            )
+        outside = np.flatnonzero(~self.grid.contains(path))
+        if len(outside):
+            x, y = path[outside[0]]
+            xmin, xmax, ymin, ymax = self.grid.extent
+            raise ValueError(
+                f"scenario {self.name!r}: path point {outside[0]} ({x:.2f}, {y:.2f}) is outside "
+                f"the map (x in [{xmin}, {xmax}), y in [{ymin}, {ymax}))"
             )
         path = path.copy()
         path.setflags(write=False)

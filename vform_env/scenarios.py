@@ -25,8 +25,9 @@ Families:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 
@@ -42,7 +43,6 @@ __all__ = [
     "from_grid",
     "get_scenario",
     "names",
-    "register",
 ]
 
 Builder = Callable[[int, FormationSpec], Scenario]
@@ -226,26 +226,23 @@ def _cluttered(seed: int, formation: FormationSpec) -> Scenario:
     )
 
 
-_BUILDERS: dict[str, Builder] = {
-    "paper": _paper,
-    "open": _open,
-    "corridor": _corridor,
-    "forest": _forest,
-    "maze": _maze,
-    "cluttered": _cluttered,
-}
+# Immutable: a registry that user code could extend at run time would be global state, lost
+# in worker processes. Bring your own task as a Scenario object instead.
+_BUILDERS: Mapping[str, Builder] = MappingProxyType(
+    {
+        "paper": _paper,
+        "open": _open,
+        "corridor": _corridor,
+        "forest": _forest,
+        "maze": _maze,
+        "cluttered": _cluttered,
+    }
+)
 
 
 def names() -> list[str]:
     """Registered scenario names."""
     return sorted(_BUILDERS)
-
-
-def register(name: str, builder: Builder) -> None:
-    """Adds a builder ``(seed, formation) -> Scenario`` under ``name`` (which must be new)."""
-    if name in _BUILDERS:
-        raise ValueError(f"scenario {name!r} is already registered")
-    _BUILDERS[name] = builder
 
 
 def get_scenario(

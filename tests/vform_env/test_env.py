@@ -307,3 +307,10 @@ def test_human_render_opens_a_pygame_window(monkeypatch):
     assert env._renderer is not None and env._renderer._window is not None
     env.close()
     assert env._renderer is None
+
+
+def test_zero_obstacle_slots_are_allowed():
+    env = vform_env.parallel_env("paper", obs_obstacles=0, local_obstacles=0)
+    observations, infos = env.reset(seed=0)
+    assert observations["robot_0"].shape == (9 + 4 * env.max_neighbours + 3,)
+    assert infos["robot_0"]["obstacles"].shape == (0, 2)

@@ -139,3 +139,24 @@ def test_scenarios_and_episodes_are_identical_across_processes():
         for _ in range(2)
     }
     assert len(outputs) == 1
+
+
+def test_user_paths_must_stay_on_the_map_and_types_are_checked():
+    from vform_env.scenario import Scenario
+
+    occupancy = np.zeros((20, 40), dtype=bool)
+    with pytest.raises(ValueError, match=r"path point .* is outside the map"):
+        Scenario.from_waypoints(occupancy, np.array([[5.0, 5.0], [80.0, 5.0]]))
+    with pytest.raises(ValueError, match="grid must be a GridMap"):
+        Scenario("raw", occupancy, np.array([[1.0, 1.0], [5.0, 1.0]]))
+    with pytest.raises(ValueError, match="formation must be a FormationSpec"):
+        Scenario("bad", GridMap(occupancy), np.array([[1.0, 1.0], [5.0, 1.0]]), formation=5)
+    # A path through an obstacle is allowed: avoiding what the reference runs into is the task.
+    occupancy[:, 20] = True
+    crossing = Scenario.from_waypoints(occupancy, np.array([[5.0, 5.0], [35.0, 5.0]]))
+    assert crossing.grid.is_occupied(crossing.path).any()
+
+
+def test_registry_is_immutable():
+    with pytest.raises(TypeError):
+        scenarios._BUILDERS["mine"] = scenarios._BUILDERS["open"]
