@@ -36,6 +36,8 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
+import stable_baselines3
+import torch
 from pettingzoo import ParallelEnv
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
@@ -256,9 +258,6 @@ def _beside(checkpoint: Path, what: str) -> Path | None:
 
 
 def _versions() -> dict[str, str]:
-    import stable_baselines3
-    import torch
-
     return {
         "python": platform.python_version(),
         "stable_baselines3": stable_baselines3.__version__,

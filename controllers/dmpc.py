@@ -210,6 +210,20 @@ class DMPCTeam:
     ) -> None:
         self.formation = formation
         self.config = DMPCConfig() if config is None else config
+        closest = min(
+            (
+                formation.reference_distance(i, j)
+                for i in range(formation.num_robots)
+                for j in range(i)
+            ),
+            default=np.inf,
+        )
+        if self.config.separation_weight > 0 and closest <= self.config.separation_safety_radius:
+            raise ValueError(
+                f"separation_safety_radius={self.config.separation_safety_radius} must stay "
+                f"below the formation's closest desired distance ({closest:.3f}): the barrier "
+                f"would push robots out of their slots"
+            )
         self.robots = [
             RobotController(i, formation, self.config, solver) for i in range(formation.num_robots)
         ]

@@ -91,6 +91,16 @@ class DMPCPolicy:
                 f"the env's reference_horizon={env_cfg.reference_horizon} is shorter than the "
                 f"DMPC horizon={cfg.horizon}; pass reference_horizon={cfg.horizon} to the env"
             )
+        if cfg.obstacle_filter_radius > env_cfg.local_radius + 1e-12:
+            raise ValueError(
+                f"DMPCConfig.obstacle_filter_radius={cfg.obstacle_filter_radius} exceeds the "
+                f"env's local_radius={env_cfg.local_radius}: pass local_radius to the env"
+            )
+        if cfg.max_obstacles > env_cfg.local_obstacles:
+            raise ValueError(
+                f"DMPCConfig.max_obstacles={cfg.max_obstacles} exceeds the env's "
+                f"local_obstacles={env_cfg.local_obstacles}: pass local_obstacles to the env"
+            )
         if warm:
             warm_up(cfg)
         return cls(list(base.possible_agents), DMPCTeam(base.formation, cfg, solver))

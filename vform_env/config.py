@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 __all__ = ["EnvConfig"]
 
 
@@ -98,12 +100,12 @@ class EnvConfig:
                 raise ValueError(f"{name} must be {requirement}, got {getattr(self, name)!r}")
 
         def is_int(value: Any) -> bool:
-            return isinstance(value, int) and not isinstance(value, bool)
+            return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
 
         def is_real(value: Any) -> bool:
             return (
-                isinstance(value, int | float)
-                and not isinstance(value, bool)
+                isinstance(value, int | float | np.integer | np.floating)
+                and not isinstance(value, bool | np.bool_)
                 and math.isfinite(value)
             )
 
@@ -116,7 +118,11 @@ class EnvConfig:
         for name in ("spacing", "half_angle_deg"):
             value = getattr(self, name)
             check(name, value is None or (is_real(value) and value > 0), "None or > 0")
-        check("noise", self.noise is None or isinstance(self.noise, bool), "None, True or False")
+        check(
+            "noise",
+            self.noise is None or isinstance(self.noise, bool | np.bool_),
+            "None, True or False",
+        )
         positive = (
             "sensing_radius",
             "dt",

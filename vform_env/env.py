@@ -97,6 +97,7 @@ from pettingzoo import ParallelEnv
 from vform_env.config import EnvConfig
 from vform_env.formation import Formation, FormationSpec
 from vform_env.observation import fill_observations, nearby_robots
+from vform_env.render import Renderer
 from vform_env.rewards import TERM_NAMES, stage_terms
 from vform_env.scenario import Scenario
 from vform_env.scenarios import get_scenario
@@ -474,10 +475,8 @@ class VFormationEnv(ParallelEnv, EzPickle):
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             return None
-        from vform_env import render as render_module
-
         if self._renderer is None:
-            self._renderer = render_module.Renderer(self.grid, self.reference.poses[:, :2])
+            self._renderer = Renderer(self.grid, self.reference.poses[:, :2])
         frame = self._renderer.frame(self._true, self._targets, self.config.robot_radius)
         if self.render_mode == "human":
             self._renderer.show(frame, self.metadata["render_fps"])

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numba
 import numpy as np
+import yaml
+from PIL import Image, UnidentifiedImageError
 from scipy.spatial import cKDTree
 
 __all__ = ["GridMap", "MapFormatError"]
@@ -304,8 +306,6 @@ class GridMap:
 
         The picture is flipped so that its bottom row becomes row 0.
         """
-        from PIL import Image, UnidentifiedImageError
-
         path = Path(path)
         if not path.is_file():
             raise MapFormatError(f"map file not found: {path}")
@@ -324,9 +324,6 @@ class GridMap:
         255`` when negated; occupied when ``p > occupied_thresh``); unknown cells are free.
         The yaw in ``origin`` must be 0.
         """
-        import yaml
-        from PIL import Image, UnidentifiedImageError
-
         path = Path(path)
         if not path.is_file():
             raise MapFormatError(f"map file not found: {path}")

@@ -183,3 +183,18 @@ def test_sqp_is_near_scipys_converged_optimum_on_recorded_closed_loop_problems()
         gaps.append((cost - optimum) / max(abs(optimum), 1e-12))
     assert len(gaps) >= 80
     assert np.median(gaps) < 0.005
+
+
+def test_team_rejects_a_separation_zone_wider_than_the_formation():
+    formation = FormationSpec(5, spacing=1.2).build()
+    with pytest.raises(ValueError, match="separation_safety_radius"):
+        DMPCTeam(formation)
+    assert DMPCTeam(formation, DMPCConfig(separation_weight=0.0)).config.separation_weight == 0
+
+
+def test_policy_rejects_sensing_the_env_does_not_provide():
+    env = vform_env.parallel_env("open")
+    with pytest.raises(ValueError, match="local_radius"):
+        DMPCPolicy.from_env(env, DMPCConfig(obstacle_filter_radius=8.0), warm=False)
+    with pytest.raises(ValueError, match="local_obstacles"):
+        DMPCPolicy.from_env(env, DMPCConfig(max_obstacles=80), warm=False)

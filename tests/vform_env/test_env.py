@@ -314,3 +314,10 @@ def test_zero_obstacle_slots_are_allowed():
     observations, infos = env.reset(seed=0)
     assert observations["robot_0"].shape == (9 + 4 * env.max_neighbours + 3,)
     assert infos["robot_0"]["obstacles"].shape == (0, 2)
+
+
+def test_numpy_scalars_are_valid_overrides():
+    env = vform_env.parallel_env(
+        "open", num_robots=np.int64(4), noise=np.True_, formation=np.float32(2)
+    )
+    assert len(env.possible_agents) == 4 and env.noise
