@@ -110,9 +110,11 @@ def aggregate(rows: Sequence[dict]) -> dict:
     return out
 
 
-def _entry_env(entry: SuiteEntry, max_steps: int | None):
+def _entry_env(entry: SuiteEntry, max_steps: int | None, overrides: dict | None = None):
     caps = [m for m in (entry.max_steps, max_steps) if m is not None]
-    return vform_env.parallel_env(suites.build(entry), max_steps=min(caps) if caps else None)
+    return vform_env.parallel_env(
+        suites.build(entry), **{**(overrides or {}), "max_steps": min(caps) if caps else None}
+    )
 
 
 class _Policies:
@@ -149,6 +151,7 @@ def compare(
     episodes: int = 1,
     out: str | Path | None = None,
     max_steps: int | None = None,
+    overrides: dict | None = None,
     solver: str = "sqp",
     command: str | None = None,
     plots: bool = True,
@@ -164,6 +167,8 @@ def compare(
         episodes: Episodes per entry (seeds ``entry.seed + k``).
         out: Folder for the JSON, markdown and plots; ``None`` writes nothing.
         max_steps: Cap on every episode's length (control steps).
+        overrides: :class:`vform_env.EnvConfig` options for every episode (``max_steps``
+            is set by the cap above).
         solver: The DMPC backend.
         command: The command line, recorded in the outputs.
         plots: Write the figures.
@@ -195,11 +200,13 @@ def compare(
         if (out / "comparison.json").exists() and not overwrite:
             raise FileExistsError(f"{out / 'comparison.json'} exists (pass --overwrite)")
     builder = _Policies(solver)
-    builder.check(policies, _entry_env(entries[0], max_steps))
+    if overrides and "max_steps" in overrides:
+        raise ValueError("give the episode cap as max_steps, not as an env override")
+    builder.check(policies, _entry_env(entries[0], max_steps, overrides))
     rows, overlays = [], []
     bar = tqdm(total=len(entries) * episodes * len(policies), disable=not progress, unit="ep")
     for entry in entries:
-        env = _entry_env(entry, max_steps)
+        env = _entry_env(entry, max_steps, overrides)
         paths = {}
         for k in range(episodes):
             seed = entry.seed + k
@@ -218,6 +225,7 @@ def compare(
         "policies": policies,
         "episodes_per_entry": episodes,
         "max_steps": max_steps,
+        "env_overrides": dict(overrides or {}),
         "solver": solver,
         "command": command,
         "metrics": {key: {"label": label, "better": better} for key, label, better in METRICS},

@@ -365,3 +365,82 @@ def test_table3_is_not_applicable_without_a_solver(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["min_clearance"] is None  # no obstacles on the open map
     assert metrics["robots"]["robot_1"]["paper_role"] == "F1"
+
+
+def test_set_passes_env_options(tmp_path, capsys):
+    out = tmp_path / "set"
+    assert (
+        main(
+            [
+                "run",
+                "--scenario",
+                "open",
+                "--policy",
+                "pf",
+                "--steps",
+                "5",
+                "--quiet",
+                "--set",
+                "sensing_radius=4.5",
+                "--set",
+                "formation=2",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    _fails(
+        [
+            "run",
+            "--scenario",
+            "open",
+            "--steps",
+            "5",
+            "--set",
+            "max_steps=9",
+            "--quiet",
+            "--out",
+            str(tmp_path / "twice"),
+        ],
+        capsys,
+        "max_steps is given twice",
+    )
+    _fails(
+        [
+            "run",
+            "--scenario",
+            "open",
+            "--set",
+            "sensng_radius=4",
+            "--quiet",
+            "--out",
+            str(tmp_path / "typo"),
+        ],
+        capsys,
+        "unknown env option",
+    )
+    cmp = tmp_path / "cmp"
+    assert (
+        main(
+            [
+                "compare",
+                "--suite",
+                "smoke",
+                "--policies",
+                "pf",
+                "--max-steps",
+                "5",
+                "--set",
+                "obs_obstacles=4",
+                "--no-plots",
+                "--quiet",
+                "--out",
+                str(cmp),
+            ]
+        )
+        == 0
+    )
+    assert json.loads((cmp / "comparison.json").read_text())["env_overrides"] == {
+        "obs_obstacles": 4
+    }

@@ -15,8 +15,8 @@ from pathlib import Path
 
 from baselines.compare import compare
 from baselines.policies import POLICY_NAMES
+from vform_cli.args import count, key_value
 from vform_cli.errors import UsageError
-from vform_cli.train_cmd import count
 from vform_env import suites
 
 SOLVERS = ("sqp", "slsqp", "slsqp-fd")
@@ -39,6 +39,15 @@ def add_parser(commands) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--max-steps", type=count, default=None, help="cap on episode length")
     parser.add_argument("--solver", default="sqp", help="DMPC backend: " + ", ".join(SOLVERS))
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        type=key_value,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="env option for every episode (e.g. the ones a model was trained with)",
+    )
     parser.add_argument("--no-plots", action="store_true", help="tables only")
     parser.add_argument("--overwrite", action="store_true", help="replace a comparison")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -57,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         out=args.out,
         max_steps=args.max_steps,
+        overrides=dict(args.overrides),
         solver=args.solver,
         command=shlex.join(["vform", *sys.argv[1:]]),
         plots=not args.no_plots,

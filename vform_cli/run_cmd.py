@@ -14,6 +14,7 @@ import vform_env
 from baselines.evaluate import record_episode
 from baselines.policies import POLICY_NAMES, make_policy
 from baselines.run_folder import save_run
+from vform_cli.args import key_value
 from vform_cli.errors import UsageError
 from vform_env import scenarios
 from vform_env.formation import FormationSpec
@@ -56,6 +57,16 @@ def add_parser(commands) -> None:
     )
     parser.add_argument("--start", type=_point, default=None, help="leader start X,Y (--map)")
     parser.add_argument("--goal", type=_point, default=None, help="leader goal X,Y (--map)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        type=key_value,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other env option (vform_env.EnvConfig field), e.g. the ones a model was "
+        "trained with",
+    )
     parser.add_argument("--video", action="store_true", help="also write an mp4 (ffmpeg) or gif")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -78,8 +89,14 @@ def build_env(args: argparse.Namespace):
             raise UsageError("--start/--goal go with --map")
         formation = FormationSpec() if args.robots is None else FormationSpec(args.robots)
         scenario = scenarios.get_scenario(args.scenario or "paper", args.seed, formation)
-    overrides = {"num_robots": args.robots, "noise": args.noise, "max_steps": args.steps}
-    return vform_env.parallel_env(scenario, **{k: v for k, v in overrides.items() if v is not None})
+    overrides = dict(args.overrides)
+    named = {"num_robots": args.robots, "noise": args.noise, "max_steps": args.steps}
+    for key, value in named.items():
+        if value is not None:
+            if key in overrides:
+                raise UsageError(f"{key} is given twice (a flag and --set)")
+            overrides[key] = value
+    return vform_env.parallel_env(scenario, **overrides)
 
 
 def run(args: argparse.Namespace) -> int:
