@@ -1,0 +1,45 @@
+import numpy as np
+import pytest
+
+import vform_env
+from baselines.classic import PotentialFieldConfig, PotentialFieldPolicy, RandomPolicy
+from baselines.evaluate import episode_metrics, record_episode
+
+
+def leader_infos(obstacles):
+    reference = np.zeros((6, 3))
+    reference[:, 0] = np.linspace(0.2, 0.7, 6)  # close: no command is clipped
+    return {
+        "robot_2": {
+            "pose": np.zeros(3),
+            "parent": None,
+            "reference": reference,
+            "reference_velocity": np.tile([0.5, 0.0, 0.0], (6, 1)),
+            "obstacles": np.asarray(obstacles, dtype=float).reshape(-1, 2),
+        }
+    }
+
+
+def test_obstacles_repel_and_far_ones_do_not():
+    env = vform_env.parallel_env("open")
+    policy = PotentialFieldPolicy(env)
+    free = policy.act({}, leader_infos([]))["robot_2"]
+    assert free[0] > 0 and abs(free[1]) < 1e-6
+    left = policy.act({}, leader_infos([[0.5, 0.6]]))["robot_2"]  # ahead and to the left
+    assert left[1] < -0.05 and left[0] < free[0]
+    far = policy.act({}, leader_infos([[0.0, 3.5]]))["robot_2"]  # beyond influence_radius
+    assert np.allclose(far, free)
+    with pytest.raises(ValueError, match="position_gain"):
+        PotentialFieldConfig(position_gain=-1.0)
+
+
+def test_pf_tracks_the_open_scenario_and_random_is_reproducible():
+    env = vform_env.parallel_env("open", max_steps=300)
+    metrics = episode_metrics(record_episode(env, PotentialFieldPolicy(env), seed=0))
+    assert metrics["collisions"] == 0 and metrics["mean_pos_error"] < 0.5
+    policy = RandomPolicy(env, seed=3)
+    first = policy.act({}, {agent: {} for agent in env.possible_agents})
+    policy.reset()
+    again = policy.act({}, {agent: {} for agent in env.possible_agents})
+    assert all(np.array_equal(first[a], again[a]) for a in first)
+    assert all(env.action_space(a).contains(first[a]) for a in first)

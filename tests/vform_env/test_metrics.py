@@ -1,0 +1,84 @@
+import numpy as np
+import pytest
+
+from vform_env.gridmap import GridMap
+from vform_env.metrics import (
+    episode_metrics,
+    goal_reached_step,
+    heading_error_deg,
+    position_error,
+    solver_metrics,
+)
+
+
+def test_errors_are_distance_and_signed_wrapped_heading():
+    poses = np.array([[[3.0, 4.0, np.pi - 0.1]]])
+    targets = np.array([[[0.0, 0.0, -np.pi + 0.1]]])
+    assert position_error(poses, targets)[0, 0] == pytest.approx(5.0)
+    assert heading_error_deg(poses, targets)[0, 0] == pytest.approx(-np.rad2deg(0.2))
+
+
+def test_solver_statistics_are_table_3():
+    solve = np.array([[1.0, 3.0], [2.0, 8.0], [1.0, 1.0]]) * 1e-3
+    stats = solver_metrics(solve, np.array([0.01, 0.02, 0.03]))
+    assert stats["mean_solve_s"] == pytest.approx(solve.mean())
+    assert stats["max_solve_s"] == pytest.approx(8e-3)
+    assert stats["std_solve_s"] == pytest.approx(solve.std())
+    assert stats["peak_mean_solve_s"] == pytest.approx(5e-3) and stats["peak_step"] == 1
+    assert stats["mean_cycle_s"] == pytest.approx(0.02)
+
+
+def test_goal_is_reached_only_after_the_reference_with_everyone_in_slot():
+    t = np.arange(4) * 1.0
+    poses = np.zeros((4, 2, 3))
+    targets = np.zeros((4, 2, 3))
+    poses[:, 0, 0] = [0.0, 8.0, 10.0, 10.0]
+    targets[:, 1, 0] = [0.0, 0.0, 2.0, 0.0]  # the follower is out of its slot at t = 2
+    step = goal_reached_step(poses, targets, t, 0, np.array([10.0, 0.0]), 1.5, 0.5, 0.5)
+    assert step == 3
+    assert goal_reached_step(poses, targets, t, 0, np.array([10.0, 0.0]), 5.0, 0.5, 0.5) is None
+
+
+def test_episode_metrics_collisions_and_clearance():
+    occupancy = np.zeros((10, 10), dtype=bool)
+    occupancy[5, 5] = True
+    grid = GridMap(occupancy)
+    poses = np.zeros((3, 2, 3))
+    poses[:, 0, :2] = [1.5, 1.5]
+    poses[:, 1, :2] = [[3.0, 5.5], [4.8, 5.5], [3.0, 5.5]]  # overlaps the cell at step 1
+    collisions = np.array([[0, 0], [0, 1]])
+    metrics = episode_metrics(
+        t=np.arange(3) * 0.1,
+        poses=poses,
+        targets=poses,
+        collisions=collisions,
+        grid=grid,
+        robot_radius=0.3,
+        agents=["a", "b"],
+        leader=0,
+        goal=np.array([9.0, 9.0]),
+        reference_duration=0.2,
+        goal_tolerance=0.5,
+        slot_tolerance=0.5,
+    )
+    assert metrics["collisions"] == 1 and metrics["robots"]["b"]["collisions"] == 1
+    assert metrics["robots"]["b"]["min_clearance"] == pytest.approx(0.2 - 0.3)  # overlap
+    assert metrics["robots"]["a"]["min_clearance"] == pytest.approx(np.hypot(3.5, 3.5) - 0.3)
+    assert metrics["min_clearance"] == pytest.approx(-0.1)
+    assert metrics["goal_reached"] is False and metrics["time_to_goal_s"] is None
+    assert "solver" not in metrics
+    empty = episode_metrics(
+        t=np.arange(3) * 0.1,
+        poses=poses,
+        targets=poses,
+        collisions=collisions,
+        grid=GridMap(np.zeros((10, 10), dtype=bool)),
+        robot_radius=0.3,
+        agents=["a", "b"],
+        leader=0,
+        goal=np.array([9.0, 9.0]),
+        reference_duration=0.2,
+        goal_tolerance=0.5,
+        slot_tolerance=0.5,
+    )
+    assert empty["min_clearance"] is None  # no obstacles: JSON-safe
