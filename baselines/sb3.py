@@ -25,6 +25,7 @@ same step (:meth:`vform_env.env.VFormationEnv.step`) and checks it on every step
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import traceback
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -369,9 +370,13 @@ def make_vec_env(
     processes: bool | None = None,
     info_keys: Sequence[str] = DEFAULT_INFO_KEYS,
 ) -> AgentVecEnv:
-    """The in-process adapter for one sub-env, worker processes for several (or as told)."""
+    """Worker processes when there are spare cores for them (or as told), else in-process.
+
+    A worker only pays off with a core of its own beside the learner's: on this project's
+    2-core machines in-process stepping is faster (``benchmarks/rl_throughput.py``).
+    """
     if processes is None:
-        processes = len(env_fns) > 1
+        processes = len(env_fns) > 1 and (os.cpu_count() or 1) > len(env_fns)
     if processes:
         return SubprocAgentVecEnv(env_fns, info_keys)
     return AgentVecEnv(env_fns, info_keys)

@@ -68,7 +68,7 @@ def add_parser(commands) -> None:
         choices=VEC_CHOICES,
         default="auto",
         help="sub-envs in worker processes (subproc), in this process (inproc), or "
-        "subproc when --envs > 1 (auto)",
+        "subproc only when there are more cores than sub-envs (auto)",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace DIR/model.zip")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")

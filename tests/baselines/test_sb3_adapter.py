@@ -176,7 +176,7 @@ def test_task_cycle_alternates_scenarios_reproducibly():
 
 def test_worker_processes_agree_with_in_process():
     local = make_vec_env([_open_env(), _open_env()], processes=False)
-    remote = make_vec_env([_open_env(), _open_env()])
+    remote = make_vec_env([_open_env(), _open_env()], processes=True)
     try:
         assert isinstance(remote, SubprocAgentVecEnv) and type(local) is AgentVecEnv
         first, second = _rollout(local, 11, 23), _rollout(remote, 11, 23)
@@ -194,3 +194,18 @@ def test_worker_processes_agree_with_in_process():
 def test_a_worker_that_cannot_build_its_env_reports_why():
     with pytest.raises(RuntimeError, match="unknown scenario 'atlantis'"):
         SubprocAgentVecEnv([functools.partial(vform_env.parallel_env, "atlantis")])
+
+
+def test_auto_uses_workers_only_with_spare_cores(monkeypatch):
+    import baselines.sb3 as sb3
+
+    monkeypatch.setattr(sb3.os, "cpu_count", lambda: 2)
+    two = make_vec_env([_open_env(), _open_env()])
+    assert type(two) is AgentVecEnv
+    two.close()
+    monkeypatch.setattr(sb3.os, "cpu_count", lambda: 8)
+    spare = make_vec_env([_open_env(), _open_env()])
+    try:
+        assert isinstance(spare, SubprocAgentVecEnv)
+    finally:
+        spare.close()
