@@ -5,7 +5,10 @@ from __future__ import annotations
 import argparse
 import ast
 
-__all__ = ["cap", "count", "key_value"]
+from controllers.config import SOLVERS
+from vform_cli.errors import UsageError
+
+__all__ = ["add_env_overrides", "add_solver", "cap", "check_solver", "count", "key_value"]
 
 
 def count(text: str) -> int:
@@ -35,3 +38,27 @@ def key_value(text: str) -> tuple[str, object]:
     except (ValueError, SyntaxError):
         value = raw
     return key.strip(), value
+
+
+def add_env_overrides(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``args.overrides``: EnvConfig options."""
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        type=key_value,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=help_text,
+    )
+
+
+def add_solver(parser: argparse.ArgumentParser) -> None:
+    """``--solver``: the DMPC backend."""
+    parser.add_argument("--solver", default="sqp", help="DMPC backend: " + ", ".join(SOLVERS))
+
+
+def check_solver(name: str) -> None:
+    """Raises a one-line :class:`UsageError` for an unknown DMPC backend."""
+    if name not in SOLVERS:
+        raise UsageError(f"unknown solver {name!r}; choose from {', '.join(SOLVERS)}")

@@ -15,11 +15,9 @@ from pathlib import Path
 
 from baselines.compare import compare
 from baselines.policies import POLICY_NAMES
-from vform_cli.args import count, key_value
+from vform_cli.args import add_env_overrides, add_solver, check_solver, count
 from vform_cli.errors import UsageError
 from vform_env import suites
-
-SOLVERS = ("sqp", "slsqp", "slsqp-fd")
 
 
 def add_parser(commands) -> None:
@@ -38,15 +36,10 @@ def add_parser(commands) -> None:
     parser.add_argument("--episodes", type=count, default=1, help="episodes per entry")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--max-steps", type=count, default=None, help="cap on episode length")
-    parser.add_argument("--solver", default="sqp", help="DMPC backend: " + ", ".join(SOLVERS))
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        type=key_value,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="env option for every episode (e.g. the ones a model was trained with)",
+    add_solver(parser)
+    add_env_overrides(
+        parser,
+        "env option for every episode (e.g. the ones a model was trained with)",
     )
     parser.add_argument("--no-plots", action="store_true", help="tables only")
     parser.add_argument("--overwrite", action="store_true", help="replace a comparison")
@@ -58,8 +51,7 @@ def run(args: argparse.Namespace) -> int:
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not policies:
         raise UsageError("--policies is empty")
-    if args.solver not in SOLVERS:
-        raise UsageError(f"unknown solver {args.solver!r}; choose from {', '.join(SOLVERS)}")
+    check_solver(args.solver)
     result = compare(
         args.suite,
         policies,

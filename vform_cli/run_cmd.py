@@ -14,12 +14,10 @@ import vform_env
 from baselines.evaluate import record_episode
 from baselines.policies import POLICY_NAMES, make_policy
 from baselines.run_folder import save_run
-from vform_cli.args import key_value
+from vform_cli.args import add_env_overrides, add_solver, check_solver
 from vform_cli.errors import UsageError
 from vform_env import scenarios
 from vform_env.formation import FormationSpec
-
-SOLVERS = ("sqp", "slsqp", "slsqp-fd")
 
 
 def _point(text: str) -> tuple[float, float]:
@@ -41,7 +39,7 @@ def add_parser(commands) -> None:
     parser.add_argument("--out", type=Path, required=True, help="run folder to create")
     parser.add_argument("--seed", type=int, default=0, help="scenario and noise seed")
     parser.add_argument("--robots", type=int, default=None, help="number of robots N")
-    parser.add_argument("--solver", default="sqp", help="DMPC backend: " + ", ".join(SOLVERS))
+    add_solver(parser)
     parser.add_argument(
         "--noise",
         action=argparse.BooleanOptionalAction,
@@ -57,15 +55,9 @@ def add_parser(commands) -> None:
     )
     parser.add_argument("--start", type=_point, default=None, help="leader start X,Y (--map)")
     parser.add_argument("--goal", type=_point, default=None, help="leader goal X,Y (--map)")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        type=key_value,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="any other env option (vform_env.EnvConfig field), e.g. the ones a model was "
-        "trained with",
+    add_env_overrides(
+        parser,
+        "any other env option (vform_env.EnvConfig field), e.g. the ones a model was trained with",
     )
     parser.add_argument("--video", action="store_true", help="also write an mp4 (ffmpeg) or gif")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing folder")
@@ -74,8 +66,7 @@ def add_parser(commands) -> None:
 
 
 def build_env(args: argparse.Namespace):
-    if args.solver not in SOLVERS:
-        raise UsageError(f"unknown solver {args.solver!r}; choose from {', '.join(SOLVERS)}")
+    check_solver(args.solver)
     if args.map is not None:
         if args.scenario is not None:
             raise UsageError("give either --scenario or --map, not both")

@@ -14,7 +14,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from vform_cli.args import cap, count, key_value
+from vform_cli.args import add_env_overrides, cap, count, key_value
 from vform_cli.errors import UsageError
 
 VEC_CHOICES = ("auto", "subproc", "inproc")
@@ -43,14 +43,9 @@ def add_parser(commands) -> None:
         default=500,
         help="training episode cap in control steps, or 'none' (default 500)",
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        type=key_value,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="env override (EnvConfig field), repeatable, e.g. --set collision=20",
+    add_env_overrides(
+        parser,
+        "env override (EnvConfig field), repeatable, e.g. --set collision=20",
     )
     parser.add_argument(
         "--hp",
