@@ -20,6 +20,7 @@ obstacles. A ``None`` cap keeps each entry's own episode length.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Sequence
@@ -34,8 +35,10 @@ from tqdm import tqdm
 
 import vform_env
 from baselines.evaluate import EpisodeRecord, episode_metrics, record_episode
-from baselines.policies import make_policy
+from baselines.policies import load_trained, make_policy
+from baselines.safe_output import check_writable_folder
 from vform_env import suites
+from vform_env.formation import FormationSpec
 from vform_env.plots import plot_map
 from vform_env.suites import SuiteEntry
 
@@ -120,19 +123,22 @@ def _entry_env(entry: SuiteEntry, max_steps: int | None, overrides: dict | None 
 class _Policies:
     """Builds each policy per episode, loading a saved SB3 model only once."""
 
-    def __init__(self, solver: str) -> None:
+    def __init__(self, solver: str, allow_mismatch: bool = False) -> None:
         self.solver = solver
+        self.allow_mismatch = allow_mismatch
         self._models: dict[str, object] = {}
 
-    def check(self, specs: Sequence[str], env) -> None:
-        """Fails before any episode runs: unknown names, missing or mismatched models."""
+    def check(self, specs: Sequence[str], envs: Sequence) -> None:
+        """Fails before any episode runs: unknown names, missing models, and models trained
+        under other env options than any entry's (:func:`baselines.policies.
+        check_env_options`) or with other spaces."""
         for spec in specs:
             kind, _, path = spec.partition(":")
             if kind not in _KINDS or (kind in ("ppo", "sac")) != bool(path):
-                make_policy(spec, env, solver=self.solver)  # raises the registry's message
+                make_policy(spec, envs[0], solver=self.solver)  # raises the registry's message
                 raise ValueError(f"policy {spec!r}: only ppo and sac take a :PATH")
             if kind in ("ppo", "sac"):
-                self._models[spec] = make_policy(spec, env).model
+                self._models[spec] = load_trained(spec, envs, self.allow_mismatch).model
 
     def make(self, spec: str, env, seed: int):
         kind = spec.partition(":")[0]
@@ -141,8 +147,24 @@ class _Policies:
         from baselines.sb3 import SB3Policy
 
         if spec not in self._models:
-            self._models[spec] = make_policy(spec, env).model
+            self._models[spec] = make_policy(spec, env, allow_mismatch=self.allow_mismatch).model
         return SB3Policy.bind(self._models[spec], env, kind, spec)
+
+
+def _check_replaceable(path: Path, overwrite: bool) -> None:
+    """An existing ``comparison.json`` is replaced only with ``overwrite``, and only if it
+    is one ``vform compare`` wrote (a user's file of that name is never lost)."""
+    if not path.exists():
+        return
+    if not overwrite:
+        raise FileExistsError(f"{path} exists (pass --overwrite)")
+    try:
+        content = json.loads(path.read_text(encoding="utf-8"))
+        ours = isinstance(content, dict) and {"suite", "policies", "rows"} <= content.keys()
+    except (OSError, UnicodeDecodeError, ValueError):
+        ours = False
+    if not ours:
+        raise ValueError(f"refusing to replace {path}: vform compare did not write it")
 
 
 def compare(
@@ -157,6 +179,7 @@ def compare(
     plots: bool = True,
     progress: bool = False,
     overwrite: bool = False,
+    allow_mismatch: bool = False,
 ) -> dict:
     """Runs every policy on every entry of ``suite`` and scores them alike.
 
@@ -173,13 +196,24 @@ def compare(
         command: The command line, recorded in the outputs.
         plots: Write the figures.
         progress: Show a progress bar.
-        overwrite: Replace an existing ``out/comparison.json``.
+        overwrite: Replace an existing ``out/comparison.json`` (only one that ``vform
+            compare`` wrote).
+        allow_mismatch: Let saved models drive entries built with other env options than
+            their ``train.json`` records (a warning lists the differences).
 
     Returns:
         The content of ``comparison.json``.
 
+    Everything is checked before the first episode: the policies, every saved model
+    against every entry's env, and that ``out`` can be written; ``out`` is created only
+    when the results are written.
+
     Raises:
-        ValueError: No policies, duplicate or unknown policies, bad sizes, unknown suite.
+        ValueError: No policies, duplicate or unknown policies, bad sizes, unknown suite, an
+            ``out`` that cannot be written or holds a ``comparison.json`` vform did not
+            write.
+        EnvMismatchError: A saved model was trained under other env options than an
+            entry's (and ``allow_mismatch`` is False).
         FileExistsError: ``out/comparison.json`` exists and ``overwrite`` is False.
     """
     policies = list(policies)
@@ -197,16 +231,24 @@ def compare(
         raise ValueError("the suite has no entries")
     if out is not None:
         out = Path(out)
-        if (out / "comparison.json").exists() and not overwrite:
-            raise FileExistsError(f"{out / 'comparison.json'} exists (pass --overwrite)")
-    builder = _Policies(solver)
+        check_writable_folder(out)
+        _check_replaceable(out / "comparison.json", overwrite)
     if overrides and "max_steps" in overrides:
         raise ValueError("give the episode cap as max_steps, not as an env override")
-    builder.check(policies, _entry_env(entries[0], max_steps, overrides))
+    # A suite entry is a frozen, hashed scenario built for its own V; flying another V on it
+    # would score a scenario whose map and path were sized for a formation it does not fly.
+    reshaping = sorted(set(overrides or {}) & {f.name for f in dataclasses.fields(FormationSpec)})
+    if reshaping:
+        raise ValueError(
+            f"env override(s) {', '.join(reshaping)} change the formation a frozen suite entry "
+            "was built for; compare on a suite of that formation instead"
+        )
+    envs = [_entry_env(entry, max_steps, overrides) for entry in entries]
+    builder = _Policies(solver, allow_mismatch)
+    builder.check(policies, envs)
     rows, overlays = [], []
     bar = tqdm(total=len(entries) * episodes * len(policies), disable=not progress, unit="ep")
-    for entry in entries:
-        env = _entry_env(entry, max_steps, overrides)
+    for entry, env in zip(entries, envs, strict=True):
         paths = {}
         for k in range(episodes):
             seed = entry.seed + k
@@ -226,6 +268,7 @@ def compare(
         "episodes_per_entry": episodes,
         "max_steps": max_steps,
         "env_overrides": dict(overrides or {}),
+        "allow_mismatch": bool(allow_mismatch),
         "solver": solver,
         "command": command,
         "metrics": {key: {"label": label, "better": better} for key, label, better in METRICS},

@@ -20,7 +20,54 @@ from vform_env.env import VFormationEnv
 from vform_env.gridmap import GridMap
 from vform_env.metrics import episode_metrics as _episode_metrics
 
-__all__ = ["EpisodeRecord", "Policy", "episode_metrics", "record_episode"]
+__all__ = ["EpisodeRecord", "Policy", "RunFormatError", "episode_metrics", "record_episode"]
+
+
+class RunFormatError(ValueError):
+    """A record (or the ``run.npz`` it was read from) that is not a valid episode: the
+    message names the file, where known, and what is wrong."""
+
+
+def _array(name: str, value: Any, shape: tuple[int, ...], kind: str = "real") -> np.ndarray:
+    """``value`` as an array of ``shape`` (``-1``: any length) and ``kind`` (``real``:
+    integer or float, ``int``: integer or bool)."""
+    array = np.asarray(value)
+    allowed = "biu" if kind == "int" else "biuf"
+    if array.dtype.kind not in allowed:
+        what = "integers" if kind == "int" else "real numbers"
+        raise RunFormatError(f"{name} must hold {what}, got dtype {array.dtype}")
+    if array.ndim != len(shape) or any(
+        want not in (-1, got) for want, got in zip(shape, array.shape, strict=True)
+    ):
+        dims = ["*" if d == -1 else str(d) for d in shape]
+        expected = "(" + ", ".join(dims) + ("," if len(dims) == 1 else "") + ")"
+        raise RunFormatError(f"{name} has shape {array.shape}, expected {expected}")
+    return array
+
+
+def _finite(name: str, array: np.ndarray) -> None:
+    bad = ~np.isfinite(array)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise RunFormatError(f"{name} is not finite at index {where} ({array[where]})")
+
+
+def _non_negative(name: str, array: np.ndarray) -> None:
+    if array.size and array.min() < 0:
+        where = tuple(int(i) for i in np.argwhere(array < 0)[0])
+        raise RunFormatError(f"{name} is negative at index {where} ({array[where]})")
+
+
+def _scalar(name: str, value: Any, kind: type) -> Any:
+    array = np.asarray(value)
+    if array.shape != () or array.dtype.kind not in {bool: "b", int: "iu"}.get(kind, "iuf"):
+        got = (
+            f"{array.item()!r} ({array.dtype})"
+            if array.shape == ()
+            else f"an array of shape {array.shape}"
+        )
+        raise RunFormatError(f"{name} must be a single {kind.__name__}, got {got}")
+    return kind(array)
 
 
 class Policy(Protocol):
@@ -87,6 +134,57 @@ class EpisodeRecord:
     terminated: bool
     meta: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        """Checks shapes, dtypes and the values metrics rely on (linear in the record's size,
+        a small fraction of a step's cost); raises :class:`RunFormatError`."""
+        t = _array("t", self.t, (-1,))
+        if len(t) < 1:
+            raise RunFormatError("t is empty (a record holds at least the start time)")
+        _finite("t", t)
+        steps = np.diff(t)
+        if steps.size and steps.min() <= 0:
+            k = int(np.argmax(steps <= 0))
+            raise RunFormatError(
+                f"t is not increasing: t[{k + 1}] = {t[k + 1]} after t[{k}] = {t[k]}"
+            )
+        if isinstance(self.agents, str | bytes) or not all(isinstance(a, str) for a in self.agents):
+            raise RunFormatError(f"agents must be a list of names, got {self.agents!r}")
+        n, T = len(self.agents), len(t) - 1
+        if n < 1 or len(set(self.agents)) != n:
+            raise RunFormatError(f"agents must be distinct names, at least one: {self.agents}")
+        for name in ("poses", "measured", "targets"):
+            _finite(name, _array(name, getattr(self, name), (T + 1, n, 3)))
+        _finite("reference", _array("reference", self.reference, (T + 1, 3)))
+        _finite("commands", _array("commands", self.commands, (T, n, 3)))
+        _non_negative("collisions", _array("collisions", self.collisions, (T, n), "int"))
+        _array("rewards", self.rewards, (T, n))  # no metric reads them
+        _non_negative("iterations", _array("iterations", self.iterations, (T, n), "int"))
+        for name in ("act_time", "cycle_time"):
+            array = _array(name, getattr(self, name), (T,))
+            _finite(name, array)
+            _non_negative(name, array)
+        solve = _array("solve_time", self.solve_time, (T, n))
+        # All NaN: a policy without a solver (record_episode's convention); else all real.
+        if not np.isnan(solve).all():
+            _finite("solve_time", solve)
+            _non_negative("solve_time", solve)
+        for name in ("layer", "branch"):
+            _array(name, getattr(self, name), (n,), "int")
+        _finite("goal", _array("goal", self.goal, (2,)))
+        if not isinstance(self.grid, GridMap):
+            raise RunFormatError(f"grid must be a GridMap, got {type(self.grid).__name__}")
+        for name in ("robot_radius", "goal_tolerance", "slot_tolerance"):
+            value = _scalar(name, getattr(self, name), float)
+            if not (np.isfinite(value) and value > 0):
+                raise RunFormatError(f"{name} must be a finite number > 0, got {value}")
+        duration = _scalar("reference_duration", self.reference_duration, float)
+        if not (np.isfinite(duration) and duration >= 0):
+            raise RunFormatError(f"reference_duration must be finite and >= 0, got {duration}")
+        leader = _scalar("leader", self.leader, int)
+        if not 0 <= leader < n:
+            raise RunFormatError(f"leader must be an index in [0, {n - 1}], got {leader}")
+        _scalar("terminated", self.terminated, bool)
+
     def arrays(self) -> dict[str, np.ndarray]:
         """Everything as named arrays (the layout of ``run.npz``)."""
         out = {}
@@ -103,31 +201,52 @@ class EpisodeRecord:
         return out
 
     @classmethod
+    def array_names(cls) -> frozenset[str]:
+        """The names :meth:`arrays` writes (the arrays of ``run.npz`` but ``extra_obstacles``)."""
+        return frozenset({f.name for f in fields(cls)} - {"meta"} | {"resolution", "origin"})
+
+    @classmethod
     def from_arrays(cls, data: dict[str, np.ndarray], meta: dict | None = None) -> EpisodeRecord:
-        """Inverse of :meth:`arrays`."""
+        """Inverse of :meth:`arrays`.
+
+        Raises:
+            RunFormatError: A missing array, or one of the wrong shape, type or values.
+        """
+        missing = sorted(cls.array_names() - set(data))
+        if missing:
+            raise RunFormatError(f"missing array(s) {', '.join(map(repr, missing))}")
         values = {}
         for f in fields(cls):
             if f.name == "grid":
-                values["grid"] = GridMap(
-                    np.asarray(data["grid"], dtype=bool),
-                    float(data["resolution"]),
-                    tuple(np.asarray(data["origin"], dtype=float)),
-                )
+                origin = _array("origin", data["origin"], (2,))
+                resolution = _scalar("resolution", data["resolution"], float)
+                try:  # GridMap checks its own arrays
+                    values["grid"] = GridMap(
+                        data["grid"], resolution, (float(origin[0]), float(origin[1]))
+                    )
+                except ValueError as exc:
+                    raise RunFormatError(f"grid: {exc}") from None
             elif f.name == "meta":
                 values["meta"] = dict(meta or {})
             elif f.name == "agents":
-                values["agents"] = [str(a) for a in data["agents"]]
+                agents = np.asarray(data["agents"])
+                if agents.ndim != 1 or agents.dtype.kind not in "US":
+                    raise RunFormatError(
+                        f"agents must be a list of names, got dtype {agents.dtype} "
+                        f"with shape {agents.shape}"
+                    )
+                values["agents"] = [str(a) for a in agents]
             elif f.name in (
                 "robot_radius",
                 "reference_duration",
                 "goal_tolerance",
                 "slot_tolerance",
             ):
-                values[f.name] = float(data[f.name])
+                values[f.name] = _scalar(f.name, data[f.name], float)
             elif f.name == "leader":
-                values["leader"] = int(data["leader"])
+                values["leader"] = _scalar("leader", data["leader"], int)
             elif f.name == "terminated":
-                values["terminated"] = bool(data["terminated"])
+                values["terminated"] = _scalar("terminated", data["terminated"], bool)
             else:
                 values[f.name] = np.asarray(data[f.name])
         return cls(**values)
@@ -160,28 +279,31 @@ def record_episode(
     bar = None
     if progress:
         bar = tqdm(total=env.max_steps, desc=description or "episode", unit="step")
-    while env.agents:
-        start = time.perf_counter()
-        actions = policy.act(observations, infos)
-        elapsed = time.perf_counter() - start
-        observations, reward, terminations, _, infos = env.step(actions)
-        report = getattr(policy, "last_report", None)
-        commands.append(env.commands)
-        collisions.append([infos[a]["collisions"] for a in env.possible_agents])
-        rewards.append([reward[a] for a in env.possible_agents])
-        act_time.append(elapsed)
-        solve_time.append(np.full(n, np.nan) if report is None else report.solve_time)
-        iterations.append(np.zeros(n, dtype=np.int64) if report is None else report.iterations)
-        cycle_time.append(elapsed if report is None else report.cycle_time)
-        poses.append(env.true_poses)
-        measured.append(env.measured_poses)
-        targets.append(env.targets)
-        reference.append(env.reference.sample(env.time))
-        terminated = any(terminations.values())
+    try:
+        while env.agents:
+            start = time.perf_counter()
+            actions = policy.act(observations, infos)
+            elapsed = time.perf_counter() - start
+            observations, reward, terminations, _, infos = env.step(actions)
+            report = getattr(policy, "last_report", None)
+            commands.append(env.commands)
+            collisions.append([infos[a]["collisions"] for a in env.possible_agents])
+            rewards.append([reward[a] for a in env.possible_agents])
+            act_time.append(elapsed)
+            solve_time.append(np.full(n, np.nan) if report is None else report.solve_time)
+            iterations.append(np.zeros(n, dtype=np.int64) if report is None else report.iterations)
+            cycle_time.append(elapsed if report is None else report.cycle_time)
+            poses.append(env.true_poses)
+            measured.append(env.measured_poses)
+            targets.append(env.targets)
+            reference.append(env.reference.sample(env.time))
+            terminated = any(terminations.values())
+            if bar is not None:
+                bar.update(1)
+    finally:
+        # Closed on an interrupt too: the bar's last line must come before the error's.
         if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+            bar.close()
     fallbacks = getattr(getattr(policy, "stats", None), "fallbacks", None)
     meta = {
         "scenario": env.scenario.name,

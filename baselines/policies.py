@@ -1,28 +1,245 @@
 """Policies by name, as the command line spells them: ``dmpc``, ``pf``, ``random``,
-``ppo:PATH``, ``sac:PATH``."""
+``ppo:PATH``, ``sac:PATH``; and the check that a trained model meets the env it was
+trained for.
+
+A model trained by ``vform train`` has a ``train.json`` beside it (or, for a checkpoint in
+``DIR/checkpoints/``, in ``DIR``) whose ``env_options`` are every
+:class:`vform_env.EnvConfig` field of its training envs, as resolved (the scenario's robot
+count, spacing, leader and noise filled in). :func:`make_policy` refuses to drive an env
+whose options differ, with one line that lists every difference (``field: trained vs
+now``), unless ``allow_mismatch=True``. Fields that change neither what the model observes
+nor what its commands do are not compared (:data:`UNCOMPARED_OPTIONS`): episode length,
+termination tolerances, reward weights and the info-only settings, so the same model can be
+scored under any episode cap or reward weights. Where the provenance is unknown — no
+``train.json``, or one written before ``env_options`` were recorded, which holds only the
+overrides given then — what is known is still compared and a :class:`ProvenanceWarning`
+(on stderr, once per model) says the rest could not be checked.
+"""
 
 from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 from baselines.classic import PotentialFieldPolicy, RandomPolicy
 from controllers.config import DMPCConfig
 from controllers.policy import DMPCPolicy
+from vform_env.config import EnvConfig
 
-__all__ = ["POLICY_NAMES", "make_policy"]
+__all__ = [
+    "POLICY_NAMES",
+    "UNCOMPARED_OPTIONS",
+    "EnvMismatchError",
+    "ProvenanceWarning",
+    "check_env_options",
+    "env_options",
+    "load_trained",
+    "make_policy",
+    "model_file",
+    "training_summary",
+    "warn_provenance",
+]
 
 POLICY_NAMES = ("dmpc", "pf", "random", "ppo:PATH", "sac:PATH")
 
+# EnvConfig fields a feed-forward policy is indifferent to: they shape episode length,
+# termination, the reward, or only infos (which SB3Policy never reads). local_radius is
+# compared: the obstacle cells of an observation are drawn from that search.
+UNCOMPARED_OPTIONS = frozenset(
+    {
+        "max_steps",
+        "extra_time",
+        "goal_tolerance",
+        "slot_tolerance",
+        "formation",
+        "consensus",
+        "obstacle",
+        "effort",
+        "collision",
+        "barrier_inner",
+        "barrier_outer",
+        "local_obstacles",
+        "reference_horizon",
+        "sensing_radius",
+    }
+)
 
-def make_policy(spec: str, env, solver: str = "sqp", seed: int = 0):
+
+class EnvMismatchError(ValueError):
+    """A trained model asked to drive an env built with other options than its training's."""
+
+
+class ProvenanceWarning(UserWarning):
+    """A model's training env options are unknown (in part), so they could not be checked."""
+
+
+def env_options(env) -> dict[str, Any] | None:
+    """Every :class:`vform_env.EnvConfig` field of ``env`` as it is in effect: the fields
+    left to the scenario (robot count, spacing, branch angle, leader, noise) and the episode
+    cap are replaced by their resolved values. ``None`` for an env that is not a vform env.
+    """
+    base = getattr(env, "unwrapped", env)
+    config, spec = getattr(base, "config", None), getattr(base, "formation_spec", None)
+    if not isinstance(config, EnvConfig) or spec is None:
+        return None
+    options = {name: getattr(config, name) for name in EnvConfig.field_names()}
+    options.update(
+        num_robots=int(spec.num_robots),
+        spacing=float(spec.spacing),
+        half_angle_deg=float(spec.half_angle_deg),
+        leader_index=int(spec.leader),
+        noise=bool(base.noise),
+        max_steps=int(base.max_steps),
+    )
+    return options
+
+
+def model_file(path: str | Path) -> Path:
+    """The model file ``path`` names: itself, or ``model.zip`` in a training folder."""
+    path = Path(path)
+    return path / "model.zip" if path.is_dir() else path
+
+
+def training_summary(model: str | Path) -> tuple[Path | None, dict | None]:
+    """``(path, content)`` of the ``train.json`` of the model file ``model``: beside it, or
+    one folder up for a checkpoint in ``checkpoints/``; ``(None, None)`` when there is none.
+
+    Raises:
+        ValueError: The ``train.json`` is not a JSON object.
+    """
+    model = Path(model)
+    candidates = [model.parent / "train.json"]
+    if model.parent.name == "checkpoints":
+        candidates.append(model.parent.parent / "train.json")
+    for path in candidates:
+        if path.is_file():
+            try:
+                summary = json.loads(path.read_text(encoding="utf-8"))
+            except (OSError, UnicodeDecodeError, ValueError) as exc:
+                raise ValueError(f"{path}: not a readable train.json ({exc})") from None
+            if not isinstance(summary, dict):
+                raise ValueError(f"{path}: not a train.json (a JSON object expected)")
+            return path, summary
+    return None, None
+
+
+def _matches(trained: Any, now: Any) -> bool:
+    # A list records a field that differed between a suite's training scenarios.
+    return now in trained if isinstance(trained, list) else now == trained
+
+
+def check_env_options(spec: str, model: str | Path, env, allow_mismatch: bool = False) -> list[str]:
+    """Refuses to let the model file ``model`` drive ``env`` when its training options differ.
+
+    Args:
+        spec: The policy's name, for the messages (e.g. ``ppo:runs/ppo/model.zip``).
+        model: The model file.
+        env: The env it would drive.
+        allow_mismatch: Return the differences as a warning instead of raising.
+
+    Returns:
+        The warnings to give (:func:`warn_provenance`): differences allowed, or what could
+        not be checked.
+
+    Raises:
+        EnvMismatchError: A compared option differs (the message lists each one).
+        ValueError: The ``train.json`` found is unreadable.
+    """
+    summary_path, summary = training_summary(model)
+    now = env_options(env)
+    if now is None:
+        return [f"{spec}: the env is not a vform env, its options were not checked"]
+    recorded = None if summary is None else summary.get("env_options")
+    complete = isinstance(recorded, dict)
+    if not complete:
+        # An older train.json knows only the overrides given at training.
+        recorded = {} if summary is None else summary.get("env_overrides") or {}
+        if not isinstance(recorded, dict):
+            raise ValueError(f"{summary_path}: env_overrides is not an object")
+    differences = [
+        f"{name}: {recorded[name]!r} trained vs {now[name]!r} now"
+        for name in EnvConfig.field_names()
+        if name in recorded
+        and name not in UNCOMPARED_OPTIONS
+        and not _matches(recorded[name], now[name])
+    ]
+    if differences and not allow_mismatch:
+        raise EnvMismatchError(
+            f"{spec} was trained under other env options ({summary_path}): "
+            + "; ".join(differences)
+            + " (build the env with the training's options, or pass --allow-mismatch)"
+        )
+    messages = []
+    if differences:
+        messages.append(f"{spec}: driving an env unlike its training's: " + "; ".join(differences))
+    if summary is None:
+        messages.append(
+            f"{spec}: no train.json beside the model, so the env options it was trained "
+            "under are unknown and were not checked"
+        )
+    elif not complete:
+        messages.append(
+            f"{spec}: {summary_path} predates env_options; only the overrides it records "
+            "were checked"
+        )
+    return messages
+
+
+def warn_provenance(messages: list[str]) -> None:
+    """Gives each message of :func:`check_env_options` as a :class:`ProvenanceWarning`;
+    Python's default filter shows a message once per place it is warned from."""
+    for message in messages:
+        warnings.warn(message, ProvenanceWarning, stacklevel=4)
+
+
+def load_trained(spec: str, envs: Sequence, allow_mismatch: bool = False):
+    """The saved model ``spec`` (``ppo:PATH`` / ``sac:PATH``) as a policy for ``envs[0]``,
+    after checking it against every env of ``envs`` (options, then spaces); each warning is
+    given once however many envs share it.
+
+    Raises:
+        FileNotFoundError: No model at ``PATH``.
+        EnvMismatchError: The model's training env options differ from an env's.
+        ValueError: Not a loadable model, or its spaces differ from an env's.
+    """
+    from baselines.sb3 import SB3Policy  # the `rl` extra: torch is imported only here
+
+    kind, _, path = spec.partition(":")
+    model = model_file(path)
+    if not model.is_file():
+        raise FileNotFoundError(f"{kind} model {model} not found")
+    # Before loading: a mismatch explains itself better than the space check would.
+    messages: list[str] = []
+    for env in envs:
+        for message in check_env_options(spec, model, env, allow_mismatch):
+            if message not in messages:
+                messages.append(message)
+    policy = SB3Policy.load(kind, model, envs[0])
+    for env in envs[1:]:
+        SB3Policy.bind(policy.model, env, kind, spec)
+    warn_provenance(messages)
+    return policy
+
+
+def make_policy(spec: str, env, solver: str = "sqp", seed: int = 0, allow_mismatch: bool = False):
     """Builds the policy ``spec`` for ``env``.
 
     Args:
-        spec: ``dmpc``, ``pf``, ``random``, or ``ppo:PATH`` / ``sac:PATH`` (a saved model).
+        spec: ``dmpc``, ``pf``, ``random``, or ``ppo:PATH`` / ``sac:PATH`` (a saved model, or
+            a training folder holding ``model.zip``).
         env: The env it will drive.
         solver: DMPC backend: ``sqp``, ``slsqp`` or ``slsqp-fd``.
         seed: Seed of the random policy.
+        allow_mismatch: Let a saved model drive an env built with other options than its
+            ``train.json`` records (see :func:`check_env_options`); a warning lists them.
 
     Raises:
         ValueError: Unknown policy or solver (the message lists the valid ones).
+        EnvMismatchError: A saved model's training env options differ from ``env``'s.
+        FileNotFoundError: No saved model at ``PATH``.
     """
     kind, _, path = spec.partition(":")
     if path and kind in ("dmpc", "pf", "random"):
@@ -36,7 +253,5 @@ def make_policy(spec: str, env, solver: str = "sqp", seed: int = 0):
     if kind in ("ppo", "sac"):
         if not path:
             raise ValueError(f"policy {spec!r}: give the saved model as {kind}:PATH")
-        from baselines.sb3 import SB3Policy  # the `rl` extra: torch is imported only here
-
-        return SB3Policy.load(kind, path, env)
+        return load_trained(spec, [env], allow_mismatch)
     raise ValueError(f"unknown policy {spec!r}; choose from {', '.join(POLICY_NAMES)}")

@@ -1,29 +1,44 @@
 """A run folder: ``run.npz``, ``metrics.json``, the paper's tables, and the figures.
 
 :func:`save_run` writes a recorded episode; :func:`write_report` (``vform report``)
-recomputes ``metrics.json`` and the tables from ``run.npz`` alone. A folder is assembled
-under a temporary name and renamed only when complete, so a failed run never leaves a
-folder that looks finished.
+recomputes ``metrics.json`` and the tables from ``run.npz`` alone, and :func:`load_run`
+refuses a ``run.npz`` that is not a valid episode (:class:`RunFormatError`, naming the file
+and the fault). A folder is assembled under a hidden temporary name and swapped in only
+when complete, so a failed run never leaves a folder that looks finished, and only a vform
+run folder is ever replaced (:mod:`baselines.safe_output`). ``meta.json`` carries the marker
+``"vform_run_folder": 1`` that says so.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
-from baselines.evaluate import EpisodeRecord, episode_metrics
+from baselines.evaluate import EpisodeRecord, RunFormatError, episode_metrics
+from baselines.safe_output import (
+    MARKER_KEY,
+    MARKER_VERSION,
+    check_output_folder,
+    clean_stale,
+    staging_folder,
+    swap_in,
+)
 from vform_env.metrics import heading_error_deg, position_error
 from vform_env.plots import plot_errors, plot_trajectories
-from vform_env.render import Renderer
+from vform_env.render import Renderer, write_video
 
-__all__ = ["PAPER_TABLE2", "PAPER_TABLE3", "load_run", "save_run", "write_report"]
+__all__ = [
+    "PAPER_TABLE2",
+    "PAPER_TABLE3",
+    "RunFormatError",
+    "load_run",
+    "save_run",
+    "write_report",
+]
 
 # The paper's Table 2 (leader, then F1..F4) and Table 3, for side-by-side reading.
 PAPER_TABLE2 = {
@@ -156,45 +171,17 @@ def _write_figures(folder: Path, record: EpisodeRecord, extra_obstacles=()) -> N
     )
 
 
-def _write_video(folder: Path, record: EpisodeRecord, every: int = 5) -> Path:
-    """``animation.mp4`` when ffmpeg is on the PATH, else ``animation.gif`` (every 5th step)."""
+def _frames(record: EpisodeRecord, every: int) -> Iterator[np.ndarray]:
+    # Rendered one at a time as the encoder asks: a long run never sits in memory as video.
     renderer = Renderer(record.grid, record.reference[:, :2], max_pixels=600)
-    frames = [
-        renderer.frame(record.poses[k], record.targets[k], record.robot_radius)
-        for k in range(0, len(record.poses), every)
-    ]
-    ffmpeg = shutil.which("ffmpeg")
-    if ffmpeg is None:
-        path = folder / "animation.gif"
-        images = [Image.fromarray(frame) for frame in frames]
-        images[0].save(path, save_all=True, append_images=images[1:], duration=50, loop=0)
-        return path
-    path = folder / "animation.mp4"
-    height, width = frames[0].shape[:2]
-    command = [
-        ffmpeg,
-        "-loglevel",
-        "error",
-        "-y",
-        "-f",
-        "rawvideo",
-        "-pix_fmt",
-        "rgb24",
-        "-s",
-        f"{width}x{height}",
-        "-r",
-        "20",
-        "-i",
-        "-",
-        # H.264 needs even dimensions; pad by at most one pixel.
-        "-vf",
-        "pad=ceil(iw/2)*2:ceil(ih/2)*2",
-        "-pix_fmt",
-        "yuv420p",
-        str(path),
-    ]
-    subprocess.run(command, input=np.stack(frames).tobytes(), check=True)
-    return path
+    for k in range(0, len(record.poses), every):
+        yield renderer.frame(record.poses[k], record.targets[k], record.robot_radius)
+
+
+def _write_video(folder: Path, record: EpisodeRecord, every: int = 5) -> Path:
+    """``animation.mp4`` when ffmpeg is on the PATH, else ``animation.gif`` (every 5th step,
+    20 frames per second: ten times real time), streamed frame by frame."""
+    return write_video(_frames(record, every), folder / "animation", fps=20)
 
 
 def save_run(
@@ -206,44 +193,86 @@ def save_run(
 ) -> dict:
     """Writes a complete run folder at ``out`` and returns its metrics.
 
+    ``out`` is checked first (:func:`baselines.safe_output.check_output_folder`): with
+    ``overwrite`` only a vform run folder is replaced, by a swap. What killed runs left in
+    the same parent is cleaned up first (:func:`baselines.safe_output.clean_stale`).
+
     Raises:
         FileExistsError: ``out`` exists and ``overwrite`` is False.
+        OutputFolderError: ``out`` may not be written or replaced (the message says why).
     """
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out} already exists (pass --overwrite to replace it)")
+    out = check_output_folder(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    clean_stale(out.parent)
+    staging = staging_folder(out)
     try:
         arrays = record.arrays()
         arrays["extra_obstacles"] = np.asarray(extra_obstacles, dtype=np.int64).reshape(-1, 4)
         np.savez_compressed(staging / "run.npz", **arrays)
-        (staging / "meta.json").write_text(json.dumps(record.meta, indent=2) + "\n")
+        meta = {MARKER_KEY: MARKER_VERSION, **record.meta}
+        (staging / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
         metrics = _write_tables(staging, record)
         _write_figures(staging, record, extra_obstacles)
         if video:
             _write_video(staging, record)
         staging.chmod(0o755)  # mkdtemp makes it private; a run folder is meant to be shared
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(staging, out)
+        swap_in(staging, out, overwrite)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return metrics
 
 
+def _read_meta(path: Path) -> dict:
+    if not path.is_file():
+        return {}
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RunFormatError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise RunFormatError(f"{path}: expected a JSON object, got {type(meta).__name__}")
+    meta.pop(MARKER_KEY, None)  # the folder's marker, not a fact about the episode
+    return meta
+
+
 def load_run(folder: Path) -> tuple[EpisodeRecord, np.ndarray]:
-    """The record and extra obstacles saved in ``folder/run.npz``."""
+    """The record and extra obstacles saved in ``folder/run.npz``.
+
+    Raises:
+        FileNotFoundError: No ``run.npz`` in ``folder``.
+        RunFormatError: ``run.npz`` (or ``meta.json``) is unreadable, truncated or corrupt,
+            misses an array, or holds one of the wrong shape or values; the message names
+            the file and the fault.
+    """
     folder = Path(folder)
     path = folder / "run.npz"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: not a run folder")
-    meta_path = folder / "meta.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    with np.load(path, allow_pickle=False) as data:
-        arrays = dict(data)
-    return EpisodeRecord.from_arrays(arrays, meta), arrays["extra_obstacles"]
+    meta = _read_meta(folder / "meta.json")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {key: data[key] for key in data.files}
+    except Exception as exc:
+        # A damaged archive fails in zipfile, zlib or numpy's header parser with many
+        # exception types (BadZipFile, zlib.error, EOFError, ValueError, OSError from a seek
+        # to a corrupt offset, NotImplementedError, TokenError, ...): all are this file's fault.
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise RunFormatError(f"{path}: not a readable run.npz ({reason})") from None
+    try:
+        missing = sorted((EpisodeRecord.array_names() | {"extra_obstacles"}) - set(arrays))
+        if missing:
+            raise RunFormatError(f"missing array(s) {', '.join(map(repr, missing))}")
+        record = EpisodeRecord.from_arrays(arrays, meta)
+        extra = np.asarray(arrays["extra_obstacles"])
+        if extra.ndim != 2 or extra.shape[1] != 4 or extra.dtype.kind not in "iu":
+            raise RunFormatError(
+                f"extra_obstacles must be integer rows (row0, col0, row1, col1), got dtype "
+                f"{extra.dtype} with shape {extra.shape}"
+            )
+    except RunFormatError as exc:
+        raise RunFormatError(f"{path}: {exc}") from None
+    return record, extra
 
 
 def write_report(folder: Path, figures: bool = True) -> dict:

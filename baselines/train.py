@@ -6,8 +6,11 @@ control step; an env step of N robots is N of them), and leaves in ``out_dir``:
 
 * ``model.zip`` — the trained model (``vform compare --policies ppo:DIR/model.zip``);
 * ``train.json`` — algorithm, scenario or suite (with content hashes), timesteps, seed,
-  wall time, env overrides, hyperparameters, library versions (after a resume, the earlier
-  run's summary is kept under ``previous``);
+  wall time, env overrides, ``env_options`` (every :class:`vform_env.EnvConfig` field of the
+  training envs as resolved, a list where a suite's scenarios differ: what
+  :func:`baselines.policies.make_policy` checks an evaluation env against),
+  hyperparameters, torch threads, library versions (after a resume, the earlier run's
+  summary is kept under ``previous``);
 * ``tb/`` — TensorBoard logs (``tensorboard --logdir DIR/tb``);
 * ``checkpoints/`` — periodic checkpoints (:class:`~stable_baselines3.common.callbacks.
   CheckpointCallback`; SAC's also keep the replay buffer) to resume from.
@@ -21,6 +24,12 @@ estimate of the return's standard deviation (``VecNormalize``, rewards only), si
 leader that lags behind its reference costs the squared lag every step and the raw values
 span five orders of magnitude. With a suite, each sub-env cycles through the
 suite's scenarios, one episode each, sub-env ``k`` starting at entry ``k``.
+
+Everything is checked before the first worker starts or ``out_dir`` is created: the
+hyperparameters (:mod:`baselines.hyperparameters`), the env options against every
+training scenario, that ``out_dir`` can be written, and, with ``resume``, that no
+hyperparameter given differs from the checkpoint's (a resumed run keeps them). A failed
+check leaves nothing behind.
 """
 
 from __future__ import annotations
@@ -44,49 +53,37 @@ from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 from tqdm import tqdm
 
 import vform_env
+from baselines.hyperparameters import (
+    check_hyperparameters,
+    check_resume_hyperparameters,
+    check_rollout,
+    default_hyperparameters,
+)
+from baselines.policies import env_options
+from baselines.safe_output import check_writable_folder
 from baselines.sb3 import ALGORITHMS, make_vec_env
 from vform_env import scenarios, suites
 from vform_env.suites import SuiteEntry
 
-__all__ = ["DEFAULT_MAX_STEPS", "TaskCycle", "TrainResult", "default_hyperparameters", "train"]
+__all__ = [
+    "DEFAULT_MAX_STEPS",
+    "DEFAULT_TORCH_THREADS",
+    "TaskCycle",
+    "TrainResult",
+    "check_hyperparameters",
+    "default_hyperparameters",
+    "train",
+]
 
 DEFAULT_MAX_STEPS = 500
+# The learner's intra-op threads. Its 64x64 nets gain ~3 % from a second thread (one PPO
+# update, 2 sub-envs: 0.20 s vs 0.195 s on the 2-core machine), but a thread on a busy core
+# stalls every op: with torch's default count and one core taken, in-process PPO ran at
+# 247 transitions/s against 4,926 with one thread; `vform train --vec inproc` on 2 cores
+# at a load average of 4-5, 10k transitions: 1,360-3,570/s with 1 thread, 180-340/s with 2.
+# The other cores are the env workers'.
+DEFAULT_TORCH_THREADS = 1
 _CHECKPOINT = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip$")
-
-
-def default_hyperparameters(algo: str) -> dict[str, Any]:
-    """The defaults :func:`train` uses (small nets: CPU training, 44-float observations).
-
-    PPO starts with a narrow exploration noise (``log_std_init=-1``, std 0.37) because a
-    unit-std Gaussian over a box of half-width 1 mostly saturates the commands, and learns
-    at ``1e-3``: on ``open`` (2 sub-envs, 500-step episodes) its mean episode return after
-    300k transitions was -160, against -2050 with SB3's ``3e-4``.
-    """
-    if algo == "ppo":
-        return {
-            "n_steps": 256,
-            "batch_size": 256,
-            "n_epochs": 10,
-            "learning_rate": 1e-3,
-            "gamma": 0.99,
-            "gae_lambda": 0.95,
-            "clip_range": 0.2,
-            "ent_coef": 0.0,
-            "policy_kwargs": {"net_arch": [64, 64], "log_std_init": -1.0},
-        }
-    if algo == "sac":
-        return {
-            "buffer_size": 200_000,
-            "learning_starts": 2_000,
-            "batch_size": 256,
-            "learning_rate": 3e-4,
-            "gamma": 0.99,
-            "tau": 0.005,
-            "train_freq": 1,
-            "gradient_steps": 1,
-            "policy_kwargs": {"net_arch": [64, 64]},
-        }
-    raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
 
 
 class TaskCycle(ParallelEnv):
@@ -265,6 +262,47 @@ def _versions() -> dict[str, str]:
     }
 
 
+def _training_options(
+    tasks: Sequence[SuiteEntry], overrides: dict, max_steps: int | None
+) -> dict[str, Any]:
+    """The resolved env options of the training tasks (:func:`~baselines.policies.
+    env_options`), a list of the values where tasks differ. Building each task's env here
+    also fails on a scenario the overrides cannot be flown on before any worker starts."""
+    per_task = []
+    for task in tasks:
+        env = EnvFactory((task,), overrides, max_steps)()
+        per_task.append(env_options(env))
+        env.close()
+    robots = sorted({options["num_robots"] for options in per_task})
+    if len(robots) > 1:
+        raise ValueError(
+            f"the training scenarios fly V's of {robots} robots: one shared policy needs the "
+            "same number in every one (set num_robots)"
+        )
+    merged = {}
+    for name in per_task[0]:
+        values = []
+        for options in per_task:
+            if options[name] not in values:
+                values.append(options[name])
+        merged[name] = values[0] if len(values) == 1 else values
+    return merged
+
+
+def _load_checkpoint(cls, resume: Path, env, algo: str, tb: str, verbose: int):
+    statistics = _beside(resume, "vecnormalize")
+    if statistics is not None:
+        env = VecNormalize.load(str(statistics), env.venv)
+    try:
+        model = cls.load(resume, env=env, device="cpu", tensorboard_log=tb, verbose=verbose)
+    except Exception as exc:
+        raise ValueError(f"{resume} is not a loadable {algo.upper()} checkpoint ({exc})") from None
+    buffer = _beside(resume, "replay_buffer")
+    if buffer is not None and hasattr(model, "load_replay_buffer"):
+        model.load_replay_buffer(buffer)
+    return model, env
+
+
 def train(
     algo: str,
     scenario_or_suite: str,
@@ -279,6 +317,7 @@ def train(
     hyperparameters: dict | None = None,
     checkpoint_every: int = 50_000,
     processes: bool | None = None,
+    torch_threads: int | None = None,
     progress: bool = True,
     overwrite: bool = False,
     command: str | None = None,
@@ -294,46 +333,70 @@ def train(
             the checkpoint's count up to this total.
         seed: Seed of the model, the sub-envs' first resets (sub-env ``k``: ``seed + k``)
             and a single scenario's build.
-        out_dir: Folder for ``model.zip``, ``train.json``, ``tb/``, ``checkpoints/``.
+        out_dir: Folder for ``model.zip``, ``train.json``, ``tb/``, ``checkpoints/``;
+            created only once every check has passed.
         n_envs: Sub-envs (each contributes one slot per robot).
         resume: A checkpoint (or model) ``.zip`` to continue from; the run keeps that model's
-            hyperparameters and reward statistics, and a SAC checkpoint's replay buffer.
+            hyperparameters (a ``hyperparameters`` entry that differs from them is an
+            error), its reward statistics, and a SAC checkpoint's replay buffer.
         max_steps: Training episode cap in control steps (``None``: whole scenarios).
         overrides: Other :class:`vform_env.EnvConfig` overrides (e.g. reward weights).
-        hyperparameters: Updates to :func:`default_hyperparameters`.
+        hyperparameters: Updates to :func:`default_hyperparameters`, checked by
+            :func:`~baselines.hyperparameters.check_hyperparameters`.
         checkpoint_every: Agent transitions between checkpoints.
-        processes: Sub-envs in worker processes; default: when ``n_envs > 1``.
+        processes: Sub-envs in worker processes; default: when ``n_envs > 1`` and there are
+            more cores than sub-envs.
+        torch_threads: torch's intra-op threads, set for this process with
+            ``torch.set_num_threads`` when training starts (and left so);
+            ``None``: :data:`DEFAULT_TORCH_THREADS`.
         progress: Show a progress bar.
-        overwrite: Replace an existing ``out_dir/model.zip``.
+        overwrite: Replace an existing ``out_dir/model.zip`` (only one that ``vform
+            train`` wrote: a ``train.json`` lies beside it).
         command: The command line, recorded in ``train.json``.
         verbose: SB3 verbosity.
 
     Raises:
-        ValueError: Unknown algorithm, scenario, suite or hyperparameter; bad sizes.
+        ValueError: Unknown algorithm, scenario, suite or hyperparameter; a bad
+            hyperparameter value or size; a ``hyperparameters`` entry that differs from the
+            ``resume`` checkpoint's; an ``out_dir`` that cannot be written.
         FileExistsError: ``out_dir/model.zip`` exists (without ``resume`` or ``overwrite``).
         FileNotFoundError: ``resume`` does not exist.
     """
     if algo not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
-    if timesteps < 1:
-        raise ValueError(f"timesteps must be >= 1, got {timesteps}")
-    if checkpoint_every < 1:
-        raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
+    for name, value, low in (
+        ("timesteps", timesteps, 1),
+        ("n_envs", n_envs, 1),
+        ("checkpoint_every", checkpoint_every, 1),
+        ("torch_threads", DEFAULT_TORCH_THREADS if torch_threads is None else torch_threads, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+            raise ValueError(f"{name} must be a whole number >= {low}, got {value!r}")
+    threads = DEFAULT_TORCH_THREADS if torch_threads is None else int(torch_threads)
     overrides = dict(overrides or {})
     if "max_steps" in overrides:
         raise ValueError("give the episode cap as max_steps=..., not as an env override")
-    vform_env.EnvConfig.from_overrides(overrides)  # fail on a typo before any worker starts
+    vform_env.EnvConfig.from_overrides(overrides)  # fail on a typo before any scenario build
+    given = check_hyperparameters(algo, dict(hyperparameters or {}))
+    params = default_hyperparameters(algo) | given
     out_dir = Path(out_dir)
+    check_writable_folder(out_dir)
     model_path = out_dir / "model.zip"
     if model_path.exists() and resume is None and not overwrite:
         raise FileExistsError(f"{model_path} already exists (pass --overwrite or --resume)")
+    if model_path.exists() and not (out_dir / "train.json").is_file():
+        raise ValueError(
+            f"refusing to replace {model_path}: vform train did not write it (no train.json "
+            "beside it)"
+        )
     if resume is not None and not Path(resume).is_file():
         raise FileNotFoundError(f"checkpoint {resume} not found")
     source, name, tasks = resolve_tasks(scenario_or_suite, seed)
-    params = default_hyperparameters(algo)
-    params.update(hyperparameters or {})
+    options = _training_options(tasks, overrides, max_steps)
+    if resume is None:
+        check_rollout(algo, params, n_envs * options["num_robots"], n_envs)
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(threads)
     start = time.perf_counter()
     env = make_training_env(tasks, n_envs, overrides, max_steps, processes, params["gamma"])
     try:
@@ -350,19 +413,17 @@ def train(
                     device="cpu",
                     **params,
                 )
-            except TypeError as exc:
-                raise ValueError(f"bad {algo} hyperparameters {sorted(params)}: {exc}") from None
+            except (TypeError, ValueError, AssertionError) as exc:
+                raise ValueError(f"bad {algo} hyperparameters {sorted(given)}: {exc}") from None
         else:
-            statistics = _beside(Path(resume), "vecnormalize")
-            if statistics is not None:
-                env = VecNormalize.load(str(statistics), env.venv)
-            model = cls.load(resume, env=env, device="cpu", tensorboard_log=tb, verbose=verbose)
-            buffer = _beside(Path(resume), "replay_buffer")
-            if buffer is not None and hasattr(model, "load_replay_buffer"):
-                model.load_replay_buffer(buffer)
+            model, env = _load_checkpoint(cls, Path(resume), env, algo, tb, verbose)
             # Fresh but reproducible randomness for the continuation.
             model.set_random_seed(seed + model.num_timesteps)
+            check_resume_hyperparameters(model, given, Path(resume))
+            check_rollout(algo, vars(model), env.num_envs, n_envs)
         resumed_from = model.num_timesteps
+        # Only now, every check passed: a refused run leaves no folder behind.
+        out_dir.mkdir(parents=True, exist_ok=True)
         callbacks = [
             CheckpointCallback(
                 save_freq=max(checkpoint_every // env.num_envs, 1),
@@ -404,12 +465,15 @@ def train(
         "num_agents": int(env.num_envs // n_envs),
         "max_steps": max_steps,
         "env_overrides": overrides,
+        "env_options": options,
         "hyperparameters": params if resume is None else None,
+        "torch_threads": threads,
         "wall_time_s": round(wall, 3),
         "versions": _versions(),
         "command": command,
     }
     if resume is not None and previous.is_file():
         summary["previous"] = json.loads(previous.read_text())
-    (out_dir / "train.json").write_text(json.dumps(summary, indent=2) + "\n")
+    # default=repr: an API caller's objects (an action noise) are recorded by their repr.
+    (out_dir / "train.json").write_text(json.dumps(summary, indent=2, default=repr) + "\n")
     return TrainResult(model, model_path, summary)

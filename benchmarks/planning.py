@@ -7,12 +7,12 @@ A* kernel. Prints a table, then, as the last line, one JSON object.
 Usage::
 
     python benchmarks/planning.py [--size 200] [--seed 0] [--repeats 7] [--clearance 1.5]
+                                  [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 
@@ -29,8 +29,11 @@ from vform_env.planning import (
     resample_count,
 )
 
+from _common import emit, parse_args, require_at_least
+
 GOAL_S = 1.0  # plan_reference on 200 x 200 should take under a second
 V_OFFSETS = np.array([[-1.41, 1.41], [-2.83, 2.83], [-1.41, -1.41], [-2.83, -2.83]])
+QUICK = {"size": 60, "repeats": 2}
 
 
 def cluttered_map(size: int, seed: int, fraction: float = 0.2, corner: int = 10) -> GridMap:
@@ -72,7 +75,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--clearance", type=float, default=1.5)
-    args = parser.parse_args(argv)
+    args = parse_args(parser, QUICK, argv)
+    # Below 30 cells the 10-cell free corners leave no clutter to plan around.
+    require_at_least(parser, args, {"--size": 30, "--repeats": 1, "--clearance": 0})
 
     start = (2.5, 2.5)
     goal = (args.size - 2.5, args.size - 2.5)
@@ -128,9 +133,10 @@ def main(argv: list[str] | None = None) -> dict:
         "path_length": round(planned.length, 3),
         "astar_length": round(path.length, 3),
         "max_curvature": round(smooth_k, 4),
+        "repeats": args.repeats,
+        "quick": args.quick,
     }
-    print(json.dumps(result))
-    return result
+    return emit(result)
 
 
 if __name__ == "__main__":

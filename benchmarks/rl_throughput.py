@@ -5,21 +5,27 @@ adapter's own cost on top of the env), and PPO training (``learn``) with the def
 :func:`baselines.train.default_hyperparameters`. The last line is a JSON object.
 
     python benchmarks/rl_throughput.py [--envs 1 2 4] [--steps 2000] [--train-steps 20480]
+                                       [--torch-threads N] [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
-import json
 import time
 
 import numpy as np
+import torch
 from stable_baselines3 import PPO
 
 import vform_env
 from baselines.sb3 import make_vec_env
 from baselines.train import default_hyperparameters
+
+from _common import emit, parse_args, require_at_least
+
+# One PPO rollout (n_steps = 256) and its update: the least that exercises learn().
+QUICK = {"envs": [1], "steps": 100, "train_steps": 256}
 
 
 def _venv(n: int, processes: bool):
@@ -53,12 +59,20 @@ def train_rate(n: int, processes: bool, timesteps: int) -> float:
         venv.close()
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--steps", type=int, default=2000, help="VecEnv steps per variant")
     parser.add_argument("--train-steps", type=int, default=20480, help="PPO transitions")
-    args = parser.parse_args()
+    # Under load torch's default intra-op thread count can cost an order of magnitude in
+    # PPO throughput, so the count used is always reported; 0 leaves torch's default.
+    parser.add_argument("--torch-threads", type=int, default=0, help="torch intra-op threads")
+    args = parse_args(parser, QUICK, argv)
+    require_at_least(
+        parser, args, {"--envs": 1, "--steps": 1, "--train-steps": 1, "--torch-threads": 0}
+    )
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
     results = []
     for n in args.envs:
         for processes in (False, True):
@@ -74,7 +88,15 @@ def main() -> None:
                 f"{row['ppo_transitions_per_s']:>6} transitions/s training PPO"
             )
             results.append(row)
-    print(json.dumps(results))
+    return emit(
+        {
+            "rows": results,
+            "steps": args.steps,
+            "train_steps": args.train_steps,
+            "torch_threads": torch.get_num_threads(),
+            "quick": args.quick,
+        }
+    )
 
 
 if __name__ == "__main__":

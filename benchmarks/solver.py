@@ -3,24 +3,30 @@
 1. A closed-loop DMPC run on the paper scenario records every robot's local problem with
    its warm start (the shifted previous solution); a sample spread evenly over the run is
    solved by every backend with the paper's 5 iterations. The reference optimum is the best
-   of a fully converged SLSQP and a fully converged Gauss-Newton SQP. Reported: median and
-   p99 time per solve, median and p95 relative cost gap to that optimum, one compiled cost +
-   gradient evaluation, and the slsqp-fd / sqp median-time ratio (goals: >= 150x at a median
-   gap < 0.1 %).
+   of a fully converged SLSQP and a fully converged Gauss-Newton SQP. Every contender is
+   timed by the one helper :func:`time_solves`: the same number of solves of each problem,
+   backends interleaved problem by problem (so a load spike hits them alike), the median
+   per problem, then the median and p99 over problems. Two clocks are kept: the backend's
+   own (``SolveResult.time_s``, the iterations only) and the caller's (the whole call, set-up
+   and Python glue included). Reported: both, the median and p95 relative cost gap to that
+   optimum, one compiled cost + gradient evaluation, and the median-time ratios of SciPy
+   SLSQP with the same analytic gradient (``slsqp``) and with finite differences
+   (``slsqp-fd``, the paper's recipe) over ours (goals: >= 150x over ``slsqp-fd`` at a
+   median gap < 0.1 %).
 2. The full DMPC cycle (all robots, one control step, messaging included) on the ``open``
    scenario, whose map grows with the formation, for N = 5, 11, 51, 201 (goals: linear in N,
    201 robots inside one 0.1 s control period).
 
-The last line of output is one JSON object with every figure.
+The last line of output is one JSON object with every figure and the machine.
 
-Usage: ``python benchmarks/solver.py [--problems 300] [--seed 0] [--repeats 5]``.
+Usage: ``python benchmarks/solver.py [--problems 300] [--seed 0] [--repeats 5] [--quick]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import time
+from collections.abc import Callable
 
 import numpy as np
 from numba import njit
@@ -32,7 +38,9 @@ from controllers.cost import TERM_NAMES, cost_and_grad, cost_and_grad_numpy, cos
 from controllers.local import solve_local, warm_up
 from controllers.policy import DMPCPolicy
 from controllers.problem import LocalProblem
-from controllers.sqp import minimize_box
+from controllers.sqp import SolveResult, minimize_box
+
+from _common import emit, parse_args, require_at_least
 
 BACKENDS = (  # (name, DMPCConfig overrides)
     ("sqp", (("solver", "sqp"), ("hessian", "bfgs"))),
@@ -41,6 +49,19 @@ BACKENDS = (  # (name, DMPCConfig overrides)
     ("slsqp", (("solver", "slsqp"),)),
     ("slsqp-fd", (("solver", "slsqp-fd"),)),
 )
+NUMPY_RECIPE = "slsqp-fd-numpy"  # the paper's recipe on a plain numpy cost
+NUMPY_PROBLEMS = 20  # it is slow: timed on this many of the problems
+
+
+def team_sizes(text: str) -> list[int]:
+    """``--sizes``: comma-separated robot counts, e.g. ``5,11,51``."""
+    try:
+        return [int(n) for n in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected integers like 5,11,51, got {text!r}") from None
+
+
+QUICK = {"problems": 12, "repeats": 2, "sizes": "5,11", "cycle_steps": 12, "eval_repeats": 2000}
 
 
 def record_paper_problems(count: int, seed: int, config: DMPCConfig):
@@ -70,9 +91,11 @@ def cycle_scaling(sizes: tuple[int, ...], steps: int, config: DMPCConfig) -> dic
         policy = DMPCPolicy.from_env(env, config)
         observations, infos = env.reset(seed=0)
         policy.reset()
+        cycles = []
         for _ in range(steps):
             observations, *_, infos = env.step(policy.act(observations, infos))
-        cycles = np.array(policy.stats.cycle_time[5:])  # the first steps start from rest
+            cycles.append(policy.last_report.cycle_time)
+        cycles = np.array(cycles[5:])  # the first steps start from rest
         out[f"cycle_ms_n{n}"] = round(1e3 * float(np.median(cycles)), 3)
         out[f"cycle_us_per_robot_n{n}"] = round(1e6 * float(np.median(cycles)) / n, 2)
         print(
@@ -134,6 +157,37 @@ def _evaluate_many(
     return total
 
 
+def time_solves(solve: Callable[[], SolveResult], repeats: int) -> tuple[float, float, SolveResult]:
+    """Calls ``solve`` ``repeats`` times: the one way every contender is timed.
+
+    Returns the median of the backend's own clock (``time_s``), the median wall time of the
+    whole call, and the first result (its cost and iterations; every run is the same
+    deterministic solve).
+    """
+    own, call, first = [], [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = solve()
+        call.append(time.perf_counter() - start)
+        own.append(result.time_s)
+        first = result if first is None else first
+    return float(np.median(own)), float(np.median(call)), first
+
+
+def numpy_recipe(problem: LocalProblem, warm: np.ndarray, config: DMPCConfig) -> SolveResult:
+    """The paper's recipe end to end in Python: SLSQP, finite differences, a numpy cost."""
+    lower, upper = config.bounds()
+    return minimize_box(
+        lambda v: cost_and_grad_numpy(v, problem)[:2],
+        warm,
+        lower,
+        upper,
+        method="slsqp-fd",
+        max_iterations=config.max_iterations,
+        value=lambda v: cost_numpy(v, problem)[0],
+    )
+
+
 def time_cost_eval(problems, repeats: int = 20000) -> tuple[float, float]:
     """Median seconds of one compiled cost + gradient evaluation over ``problems``: called
     from compiled code (what the SQP pays) and from Python (what SciPy pays)."""
@@ -153,14 +207,58 @@ def time_cost_eval(problems, repeats: int = 20000) -> tuple[float, float]:
     return float(np.median(in_jit)), float(np.median(from_python))
 
 
-def main() -> None:
+def time_backends(problems, optimum, config: DMPCConfig, repeats: int) -> dict[str, dict]:
+    """Every contender on every problem, interleaved, each through :func:`time_solves`.
+
+    Returns per contender the arrays ``own``, ``call`` (seconds, per problem), ``gap``
+    (relative to ``optimum``; NaN for the numpy recipe, which has its own cost code),
+    ``iterations`` and ``problems`` (the indices timed).
+    """
+    configs = {name: config.replace(**dict(overrides)) for name, overrides in BACKENDS}
+    rows: dict[str, dict[str, list]] = {
+        name: {"own": [], "call": [], "gap": [], "iterations": [], "problems": []}
+        for name in (*configs, NUMPY_RECIPE)
+    }
+    numpy_every = max(1, len(problems) // NUMPY_PROBLEMS)
+    for k, ((problem, warm), best) in enumerate(zip(problems, optimum, strict=True)):
+        contenders = {
+            name: (lambda p=problem, c=cfg, w=warm: solve_local(p, c, w))
+            for name, cfg in configs.items()
+        }
+        if k % numpy_every == 0:
+            contenders[NUMPY_RECIPE] = lambda p=problem, w=warm: numpy_recipe(p, w, config)
+        for name, solve in contenders.items():
+            own, call, result = time_solves(solve, repeats)
+            row = rows[name]
+            row["own"].append(own)
+            row["call"].append(call)
+            relative = (result.cost - best) / max(abs(best), 1e-12)
+            row["gap"].append(relative if name != NUMPY_RECIPE else np.nan)
+            row["iterations"].append(result.iterations)
+            row["problems"].append(k)
+    return {name: {key: np.array(v) for key, v in row.items()} for name, row in rows.items()}
+
+
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--problems", type=int, default=300)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=5, help="timed solves per problem")
-    parser.add_argument("--sizes", default="5,11,51,201", help="team sizes for the cycle time")
+    parser.add_argument(
+        "--sizes", type=team_sizes, default="5,11,51,201", help="team sizes for the cycle time"
+    )
     parser.add_argument("--cycle-steps", type=int, default=40)
-    args = parser.parse_args()
+    parser.add_argument(
+        "--eval-repeats", type=int, default=20000, help="cost + gradient calls per problem"
+    )
+    args = parse_args(parser, QUICK, argv)
+    # The first 5 cycles of a run are not counted; the Python-call timing uses repeats / 10.
+    require_at_least(
+        parser,
+        args,
+        {"--problems": 1, "--repeats": 1, "--cycle-steps": 6, "--eval-repeats": 10, "--sizes": 2},
+    )
+    sizes = tuple(args.sizes)
 
     config = DMPCConfig()
     warm_up(config)
@@ -168,65 +266,63 @@ def main() -> None:
     print(f"{recorded} local problems recorded on the paper run; timing {len(problems)}")
     for _name, overrides in BACKENDS:  # warm SciPy and numba on every path
         solve_local(problems[0][0], config.replace(**dict(overrides)), problems[0][1])
+    numpy_recipe(*problems[0], config)
     optimum = np.array([converged_cost(p, w, config) for p, w in problems])
 
-    figures: dict[str, float | int] = {"problems": len(problems), "recorded": recorded}
-    medians = {}
-    for name, overrides in BACKENDS:
-        cfg = config.replace(**dict(overrides))
-        repeats = args.repeats if cfg.solver == "sqp" else max(1, args.repeats // 5)
-        times, gaps, iterations = [], [], []
-        for (problem, warm), best in zip(problems, optimum, strict=True):
-            runs = [solve_local(problem, cfg, warm) for _ in range(repeats)]
-            times.append(min(r.time_s for r in runs))
-            gaps.append((runs[0].cost - best) / max(abs(best), 1e-12))
-            iterations.append(runs[0].iterations)
-        times, gaps, iterations = np.array(times), np.array(gaps), np.array(iterations)
-        if np.any(iterations == cfg.max_iterations):
-            full = times[iterations == cfg.max_iterations]
-            figures[f"{name}_median_us_full_5_iterations"] = round(1e6 * float(np.median(full)), 2)
+    figures: dict[str, float | int | str | bool] = {
+        "problems": len(problems),
+        "recorded": recorded,
+        "repeats": args.repeats,
+        "statistic": "median of repeats per problem, then median / p99 over problems",
+        "quick": args.quick,
+    }
+    timed = time_backends(problems, optimum, config, args.repeats)
+    for name, row in timed.items():
+        own, call, iterations = row["own"], row["call"], row["iterations"]
+        cap = config.max_iterations
+        if np.any(iterations == cap):
+            full = 1e6 * float(np.median(own[iterations == cap]))
+            figures[f"{name}_median_us_full_{cap}_iterations"] = round(full, 2)
+        figures[f"{name}_problems"] = len(own)
         figures[f"{name}_mean_iterations"] = round(float(np.mean(iterations)), 2)
-        medians[name] = float(np.median(times))
-        figures[f"{name}_median_us"] = round(1e6 * medians[name], 2)
-        figures[f"{name}_p99_us"] = round(1e6 * float(np.percentile(times, 99)), 2)
-        figures[f"{name}_median_gap_pct"] = round(100 * float(np.median(gaps)), 5)
-        figures[f"{name}_p95_gap_pct"] = round(100 * float(np.percentile(gaps, 95)), 5)
+        figures[f"{name}_median_us"] = round(1e6 * float(np.median(own)), 2)
+        figures[f"{name}_p99_us"] = round(1e6 * float(np.percentile(own, 99)), 2)
+        figures[f"{name}_call_median_us"] = round(1e6 * float(np.median(call)), 2)
+        if name != NUMPY_RECIPE:
+            figures[f"{name}_median_gap_pct"] = round(100 * float(np.median(row["gap"])), 5)
+            figures[f"{name}_p95_gap_pct"] = round(100 * float(np.percentile(row["gap"], 95)), 5)
         print(
-            f"{name:17s} median {1e6 * medians[name]:9.1f} us  "
+            f"{name:17s} median {figures[f'{name}_median_us']:9.1f} us  "
             f"p99 {figures[f'{name}_p99_us']:9.1f} us  "
-            f"gap median {figures[f'{name}_median_gap_pct']:.4f} %  "
-            f"p95 {figures[f'{name}_p95_gap_pct']:.4f} %"
+            f"call {figures[f'{name}_call_median_us']:9.1f} us  "
+            + (
+                f"gap median {figures[f'{name}_median_gap_pct']:.4f} %  "
+                f"p95 {figures[f'{name}_p95_gap_pct']:.4f} %"
+                if name != NUMPY_RECIPE
+                else f"({len(own)} problems)"
+            )
         )
 
-    numpy_times = []
-    for problem, warm in problems[:20]:  # the paper's recipe on a plain numpy cost
-        lower, upper = config.bounds()
-        result = minimize_box(
-            lambda v, p=problem: cost_and_grad_numpy(v, p)[:2],
-            warm,
-            lower,
-            upper,
-            method="slsqp-fd",
-            max_iterations=5,
-            value=lambda v, p=problem: cost_numpy(v, p)[0],
+    ours = timed["sqp"]
+    for name in ("slsqp", "slsqp-fd", NUMPY_RECIPE):
+        # Ratios of medians over the same problems (the numpy recipe runs on a subset).
+        theirs, key = timed[name], name.replace("-", "_")
+        same = ours["own"][theirs["problems"]], ours["call"][theirs["problems"]]
+        figures[f"ratio_{key}_over_sqp"] = round(
+            float(np.median(theirs["own"]) / np.median(same[0])), 1
         )
-        numpy_times.append(result.time_s)
-    figures["slsqp-fd_numpy_cost_median_ms"] = round(1e3 * float(np.median(numpy_times)), 3)
-    sqp_cfg = config.replace(solver="sqp")
-    start = time.perf_counter()
-    for problem, warm in problems:  # what a caller pays, Python glue included
-        solve_local(problem, sqp_cfg, warm)
-    figures["sqp_solve_local_call_us"] = round(
-        1e6 * (time.perf_counter() - start) / len(problems), 2
+        figures[f"ratio_{key}_over_sqp_call"] = round(
+            float(np.median(theirs["call"]) / np.median(same[1])), 1
+        )
+    figures["slsqp-fd_numpy_cost_median_ms"] = round(
+        1e3 * float(np.median(timed[NUMPY_RECIPE]["own"])), 3
     )
-    in_jit, from_python = time_cost_eval(problems[:: max(1, len(problems) // 20)])
+    figures["sqp_solve_local_call_us"] = figures["sqp_call_median_us"]
+    in_jit, from_python = time_cost_eval(
+        problems[:: max(1, len(problems) // 20)], args.eval_repeats
+    )
     figures["cost_grad_us"] = round(1e6 * in_jit, 3)
     figures["cost_grad_python_call_us"] = round(1e6 * from_python, 3)
-    figures["ratio_slsqp_fd_over_sqp"] = round(medians["slsqp-fd"] / medians["sqp"], 1)
-    figures["ratio_slsqp_fd_numpy_over_sqp"] = round(
-        float(np.median(numpy_times)) / medians["sqp"], 1
-    )
-    sizes = tuple(int(n) for n in args.sizes.split(","))
     figures.update(cycle_scaling(sizes, args.cycle_steps, config))
     largest, smallest = max(sizes), min(sizes)
     per_robot = (
@@ -236,7 +332,7 @@ def main() -> None:
     figures[f"n{largest}_within_control_period"] = figures[f"cycle_ms_n{largest}"] < 100.0
     figures["goal_ratio_150x_met"] = figures["ratio_slsqp_fd_over_sqp"] >= 150.0
     figures["goal_gap_below_0.1pct_met"] = figures["sqp_median_gap_pct"] < 0.1
-    print(json.dumps(figures))
+    return emit(figures)
 
 
 if __name__ == "__main__":

@@ -72,14 +72,16 @@ class MessageBus:
     def receive(self, receiver: int, sender: int, step: int) -> np.ndarray | None:
         """``sender``'s latest prediction aligned to ``step`` (``None`` before its first).
 
-        A prediction published ``k`` steps earlier is shifted ``k`` times.
+        A prediction published ``k`` steps earlier is shifted ``k`` times (at most
+        ``len(states) - 1``: by then every row is the last one, so a sender silent for
+        thousands of steps costs no more than one silent for a horizon).
         """
         if sender not in self._allowed[receiver]:
             raise ValueError(f"robot {receiver} does not receive from robot {sender}")
         if sender not in self._latest:
             return None
         published, states = self._latest[sender]
-        for _ in range(step - published):
+        for _ in range(min(step - published, len(states) - 1)):
             states = shift_states(states)
         return states
 

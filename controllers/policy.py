@@ -2,48 +2,23 @@
 
 The policy reads only ``infos`` (measured poses, local obstacle cells, the leader's
 reference): everything a robot would know on real hardware, nothing sliced from observation
-vectors. It records per-robot solve time, iterations, status and fallbacks for every step.
+vectors. Malformed ``infos`` are refused with a ``ValueError`` naming the agent before any
+solve (:func:`controllers.infos.read_infos`). Each cycle's per-robot solve times, iterations
+and statuses are in ``last_report``; ``stats`` keeps running statistics of them in constant
+memory (:class:`controllers.stats.PolicyStats`), however long the controller runs.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from controllers.config import DMPCConfig
 from controllers.dmpc import DMPCTeam, Solver, StepReport
+from controllers.infos import read_infos
 from controllers.local import solve_local, warm_up
+from controllers.stats import PolicyStats
 
 __all__ = ["DMPCPolicy", "PolicyStats"]
-
-
-@dataclass
-class PolicyStats:
-    """Per-step records of one episode (lists of per-step arrays).
-
-    Attributes:
-        solve_time: ``(N,)`` solver seconds per robot, per step.
-        iterations: ``(N,)`` SQP iterations per robot, per step.
-        cycle_time: Seconds of the whole DMPC cycle, per step.
-        status: Solver status per robot, per step.
-        fallbacks: Count of ``"shifted"`` and ``"stopped"`` outcomes, all robots.
-    """
-
-    solve_time: list[np.ndarray] = field(default_factory=list)
-    iterations: list[np.ndarray] = field(default_factory=list)
-    cycle_time: list[float] = field(default_factory=list)
-    status: list[tuple[str, ...]] = field(default_factory=list)
-    fallbacks: dict[str, int] = field(default_factory=lambda: {"shifted": 0, "stopped": 0})
-
-    def record(self, report: StepReport) -> None:
-        self.solve_time.append(report.solve_time)
-        self.iterations.append(report.iterations)
-        self.cycle_time.append(report.cycle_time)
-        self.status.append(report.status)
-        for outcome in report.outcome:
-            if outcome in self.fallbacks:
-                self.fallbacks[outcome] += 1
 
 
 class DMPCPolicy:
@@ -57,6 +32,8 @@ class DMPCPolicy:
     def __init__(self, agents: list[str], team: DMPCTeam) -> None:
         if len(agents) != team.formation.num_robots:
             raise ValueError(f"{len(agents)} agents for a team of {team.formation.num_robots}")
+        if len(set(agents)) != len(agents):
+            raise ValueError(f"agent names must be distinct, got {list(agents)}")
         self.agents = list(agents)
         self.index = {agent: i for i, agent in enumerate(self.agents)}
         self.team = team
@@ -112,15 +89,17 @@ class DMPCPolicy:
         self.last_report = None
 
     def act(self, observations: dict, infos: dict) -> dict[str, np.ndarray]:
-        """Commands for every agent present, from their ``infos``."""
-        missing = [a for a in self.agents if a not in infos]
-        if missing:
-            raise ValueError(f"infos lack agent(s) {missing}: the DMPC drives the whole team")
-        poses = np.array([infos[a]["pose"] for a in self.agents], dtype=float)
-        obstacles = [infos[a]["obstacles"] for a in self.agents]
-        nearby = [[self.index[b] for b in infos[a].get("nearby", ())] for a in self.agents]
-        leader = self.agents[self.team.formation.leader]
-        report = self.team.step(poses, obstacles, infos[leader]["reference"], nearby)
+        """Commands for every agent, from their ``infos``.
+
+        Raises:
+            ValueError: Naming the agent and the entry when ``infos`` lack an agent, name one
+                the policy was not built for, or hold a pose, obstacle cells, ``nearby``
+                names or a reference that are malformed or not finite (nothing is solved).
+        """
+        poses, obstacles, reference, nearby = read_infos(
+            infos, self.agents, self.index, self.team.formation.leader, self.team.config.horizon
+        )
+        report = self.team.step(poses, obstacles, reference, nearby)
         self.last_report = report
         self.stats.record(report)
         return {a: report.commands[i].astype(np.float32) for i, a in enumerate(self.agents)}

@@ -67,8 +67,9 @@ class LocalProblem:
             value = getattr(self, name)
             value = defaults[name] if value is None else value
             arr = np.ascontiguousarray(value, dtype=np.float64)
-            # One reduction: NaN and inf survive a sum (inf - inf is NaN).
-            if not np.isfinite(arr.sum()):
+            # One reduction: NaN and inf survive a sum (inf - inf is NaN); the exact test only
+            # when the sum is not finite, so huge finite values whose sum overflows pass.
+            if not (np.isfinite(arr.sum()) or np.isfinite(arr).all()):
                 raise ValueError(f"LocalProblem.{name} contains non-finite values")
             object.__setattr__(self, name, arr)
         K = self.neighbours.shape[0] if self.neighbours.ndim == 3 else -1

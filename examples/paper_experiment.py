@@ -15,6 +15,7 @@ from pathlib import Path
 import vform_env
 from baselines.evaluate import episode_metrics, record_episode
 from baselines.run_folder import save_run
+from baselines.safe_output import check_output_folder
 from controllers import DMPCConfig
 from controllers.policy import DMPCPolicy
 from vform_env import scenarios
@@ -28,6 +29,8 @@ def main() -> None:
     parser.add_argument("--robots", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    # Before the episode: refuse an --out that is not a vform run folder (or not writable).
+    check_output_folder(args.out, overwrite=True)
 
     # 1. The scenario: the paper's map, A* + CHOMP path and four extra obstacles.
     scenario = scenarios.get_scenario("paper", args.seed, FormationSpec(args.robots))

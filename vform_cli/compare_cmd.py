@@ -41,6 +41,12 @@ def add_parser(commands) -> None:
         parser,
         "env option for every episode (e.g. the ones a model was trained with)",
     )
+    parser.add_argument(
+        "--allow-mismatch",
+        action="store_true",
+        help="let a saved model drive entries built with other env options than its "
+        "train.json records (refused by default, with the list of differences)",
+    )
     parser.add_argument("--no-plots", action="store_true", help="tables only")
     parser.add_argument("--overwrite", action="store_true", help="replace a comparison")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -52,7 +58,20 @@ def run(args: argparse.Namespace) -> int:
     if not policies:
         raise UsageError("--policies is empty")
     check_solver(args.solver)
-    result = compare(
+    result = _compare(args, policies)
+    summary = {
+        p: {
+            key: result["aggregates"][p][key]["mean"]
+            for key in ("mean_pos_error", "collisions", "goal_reached")
+        }
+        for p in policies
+    }
+    print(json.dumps({"out": str(args.out), "policies": summary}))
+    return 0
+
+
+def _compare(args: argparse.Namespace, policies: list[str]) -> dict:
+    return compare(
         args.suite,
         policies,
         episodes=args.episodes,
@@ -64,13 +83,5 @@ def run(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
         progress=not args.quiet,
         overwrite=args.overwrite,
+        allow_mismatch=args.allow_mismatch,
     )
-    summary = {
-        p: {
-            key: result["aggregates"][p][key]["mean"]
-            for key in ("mean_pos_error", "collisions", "goal_reached")
-        }
-        for p in policies
-    }
-    print(json.dumps({"out": str(args.out), "policies": summary}))
-    return 0

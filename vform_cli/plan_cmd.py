@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from baselines.safe_output import check_writable_folder
+from vform_cli.errors import UsageError
 from vform_env import scenarios
 from vform_env.plots import plot_plan
 
@@ -18,6 +20,10 @@ def add_parser(commands) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Before planning: a bad --out must not cost the work.
+    if args.out.is_dir():
+        raise UsageError(f"{args.out} is a folder; --out is the PNG file to write")
+    check_writable_folder(args.out.parent)
     scenario = scenarios.get_scenario(args.scenario, args.seed)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     plot_plan(

@@ -14,6 +14,7 @@ import vform_env
 from baselines.evaluate import record_episode
 from baselines.policies import POLICY_NAMES, make_policy
 from baselines.run_folder import save_run
+from baselines.safe_output import check_output_folder
 from vform_cli.args import add_env_overrides, add_solver, check_solver
 from vform_cli.errors import UsageError
 from vform_env import scenarios
@@ -60,26 +61,23 @@ def add_parser(commands) -> None:
         "any other env option (vform_env.EnvConfig field), e.g. the ones a model was trained with",
     )
     parser.add_argument("--video", action="store_true", help="also write an mp4 (ffmpeg) or gif")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing vform run folder (no other folder is ever replaced)",
+    )
+    parser.add_argument(
+        "--allow-mismatch",
+        action="store_true",
+        help="evaluate a trained model under env options other than those it was trained with",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run)
 
 
-def build_env(args: argparse.Namespace):
-    check_solver(args.solver)
-    if args.map is not None:
-        if args.scenario is not None:
-            raise UsageError("give either --scenario or --map, not both")
-        if args.start is None or args.goal is None:
-            raise UsageError("--map needs --start X,Y and --goal X,Y")
-        scenario = scenarios.from_grid(
-            args.map, args.start, args.goal, name=args.map.stem, seed=args.seed
-        )
-    else:
-        if args.start is not None or args.goal is not None:
-            raise UsageError("--start/--goal go with --map")
-        formation = FormationSpec() if args.robots is None else FormationSpec(args.robots)
-        scenario = scenarios.get_scenario(args.scenario or "paper", args.seed, formation)
+def env_overrides(args: argparse.Namespace) -> dict:
+    """``--set`` options merged with the flags that name EnvConfig fields (``--robots``,
+    ``--noise``, ``--steps``), each given once; validated as an :class:`EnvConfig`."""
     overrides = dict(args.overrides)
     named = {"num_robots": args.robots, "noise": args.noise, "max_steps": args.steps}
     for key, value in named.items():
@@ -87,14 +85,47 @@ def build_env(args: argparse.Namespace):
             if key in overrides:
                 raise UsageError(f"{key} is given twice (a flag and --set)")
             overrides[key] = value
+    vform_env.EnvConfig.from_overrides(overrides)  # a typo or bad value fails here
+    return overrides
+
+
+def formation_spec(overrides: dict) -> FormationSpec:
+    """The V the env will fly: the scenario is built for it (``open`` sizes its map to it),
+    so ``--robots 30`` and ``--set num_robots=30`` are one and the same."""
+    names = ("num_robots", "spacing", "half_angle_deg", "leader_index")
+    return FormationSpec(**{k: overrides[k] for k in names if overrides.get(k) is not None})
+
+
+def build_env(args: argparse.Namespace):
+    check_solver(args.solver)
+    overrides = env_overrides(args)
+    formation = formation_spec(overrides)
+    if args.map is not None:
+        if args.scenario is not None:
+            raise UsageError("give either --scenario or --map, not both")
+        if args.start is None or args.goal is None:
+            raise UsageError("--map needs --start X,Y and --goal X,Y")
+        scenario = scenarios.from_grid(
+            args.map, args.start, args.goal, name=args.map.stem, seed=args.seed, formation=formation
+        )
+    else:
+        if args.start is not None or args.goal is not None:
+            raise UsageError("--start/--goal go with --map")
+        scenario = scenarios.get_scenario(args.scenario or "paper", args.seed, formation)
     return vform_env.parallel_env(scenario, **overrides)
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.out.exists() and not args.overwrite:
-        raise UsageError(f"{args.out} already exists (pass --overwrite to replace it)")
+    # Before the episode: a refused or unwritable --out must not cost a whole run.
+    check_output_folder(args.out, args.overwrite)
     env = build_env(args)
-    policy = make_policy(args.policy, env, solver=args.solver, seed=args.seed)
+    policy = make_policy(
+        args.policy,
+        env,
+        solver=args.solver,
+        seed=args.seed,
+        allow_mismatch=args.allow_mismatch,
+    )
     record = record_episode(
         env,
         policy,

@@ -36,7 +36,13 @@ def add_parser(commands) -> None:
     parser.add_argument("--seed", type=int, default=0, help="model, env and scenario seed")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--envs", type=count, default=2, help="sub-envs (default 2)")
-    parser.add_argument("--resume", type=Path, default=None, help="checkpoint .zip to continue")
+    parser.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        help="checkpoint .zip to continue; the run keeps its hyperparameters (an --hp that "
+        "differs from them is an error)",
+    )
     parser.add_argument(
         "--max-steps",
         type=cap,
@@ -53,10 +59,20 @@ def add_parser(commands) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="hyperparameter override, repeatable, e.g. --hp learning_rate=1e-4",
+        help="hyperparameter override, repeatable, e.g. --hp learning_rate=1e-4; checked "
+        "(key known to the algorithm, value's type and range) before training starts",
     )
     parser.add_argument(
         "--checkpoint-every", type=count, default=50_000, help="robot transitions per checkpoint"
+    )
+    parser.add_argument(
+        "--torch-threads",
+        type=count,
+        default=None,
+        metavar="N",
+        help="torch intra-op threads of the learner (default 1: its small nets gain ~3%% "
+        "from a second thread, and a thread on a core that the env workers or other jobs "
+        "use stalls training 20x); recorded in train.json",
     )
     parser.add_argument(
         "--vec",
@@ -74,6 +90,11 @@ def run(args: argparse.Namespace) -> int:
     # SB3 and torch load only when a training actually starts: `vform --help` stays fast.
     from baselines.train import train
 
+    for flag, pairs in (("--set", args.overrides), ("--hp", args.hp)):
+        keys = [key for key, _ in pairs]
+        twice = sorted({key for key in keys if keys.count(key) > 1})
+        if twice:
+            raise UsageError(f"{flag} {', '.join(twice)} given more than once")
     overrides, hyperparameters = dict(args.overrides), dict(args.hp)
     if "max_steps" in overrides:
         raise UsageError("give the episode cap as --max-steps, not --set max_steps=...")
@@ -92,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
         hyperparameters=hyperparameters,
         checkpoint_every=args.checkpoint_every,
         processes={"auto": None, "subproc": True, "inproc": False}[args.vec],
+        torch_threads=args.torch_threads,
         progress=not args.quiet,
         overwrite=args.overwrite,
         command=shlex.join(["vform", *sys.argv[1:]]),

@@ -3,6 +3,9 @@
 Unknown keys are errors (:meth:`EnvConfig.from_overrides`), and every value is checked when
 the config is built, so a typo or a negative spacing fails at construction, never deep in a
 run. ``None`` in a scenario-backed field means "use the scenario's value".
+
+Upper limits (the ``MAX_*`` / ``MIN_DT`` constants below) keep a typo from allocating
+gigabytes or stalling a step; each field's doc says which limit applies and why.
 """
 
 from __future__ import annotations
@@ -14,7 +17,31 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["EnvConfig"]
+from vform_env.formation import MAX_ROBOTS
+
+__all__ = [
+    "MAX_DT",
+    "MAX_OBSTACLE_SLOTS",
+    "MAX_PHYSICS_SUBSTEPS",
+    "MAX_REFERENCE_HORIZON",
+    "MAX_ROBOTS",
+    "MAX_STEPS",
+    "MIN_DT",
+    "EnvConfig",
+]
+
+# The reference is tabulated at every multiple of dt (3 floats x 2 tables per row), so a
+# nanosecond dt would allocate terabytes; above 10 s a period is no control loop (a ms/s mix-up).
+MIN_DT, MAX_DT = 1e-3, 10.0
+# Each substep is a pymunk step and a row of the preallocated velocity plan.
+MAX_PHYSICS_SUBSTEPS = 1000
+# An evaluated episode's record keeps every step (poses, commands, rewards, solve times of
+# every robot: about 2 kB a step for five robots), so 10^6 steps (28 h at dt = 0.1 s) is ~2 GB.
+MAX_STEPS = 1_000_000
+# Rows of the reference handed out every step, and tabulated twice past its end.
+MAX_REFERENCE_HORIZON = 1000
+# Obstacle slots are buffers of (robots, slots, 2) per step and 3 floats each per observation.
+MAX_OBSTACLE_SLOTS = 10_000
 
 
 @dataclass(frozen=True)
@@ -22,31 +49,41 @@ class EnvConfig:
     """Settings of :class:`vform_env.env.VFormationEnv`.
 
     Attributes:
-        num_robots: Robots in the V, leader included (``>= 2``); ``None``: the scenario's.
+        num_robots: Robots in the V, leader included (``2 .. MAX_ROBOTS`` = 5000);
+            ``None``: the scenario's.
         spacing: Distance between consecutive robots of a branch [map units]; ``None``: the
             scenario's.
         half_angle_deg: Angle of each branch to the leader's backward axis [deg]; ``None``:
             the scenario's.
         leader_index: Index of the physical leader; ``None``: the scenario's (by default the
             middle robot).
-        max_steps: Control steps before truncation; ``None``: the reference's duration plus
-            ``extra_time``.
-        extra_time: Time allowed after the reference ends when ``max_steps`` is ``None`` [s].
+        max_steps: Control steps before truncation (``1 .. MAX_STEPS`` = 10^6: a run record
+            keeps every step); ``None``: the reference's duration plus ``extra_time``.
+        extra_time: Time allowed after the reference ends when ``max_steps`` is ``None``
+            (at most ``MAX_STEPS * dt``) [s].
         noise: Whether observations and infos carry Gaussian measurement noise; ``None``: the
             scenario's (on in every built-in scenario, as in the paper).
         sigma_pos: Position noise standard deviation (paper Table 1) [map units].
         sigma_theta_deg: Heading noise standard deviation (paper Table 1) [deg].
-        dt: Control period ``Ts`` [s].
-        physics_substeps: pymunk steps per control period.
+        dt: Control period ``Ts``, in ``[MIN_DT, MAX_DT]`` = [1 ms, 10 s] (the reference is
+            tabulated at every multiple of dt) [s].
+        physics_substeps: pymunk steps per control period (``1 .. MAX_PHYSICS_SUBSTEPS`` =
+            1000). Enough of them that no robot moves its radius in one substep:
+            ``sqrt(2) v_max dt / physics_substeps < robot_radius``, or robots could tunnel
+            through thin obstacles and each other.
         robot_radius: Radius of each robot's disc [map units].
-        v_max: Bound on ``|vx|`` and ``|vy|``, the action box [map units / s].
+        v_max: Bound on ``|vx|`` and ``|vy|``, the action box, so speeds reach
+            ``sqrt(2) v_max`` [map units / s].
         w_max: Bound on ``|w|``, the action box [rad / s].
-        obs_obstacles: Nearest obstacle cells in each observation (padded and masked).
-        obs_radius: Obstacle cells farther than this are left out of observations [map units].
+        obs_obstacles: Nearest obstacle cells in each observation (padded and masked;
+            ``0 .. MAX_OBSTACLE_SLOTS`` = 10^4).
+        obs_radius: Obstacle cells farther than this are left out of observations; at most
+            ``local_radius``, the radius cells are looked up in [map units].
         local_obstacles: Nearest obstacle cells in ``infos[agent]["obstacles"]`` (the
-            controller's ``K_near``).
+            controller's ``K_near``; ``0 .. MAX_OBSTACLE_SLOTS``).
         local_radius: Search radius for ``infos[agent]["obstacles"]`` (``r_filter``) [map units].
-        reference_horizon: Steps of the leader's reference in ``infos[agent]["reference"]``.
+        reference_horizon: Steps of the leader's reference in ``infos[agent]["reference"]``
+            (``1 .. MAX_REFERENCE_HORIZON`` = 1000).
         sensing_radius: Other robots within this distance of a robot's measured position are
             listed in ``infos[agent]["nearby"]`` (what an onboard range sensor would see,
             independent of the communication topology) [map units].
@@ -60,7 +97,8 @@ class EnvConfig:
         collision: Reward weight of the collision term (new contacts this step).
         barrier_inner: Distance to an obstacle cell centre where the reward's barrier caps
             (``r_obs``) [map units].
-        barrier_outer: Distance beyond which the reward's barrier is zero (``r_safe``)
+        barrier_outer: Distance beyond which the reward's barrier is zero (``r_safe``); at
+            most ``local_radius``, since the barrier only sees the cells found within it
             [map units].
     """
 
@@ -97,24 +135,34 @@ class EnvConfig:
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, requirement: str) -> None:
             if not ok:
-                raise ValueError(f"{name} must be {requirement}, got {getattr(self, name)!r}")
+                got = repr(getattr(self, name))
+                got = got if len(got) <= 60 else got[:57] + "..."  # a 400-digit int stays one line
+                raise ValueError(f"{name} must be {requirement}, got {got}")
 
         def is_int(value: Any) -> bool:
             return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
 
         def is_real(value: Any) -> bool:
-            return (
-                isinstance(value, int | float | np.integer | np.floating)
-                and not isinstance(value, bool | np.bool_)
-                and math.isfinite(value)
-            )
+            if isinstance(value, bool | np.bool_) or not isinstance(
+                value, int | float | np.integer | np.floating
+            ):
+                return False
+            try:
+                return math.isfinite(value)
+            except OverflowError:  # a Python int beyond float range
+                return False
 
-        optional_int = {"num_robots": 2, "leader_index": 0, "max_steps": 1}
-        for name, low in optional_int.items():
+        # leader_index's upper bound is num_robots - 1, checked by FormationSpec.
+        optional_int = {
+            "num_robots": (2, MAX_ROBOTS),
+            "leader_index": (0, math.inf),
+            "max_steps": (1, MAX_STEPS),
+        }
+        for name, (low, high) in optional_int.items():
             value = getattr(self, name)
-            check(
-                name, value is None or (is_int(value) and value >= low), f"None or an int >= {low}"
-            )
+            bounds = f">= {low}" if high == math.inf else f"in [{low}, {high}]"
+            ok = value is None or (is_int(value) and low <= value <= high)
+            check(name, ok, f"None or an int {bounds}")
         for name in ("spacing", "half_angle_deg"):
             value = getattr(self, name)
             check(name, value is None or (is_real(value) and value > 0), "None or > 0")
@@ -136,7 +184,7 @@ class EnvConfig:
             "barrier_inner",
         )
         for name in positive:
-            check(name, is_real(getattr(self, name)) and getattr(self, name) > 0, "> 0")
+            check(name, is_real(getattr(self, name)) and getattr(self, name) > 0, "finite and > 0")
         non_negative = (
             "extra_time",
             "sigma_pos",
@@ -148,17 +196,58 @@ class EnvConfig:
             "collision",
         )
         for name in non_negative:
-            check(name, is_real(getattr(self, name)) and getattr(self, name) >= 0, ">= 0")
-        for name in ("physics_substeps", "reference_horizon"):
-            check(name, is_int(getattr(self, name)) and getattr(self, name) >= 1, "an int >= 1")
-        for name in ("obs_obstacles", "local_obstacles"):
-            check(name, is_int(getattr(self, name)) and getattr(self, name) >= 0, "an int >= 0")
+            check(
+                name, is_real(getattr(self, name)) and getattr(self, name) >= 0, "finite and >= 0"
+            )
+        bounded_int = {
+            "physics_substeps": (1, MAX_PHYSICS_SUBSTEPS),
+            "reference_horizon": (1, MAX_REFERENCE_HORIZON),
+            "obs_obstacles": (0, MAX_OBSTACLE_SLOTS),
+            "local_obstacles": (0, MAX_OBSTACLE_SLOTS),
+        }
+        for name, (low, high) in bounded_int.items():
+            value = getattr(self, name)
+            check(name, is_int(value) and low <= value <= high, f"an int in [{low}, {high}]")
+        check("dt", MIN_DT <= self.dt <= MAX_DT, f"in [{MIN_DT}, {MAX_DT}] s")
+        check(
+            "extra_time",
+            self.extra_time <= MAX_STEPS * self.dt,
+            f"<= MAX_STEPS * dt = {MAX_STEPS * self.dt:g} s (episodes are capped at {MAX_STEPS} "
+            "steps)",
+        )
         check(
             "barrier_outer",
             is_real(self.barrier_outer) and self.barrier_outer > self.barrier_inner,
             f"> barrier_inner ({self.barrier_inner})",
         )
+        # Both are cut at local_radius: observations and the reward's barrier only see the
+        # cells env.py finds within local_radius (``nearest_cells_into``), so anything larger
+        # would be silently ignored.
+        for name in ("obs_radius", "barrier_outer"):
+            check(
+                name,
+                getattr(self, name) <= self.local_radius,
+                f"<= local_radius ({self.local_radius}): only cells within local_radius are "
+                "looked up (raise local_radius too)",
+            )
         check("half_angle_deg", self.half_angle_deg is None or self.half_angle_deg <= 90, "<= 90")
+        # Tunnelling: pymunk finds contacts once per substep, so a disc that moves its radius
+        # or more in one substep can step past a thin wall (the contact solver may then push
+        # it out on the far side) or through another robot (two robots closing head-on
+        # approach by twice the step against twice the radius: the same bound). The action
+        # box bounds |vx| and |vy| separately, so the speed reaches sqrt(2) v_max. The yaw
+        # rate does not enter: a robot is a disc spinning about its centre, so turning moves
+        # no point of its boundary; it only turns the body-frame velocity, not its length.
+        speed = math.hypot(self.v_max, self.v_max)
+        if speed * self.dt / self.physics_substeps >= self.robot_radius:
+            needed = math.floor(speed * self.dt / self.robot_radius) + 1
+            raise ValueError(
+                f"physics_substeps={self.physics_substeps} is too few for v_max={self.v_max}, "
+                f"dt={self.dt}, robot_radius={self.robot_radius}: a robot would move "
+                f"{speed * self.dt / self.physics_substeps:.3g} >= robot_radius per substep "
+                f"(sqrt(2) v_max dt / physics_substeps) and could tunnel through obstacles; "
+                f"use physics_substeps >= {needed} or a smaller v_max or dt"
+            )
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:

@@ -54,9 +54,13 @@ reference poses at ``t, t + dt, ..., t + H dt``, ``(H + 1, 3)``), ``reference_ve
 
 Actions
 -------
-A body-frame velocity command ``[vx, vy, w]``. Out-of-range values are clipped to the box
-(and counted in ``infos``); NaN / inf, a wrong shape, an unknown or a missing agent raise
-``ValueError`` naming the agent, before anything moves.
+A body-frame velocity command ``[vx, vy, w]``: a numpy array of floats or ints, or a list /
+tuple of three real numbers. Finite values outside the box, however large (``1e308``), are
+clipped to it and counted in ``infos``. Anything else raises ``ValueError`` naming the agent
+and what is wrong, before anything moves: NaN / inf, a value too large for a float64
+(``10**400``), strings, bytes, booleans, complex numbers, ``None``, object arrays, masked
+arrays (whose mask would be silently dropped), a wrong or ragged shape, an unknown or a
+missing agent.
 
 Rewards
 -------
@@ -82,10 +86,27 @@ reward weights, ...). Unknown or invalid overrides raise ``ValueError`` at const
 
 The true state is available for metrics through :attr:`VFormationEnv.true_poses`,
 :attr:`VFormationEnv.targets` and :meth:`VFormationEnv.state`.
+
+Copying and pickling
+--------------------
+``copy.deepcopy(env)`` *branches* the episode: the copy has the same poses, velocities,
+contacts and collision counts, noise RNG state, step count and last observation, and for the
+same actions its next steps return bit-identical observations, rewards and infos. The two
+share nothing mutable (the map, scenario, reference and config are immutable and shared);
+stepping either leaves the other as it was. A copy rebuilds the physics and replays at most
+about a thousand control steps of it (:mod:`vform_env.world` says why and when more): a few
+to about 20 milliseconds. A render window is not copied: the copy opens its own when it
+first renders.
+
+``pickle`` (and ``copy.copy``) follow PettingZoo's ``EzPickle`` convention instead: they
+rebuild the env from its constructor arguments only, so the result has the same
+configuration but is un-reset; call ``reset()`` on it (the same seed replays the same
+episode). This is what vectorised envs that ship envs to worker processes rely on.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any, ClassVar
 
@@ -94,6 +115,7 @@ from gymnasium import spaces
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
+from vform_env.actions import action_matrix
 from vform_env.config import EnvConfig
 from vform_env.formation import Formation, FormationSpec
 from vform_env.observation import fill_observations, nearby_robots
@@ -104,6 +126,20 @@ from vform_env.scenarios import get_scenario
 from vform_env.world import World
 
 __all__ = ["VFormationEnv"]
+
+# Built at construction and never written after (frozen dataclasses, read-only arrays, and
+# the static infos that are only ever merged into fresh dicts): a deep copy shares them.
+_SHARED_ATTRIBUTES = (
+    "config",
+    "formation_spec",
+    "scenario",
+    "formation",
+    "grid",
+    "reference",
+    "_reference_table",
+    "_reference_velocity_table",
+    "_static_infos",
+)
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -291,7 +327,7 @@ class VFormationEnv(ParallelEnv, EzPickle):
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
-        commands = self._validate(actions)
+        commands = action_matrix(actions, self.possible_agents, self._agent_set, self.agents)
         clipped = np.minimum(np.maximum(commands, self._action_low), self._action_high)
         was_clipped = (clipped != commands).any(axis=1)
         self.clipped_total += was_clipped
@@ -315,39 +351,6 @@ class VFormationEnv(ParallelEnv, EzPickle):
         if self.render_mode == "human":
             self.render()
         return observations, rewards, terminations, truncations, infos
-
-    def _validate(self, actions: dict[str, Any]) -> np.ndarray:
-        if not isinstance(actions, dict):
-            raise ValueError(
-                f"actions must be a dict of agent name -> action, got {type(actions)!r}"
-            )
-        if actions.keys() != self._agent_set:
-            unknown = sorted(set(actions) - self._agent_set)
-            missing = sorted(self._agent_set - set(actions))
-            parts = []
-            if unknown:
-                parts.append(f"unknown agent(s) {unknown}")
-            if missing:
-                parts.append(f"missing action(s) for {missing}")
-            raise ValueError("; ".join(parts) + f" (agents: {self.agents})")
-        try:
-            commands = np.array([actions[a] for a in self.possible_agents], dtype=float)
-        except (ValueError, TypeError):
-            commands = None
-        if commands is None or commands.shape != (len(self.possible_agents), 3):
-            for agent in self.possible_agents:
-                try:
-                    shape = np.shape(np.asarray(actions[agent], dtype=float))
-                except (ValueError, TypeError) as exc:
-                    raise ValueError(f"{agent}: action is not numeric ({exc})") from None
-                if shape != (3,):
-                    raise ValueError(f"{agent}: action must have shape (3,), got {shape}")
-        if not np.isfinite(commands.sum()):
-            bad = int(np.flatnonzero(~np.isfinite(commands).all(axis=1))[0])
-            raise ValueError(
-                f"{self.possible_agents[bad]}: action contains NaN or inf: {commands[bad].tolist()}"
-            )
-        return commands
 
     # -- observation, infos, reward terms -----------------------------------------------
     def _measure(self) -> np.ndarray:
@@ -482,6 +485,19 @@ class VFormationEnv(ParallelEnv, EzPickle):
             self._renderer.show(frame, self.metadata["render_fps"])
             return None
         return frame
+
+    # -- copying (pickling is EzPickle's: see the module docstring) ------------------------
+    def __deepcopy__(self, memo: dict) -> VFormationEnv:
+        """A branch of this env: same state now, bit-identical steps for the same actions."""
+        clone = object.__new__(type(self))
+        memo[id(self)] = clone
+        for name in _SHARED_ATTRIBUTES:
+            shared = getattr(self, name)
+            memo[id(shared)] = shared
+        for name, value in self.__dict__.items():
+            # A window or surface is not state (nor copyable): the copy opens its own.
+            setattr(clone, name, None if name == "_renderer" else copy.deepcopy(value, memo))
+        return clone
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -28,7 +28,11 @@ from typing import Literal
 import numba
 import numpy as np
 
-__all__ = ["Formation", "FormationSpec"]
+__all__ = ["MAX_ROBOTS", "Formation", "FormationSpec"]
+
+# The env keeps (N, N) pairwise arrays (200 MB of float64 at this size) and the DMPC one
+# problem per robot; 5000 leaves room for the 1,001-robot scaling runs.
+MAX_ROBOTS = 5000
 
 NeighbourMode = Literal["in", "undirected"]
 
@@ -83,8 +87,8 @@ class FormationSpec:
     def __post_init__(self) -> None:
         if isinstance(self.num_robots, bool) or not isinstance(self.num_robots, int | np.integer):
             raise ValueError(f"num_robots must be an integer, got {self.num_robots!r}")
-        if self.num_robots < 2:
-            raise ValueError(f"num_robots must be >= 2, got {self.num_robots}")
+        if not 2 <= self.num_robots <= MAX_ROBOTS:
+            raise ValueError(f"num_robots must be in [2, {MAX_ROBOTS}], got {self.num_robots}")
         if not np.isfinite(self.spacing) or self.spacing <= 0:
             raise ValueError(f"spacing must be a positive finite number, got {self.spacing!r}")
         if not 0.0 < self.half_angle_deg <= 90.0:

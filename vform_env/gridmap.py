@@ -9,6 +9,11 @@ So cell ``(r, c)`` covers ``x in [ox + c*res, ox + (c+1)*res)``,
 
 Images are stored top row first, so PNG / PGM maps are flipped vertically on load: the
 bottom row of the picture becomes row 0 (world ``y`` grows upward). Dark pixels are occupied.
+
+No map may have more than :data:`MAX_MAP_CELLS` cells, whether built in code or loaded; the
+loaders read the size from the ``.npy`` header or the image header and refuse an oversized
+map *before* allocating it. Every loader error is a one-line :class:`MapFormatError` that
+names the file.
 """
 
 from __future__ import annotations
@@ -18,15 +23,21 @@ from pathlib import Path
 
 import numba
 import numpy as np
-import yaml
-from PIL import Image, UnidentifiedImageError
 from scipy.spatial import cKDTree
 
-__all__ = ["GridMap", "MapFormatError"]
+from vform_env.mapfiles import (
+    MAX_MAP_CELLS,
+    MAX_YAML_BYTES,
+    ROS_MODES,
+    MapFormatError,
+    check_file,
+    is_real,
+    read_npy,
+    read_pixels,
+    ros_meta,
+)
 
-
-class MapFormatError(ValueError):
-    """A map file is missing, unreadable, or not an occupancy grid."""
+__all__ = ["MAX_MAP_CELLS", "MAX_YAML_BYTES", "ROS_MODES", "GridMap", "MapFormatError"]
 
 
 @numba.njit(cache=True)
@@ -101,17 +112,33 @@ class GridMap:
         grid = np.asarray(self.occupancy)
         if grid.ndim != 2 or grid.size == 0:
             raise ValueError(f"occupancy must be a non-empty 2-D array, got shape {grid.shape}")
+        if grid.size > MAX_MAP_CELLS:  # before the copies and the obstacle index below
+            raise ValueError(
+                f"occupancy of {grid.shape[0]} x {grid.shape[1]} = {grid.size:,} cells exceeds "
+                f"the map size limit of {MAX_MAP_CELLS:,} cells (MAX_MAP_CELLS)"
+            )
+        if grid.dtype.kind not in "biuf":
+            raise ValueError(f"occupancy must be boolean or 0/1 numbers, got dtype {grid.dtype}")
         if grid.dtype != bool:
             if not np.isin(grid, (0, 1)).all():
                 raise ValueError("occupancy must be boolean or contain only 0 and 1")
             grid = grid.astype(bool)
         grid = np.array(grid, dtype=bool, copy=True)
         grid.setflags(write=False)
-        if not np.isfinite(self.resolution) or self.resolution <= 0:
-            raise ValueError(f"resolution must be positive, got {self.resolution!r}")
-        origin = tuple(float(v) for v in self.origin)
-        if len(origin) != 2 or not np.all(np.isfinite(origin)):
+        if not is_real(self.resolution) or self.resolution <= 0:
+            raise ValueError(f"resolution must be a positive number, got {self.resolution!r}")
+        origin = tuple(self.origin) if np.ndim(self.origin) == 1 else ()
+        if len(origin) != 2 or not all(is_real(v) for v in origin):
             raise ValueError(f"origin must be two finite numbers, got {self.origin!r}")
+        origin = (float(origin[0]), float(origin[1]))
+        far = (
+            origin[0] + grid.shape[1] * self.resolution,
+            origin[1] + grid.shape[0] * self.resolution,
+        )
+        if not np.all(np.isfinite(far)):
+            raise ValueError(
+                f"the map's extent overflows: origin {origin}, resolution {self.resolution}"
+            )
         object.__setattr__(self, "occupancy", grid)
         object.__setattr__(self, "resolution", float(self.resolution))
         object.__setattr__(self, "origin", origin)
@@ -281,18 +308,13 @@ class GridMap:
     # -- loading -------------------------------------------------------------------------
     @classmethod
     def from_npy(cls, path: str | Path, resolution: float = 1.0, origin=(0.0, 0.0)) -> GridMap:
-        """Loads a 2-D bool / 0-1 array saved with ``numpy.save`` (row 0 = lowest y)."""
-        path = Path(path)
-        if not path.is_file():
-            raise MapFormatError(f"map file not found: {path}")
-        try:
-            grid = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise MapFormatError(f"{path}: not a readable .npy array ({exc})") from exc
-        try:
-            return cls(grid, resolution, origin)
-        except ValueError as exc:
-            raise MapFormatError(f"{path}: {exc}") from exc
+        """Loads a 2-D bool / 0-1 numeric array saved with ``numpy.save`` (row 0 = lowest y).
+
+        The header's dtype and shape, :data:`MAX_MAP_CELLS` and the data length are checked
+        before any data is read; no pickles are loaded.
+        """
+        path = check_file(path)
+        return _build(cls, path, read_npy(path), resolution, origin)
 
     @classmethod
     def from_image(
@@ -304,61 +326,60 @@ class GridMap:
     ) -> GridMap:
         """Loads a PNG / PGM picture: pixels darker than ``occupied_below`` (0..1) are occupied.
 
-        The picture is flipped so that its bottom row becomes row 0.
+        Darkness is the picture's luma (Pillow's ``"L"`` conversion). The picture is flipped so
+        that its bottom row becomes row 0; its size is checked against :data:`MAX_MAP_CELLS`
+        from the header, before the pixels are decoded.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise MapFormatError(f"map file not found: {path}")
-        try:
-            with Image.open(path) as image:
-                grey = np.asarray(image.convert("L"), dtype=float) / 255.0
-        except (UnidentifiedImageError, OSError) as exc:
-            raise MapFormatError(f"{path}: not a readable image ({exc})") from exc
-        return cls(np.flipud(grey < occupied_below), resolution, origin)
+        path = check_file(path)
+        if not is_real(occupied_below) or not 0 <= occupied_below <= 1:
+            raise MapFormatError(
+                f"{path}: occupied_below must be in [0, 1], got {occupied_below!r}"
+            )
+        total, _, _ = read_pixels(path, ros=False)
+        # A lookup table keeps the test exactly ``v / 255 < occupied_below`` without a float
+        # copy of the whole picture.
+        dark = np.arange(256) / 255.0 < occupied_below
+        return _build(cls, path, np.flipud(dark[total]), resolution, origin)
 
     @classmethod
     def from_ros_yaml(cls, path: str | Path) -> GridMap:
         """Loads a ROS ``map_server`` map: a YAML file naming an image, resolution, origin.
 
-        ``negate`` and ``occupied_thresh`` are honoured (``p = (255 - v) / 255``, or ``v /
-        255`` when negated; occupied when ``p > occupied_thresh``); unknown cells are free.
-        The yaw in ``origin`` must be 0.
+        Fields, as ``map_server`` documents them: ``image`` (relative to the YAML file),
+        ``resolution`` (> 0), ``origin`` ``[x, y, yaw]`` (yaw must be 0 here), and optional
+        ``negate`` (0 or 1, default 0), ``occupied_thresh`` > ``free_thresh`` (both in [0, 1],
+        default 0.65 and 0.196) and ``mode`` (one of :data:`ROS_MODES`, default ``trinary``).
+
+        A pixel's colour channels are averaged to ``x`` (alpha left out) and
+        ``p = (255 - x) / 255``, or ``x / 255`` when negated. ``trinary``: 100 (occupied) where
+        ``p > occupied_thresh``, 0 where ``p < free_thresh``, unknown otherwise; ``scale``: the
+        same, but a transparent pixel is unknown and in-between pixels get graded values
+        below 100; ``raw``: the value is ``x`` itself (0..100, unknown above; negate and the
+        thresholds do not apply). The grid is boolean: a cell is occupied where map_server
+        would publish 100 (lethal), free otherwise, unknown cells included.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise MapFormatError(f"map file not found: {path}")
+        path = check_file(path)
+        meta = ros_meta(path)
         try:
-            meta = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
-            raise MapFormatError(f"{path}: invalid YAML ({exc})") from exc
-        if not isinstance(meta, dict):
-            raise MapFormatError(f"{path}: expected a mapping of map_server fields")
-        for key in ("image", "resolution", "origin"):
-            if key not in meta:
-                raise MapFormatError(f"{path}: missing field {key!r}")
-        origin = meta["origin"]
-        if not isinstance(origin, list | tuple) or len(origin) < 2:
-            raise MapFormatError(f"{path}: origin must be [x, y, yaw], got {origin!r}")
-        if len(origin) > 2 and float(origin[2]) != 0.0:
-            raise MapFormatError(f"{path}: rotated maps (origin yaw {origin[2]}) are not supported")
-        image_path = (path.parent / str(meta["image"])).resolve()
-        if not image_path.is_file():
-            raise MapFormatError(f"{path}: image file not found: {image_path}")
-        try:
-            with Image.open(image_path) as image:
-                value = np.asarray(image.convert("L"), dtype=float)
-        except (UnidentifiedImageError, OSError) as exc:
-            raise MapFormatError(f"{image_path}: not a readable image ({exc})") from exc
-        p = value / 255.0 if meta.get("negate", 0) else (255.0 - value) / 255.0
-        occupied = p > float(meta.get("occupied_thresh", 0.65))
-        try:
-            return cls(np.flipud(occupied), float(meta["resolution"]), (origin[0], origin[1]))
-        except ValueError as exc:
+            image_path = check_file(path.parent / meta["image"], "image file")
+            total, channels, alpha = read_pixels(image_path, ros=True)
+        except MapFormatError as exc:
             raise MapFormatError(f"{path}: {exc}") from exc
+        x = np.arange(255 * channels + 1) / channels  # every possible channel average
+        if meta["mode"] == "raw":
+            lethal = np.rint(x) == 100
+        else:
+            p = x / 255.0 if meta["negate"] else (255.0 - x) / 255.0
+            lethal = p > meta["occupied_thresh"]
+        occupied = lethal[total]
+        if meta["mode"] == "scale" and alpha is not None:
+            occupied &= alpha == 255
+        origin = (meta["origin"][0], meta["origin"][1])
+        return _build(cls, path, np.flipud(occupied), meta["resolution"], origin)
 
     @classmethod
     def load(cls, path: str | Path, resolution: float = 1.0, origin=(0.0, 0.0)) -> GridMap:
-        """Loads ``.npy``, ``.png`` / ``.pgm`` or ROS ``.yaml`` maps by file extension."""
+        """Loads ``.npy``, ``.png`` / ``.pgm`` / ``.bmp`` or ROS ``.yaml`` maps by extension."""
         suffix = Path(path).suffix.lower()
         if suffix == ".npy":
             return cls.from_npy(path, resolution, origin)
@@ -366,4 +387,13 @@ class GridMap:
             return cls.from_image(path, resolution, origin)
         if suffix in (".yaml", ".yml"):
             return cls.from_ros_yaml(path)
-        raise MapFormatError(f"{path}: unknown map format {suffix!r} (use .npy, .png, .pgm, .yaml)")
+        raise MapFormatError(
+            f"{path}: unknown map format {suffix!r} (use .npy, .png, .pgm, .bmp, .yaml)"
+        )
+
+
+def _build(cls: type[GridMap], path: Path, grid: np.ndarray, resolution, origin) -> GridMap:
+    try:
+        return cls(grid, resolution, origin)
+    except ValueError as exc:
+        raise MapFormatError(f"{path}: {exc}") from exc

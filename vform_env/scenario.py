@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,23 +60,45 @@ class Scenario:
                 f"scenario {self.name!r}: formation must be a FormationSpec, "
                 f"got {type(self.formation).__name__}"
             )
-        path = np.asarray(self.path, dtype=float)
+        try:
+            path = np.asarray(self.path, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"scenario {self.name!r}: path must be (K, 2) numbers ({exc})"
+            ) from exc
         if path.ndim != 2 or path.shape[1] != 2 or len(path) < 2:
             raise ValueError(f"scenario {self.name!r}: path must be (K >= 2, 2), got {path.shape}")
         if not np.all(np.isfinite(path)):
             raise ValueError(f"scenario {self.name!r}: path contains NaN or inf")
-        if not np.isfinite(self.nominal_speed) or self.nominal_speed <= 0:
-            raise ValueError(
-                f"scenario {self.name!r}: nominal_speed must be > 0, got {self.nominal_speed!r}"
-            )
+        speed = self.nominal_speed
+        number = isinstance(speed, int | float | np.integer | np.floating)
+        try:
+            ok = number and not isinstance(speed, bool | np.bool_) and 0 < float(speed) < math.inf
+        except OverflowError:  # an int beyond float range
+            ok = False
+        if not ok:
+            raise ValueError(f"scenario {self.name!r}: nominal_speed must be > 0, got {speed!r}")
         outside = np.flatnonzero(~self.grid.contains(path))
         if len(outside):
-            x, y = path[outside[0]]
+            k = outside[0]
+            x, y = path[k]
+            label = " (the start)" if k == 0 else " (the goal)" if k == len(path) - 1 else ""
             xmin, xmax, ymin, ymax = self.grid.extent
             raise ValueError(
-                f"scenario {self.name!r}: path point {outside[0]} ({x:.2f}, {y:.2f}) is outside "
+                f"scenario {self.name!r}: path point {k}{label} ({x:.2f}, {y:.2f}) is outside "
                 f"the map (x in [{xmin}, {xmax}), y in [{ymin}, {ymax}))"
             )
+        # Start and goal are checked for every constructor, not only the planner's: a goal in
+        # an obstacle can never be reached, so the episode could never terminate, and a start
+        # there puts the leader inside a wall. The path in between may cross obstacles (the
+        # paper drops some on it: avoiding them is the task).
+        for label, point in (("start", path[0]), ("goal", path[-1])):
+            if self.grid.is_occupied(point):
+                row, col = (int(v) for v in self.grid.world_to_cell(point))
+                raise ValueError(
+                    f"scenario {self.name!r}: {label} ({point[0]:.2f}, {point[1]:.2f}) is inside "
+                    f"an obstacle (occupied cell row {row}, col {col})"
+                )
         path = path.copy()
         path.setflags(write=False)
         object.__setattr__(self, "path", path)

@@ -52,6 +52,8 @@ PLANNING_CLEARANCE = 3.0
 # The paper scenario plans for the whole V: the barrier radius plus the V's half-width
 # (2.83 for the default five robots), so that only the extra obstacles make it deviate.
 PAPER_CLEARANCE = 5.0
+# The Scenario fields from_grid passes through; it sets the others itself.
+_FROM_GRID_FIELDS = ("nominal_speed", "noise", "seed", "extra_obstacles")
 
 
 def from_grid(
@@ -75,14 +77,24 @@ def from_grid(
         **kwargs: Other :class:`Scenario` fields (``nominal_speed``, ``noise``, ``seed``).
 
     Raises:
-        ValueError: Start or goal outside the map or in an obstacle (the message says which).
+        ValueError: Start or goal outside the map or in an obstacle (the message says which),
+            or an unknown keyword.
+        MapFormatError: ``grid`` is a map file that cannot be loaded (the message names it).
         NoPathError: No path at this clearance.
     """
+    unknown = sorted(set(kwargs) - set(_FROM_GRID_FIELDS))
+    if unknown:
+        raise ValueError(
+            f"from_grid: unknown Scenario field(s) {unknown}; use {', '.join(_FROM_GRID_FIELDS)}"
+        )
     if isinstance(grid, str | Path):
         grid = GridMap.load(grid)
     elif not isinstance(grid, GridMap):
         grid = GridMap(np.asarray(grid))
-    planned = plan_path(grid, start, goal, clearance)
+    try:
+        planned = plan_path(grid, start, goal, clearance)
+    except ValueError as exc:  # NoPathError included: same class, the scenario named
+        raise type(exc)(f"scenario {name!r}: {exc}") from exc
     return Scenario(
         name=name,
         grid=grid,
@@ -256,6 +268,14 @@ def get_scenario(
         formation: The V to fly (default :class:`FormationSpec`); ``open`` sizes its map
             to it.
     """
-    if name not in _BUILDERS:
+    if not isinstance(name, str) or name not in _BUILDERS:
         raise ValueError(f"unknown scenario {name!r}; registered: {', '.join(names())}")
-    return _BUILDERS[name](0 if seed is None else int(seed), formation or FormationSpec())
+    seed = 0 if seed is None else seed
+    # Seeds seed numpy generators, which need non-negative ints; 1.5 or "3" is a mistake.
+    if isinstance(seed, bool | np.bool_) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"scenario {name!r}: seed must be an int >= 0, got {seed!r}")
+    if formation is not None and not isinstance(formation, FormationSpec):
+        raise ValueError(
+            f"scenario {name!r}: formation must be a FormationSpec, got {type(formation).__name__}"
+        )
+    return _BUILDERS[name](int(seed), formation or FormationSpec())

@@ -11,6 +11,24 @@ This is the only module that touches pymunk. Each episode gets a fresh :class:`W
   continuous omni kinematics (eq. 3) and contacts stop the robot at the obstacle surface;
 * collisions are counted through collision handlers: a collision is a *new* contact (its
   ``begin`` event) between a robot and an obstacle, or between two robots.
+
+Copying
+-------
+``copy.deepcopy(world)`` gives an independent World that steps bit-identically to the
+original. pymunk's own ``Space.copy()`` cannot do that: a body's bias velocity (the
+penetration correction Chipmunk applies at the start of the next substep) is not in pymunk's
+pickle state, and a fresh space visits contact pairs in another order than one whose
+bounding-box tree grew with the motion, which changes the solver's rounding; a copy made
+mid-contact drifts by 1e-4 map units within a step. So a World keeps a *checkpoint* (poses
+and velocities) and the log of the ``(commands, headings)`` it was stepped with since, and a
+copy rebuilds the space from the checkpoint and replays the log. To bound the log (an episode
+may run for ever), once it holds ``rebase_after`` steps the World rebuilds *itself* from its
+current state at the next quiet moment: no robot touching anything and no contact cached by
+pymunk, so no bias velocity or warm-start impulse is pending and the rebuild changes no
+physics, only the order in which pymunk will visit future contact pairs (trajectories with
+and without rebasing have been bit-identical in every run tried, the tests included). Memory
+is then ``32 N rebase_after`` bytes and a copy replays at most ``rebase_after`` steps (about
+20 us each), unless one contact lasts longer.
 """
 
 from __future__ import annotations
@@ -108,28 +126,64 @@ class World:
         robot_radius: Disc radius [map units].
         dt: Control period [s].
         substeps: Physics substeps per control period.
+        rebase_after: Logged steps after which the World restarts its replay log at the next
+            quiet moment (see the module docstring): bounds memory and the cost of a copy.
     """
 
     def __init__(
-        self, grid: GridMap, poses: np.ndarray, robot_radius: float, dt: float, substeps: int
+        self,
+        grid: GridMap,
+        poses: np.ndarray,
+        robot_radius: float,
+        dt: float,
+        substeps: int,
+        rebase_after: int = 1024,
     ) -> None:
         self.dt = float(dt)
         self.substeps = int(substeps)
         self.robot_radius = float(robot_radius)
+        if int(rebase_after) < 1:
+            raise ValueError(f"rebase_after must be at least 1, got {rebase_after!r}")
+        self.rebase_after = int(rebase_after)
+        self.grid = grid
+        poses = np.array(poses, dtype=float)
+        if poses.ndim != 2 or poses.shape[1] != 3:
+            raise ValueError(f"poses must have shape (N, 3), got {poses.shape}")
+        self.num_robots = len(poses)
+        self._boxes = self._obstacle_boxes(grid)
+        self.num_obstacle_shapes = len(self._boxes)
+        capacity = min(64, self.rebase_after)
+        self._log_commands = np.zeros((capacity, self.num_robots, 3))
+        self._log_headings = np.zeros((capacity, self.num_robots))
+        self._build(poses, np.zeros_like(poses))
+
+    def _build(self, poses: np.ndarray, velocities: np.ndarray) -> None:
+        """(Re)creates the space with the robots at ``poses`` moving at ``velocities``.
+
+        Also the checkpoint a copy starts from: the log of steps since is emptied.
+        """
         self.space = pymunk.Space()
         # Push-out speed: most of a penetration is removed within one substep, so a robot
         # pressing on a wall at full speed sinks in by only a few percent of its radius.
         self.space.collision_bias = 0.2 ** (1.0 / (self.dt / self.substeps))
         self.space.collision_slop = 1e-3 * self.robot_radius
         self.space.iterations = 10
-        self._add_obstacles(grid)
-        poses = np.asarray(poses, dtype=float)
-        self.num_robots = len(poses)
+        static = self.space.static_body
+        shapes = []
+        for corners in self._boxes:
+            box = pymunk.Poly(static, corners)
+            box.friction = 0.0
+            box.elasticity = 0.0
+            box.collision_type = _OBSTACLE
+            shapes.append(box)
+        self.space.add(*shapes)
         self.bodies: list[pymunk.Body] = []
-        for index, (x, y, theta) in enumerate(poses):
+        for index, ((x, y, theta), (vx, vy, w)) in enumerate(zip(poses, velocities, strict=True)):
             body = pymunk.Body(1.0, float("inf"))
             body.position = (float(x), float(y))
             body.angle = float(theta)
+            body.velocity = (float(vx), float(vy))
+            body.angular_velocity = float(w)
             shape = pymunk.Circle(body, self.robot_radius)
             shape.friction = 0.0
             shape.elasticity = 0.0
@@ -140,6 +194,11 @@ class World:
         self._obstacle_hits = np.zeros(self.num_robots, dtype=np.int64)
         self._robot_hits = np.zeros(self.num_robots, dtype=np.int64)
         self._open_contacts = np.zeros(self.num_robots, dtype=np.int64)
+        # Substeps run since the checkpoint (counted at the end of each step), and that count
+        # at the end of the step in which a contact last ended: pymunk keeps an ended contact
+        # cached for ``collision_persistence`` substeps.
+        self._substep = 0
+        self._last_separate = -self.space.collision_persistence - 1
         self.space.on_collision(
             _ROBOT, _OBSTACLE, begin=self._on_obstacle, separate=self._on_separate
         )
@@ -147,29 +206,27 @@ class World:
         self._buffer = pymunk.batch.Buffer()
         self._rows = self._batch_rows()
         # One record per body the batch API iterates (the static body included). The write
-        # buffer wraps this array for the World's lifetime; it is updated in place and must
+        # buffer wraps this array for the space's lifetime; it is updated in place and must
         # never share a pymunk Buffer with reads, which would reallocate foreign memory.
         self._velocity = np.zeros((self._num_records, 3))
         self._write_buffer = pymunk.batch.Buffer()
         self._write_buffer.set_float_buf(self._velocity)
         self._plan = np.zeros((self.substeps, self._num_records, 3))
         self._pose_index = (self._rows[:, None] * 3 + np.array([1, 2, 0])).ravel()
+        self._checkpoint = (poses.copy(), velocities.copy())
+        self._logged = 0
 
-    def _add_obstacles(self, grid: GridMap) -> None:
+    @staticmethod
+    def _obstacle_boxes(grid: GridMap) -> list[list[tuple[float, float]]]:
+        """The corners of one box per merged rectangle of occupied cells."""
         res = grid.resolution
         ox, oy = grid.origin
-        static = self.space.static_body
-        shapes = []
+        boxes = []
         for row0, col0, row1, col1 in merge_cells(grid.occupancy):
             x0, x1 = ox + col0 * res, ox + col1 * res
             y0, y1 = oy + row0 * res, oy + row1 * res
-            box = pymunk.Poly(static, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
-            box.friction = 0.0
-            box.elasticity = 0.0
-            box.collision_type = _OBSTACLE
-            shapes.append(box)
-        self.space.add(*shapes)
-        self.num_obstacle_shapes = len(shapes)
+            boxes.append([(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
+        return boxes
 
     def _batch_rows(self) -> np.ndarray:
         """Where each robot's record sits in pymunk's batch iteration order."""
@@ -191,6 +248,7 @@ class World:
             self._open_contacts[shape.robot_index] += 1
 
     def _on_separate(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
+        self._last_separate = self._substep
         for shape in arbiter.shapes:
             if shape.collision_type == _ROBOT:
                 self._open_contacts[shape.robot_index] -= 1
@@ -212,6 +270,27 @@ class World:
         raw = np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 3)
         return raw[self._rows]
 
+    @property
+    def touching(self) -> np.ndarray:
+        """``(N,)`` whether each robot touches an obstacle or another robot now."""
+        return self._open_contacts > 0
+
+    @property
+    def replay_steps(self) -> int:
+        """Steps logged since the checkpoint: what a copy of this World replays."""
+        return self._logged
+
+    def _quiet(self) -> bool:
+        """No contact open and none left in pymunk's cache: a rebuild changes no physics."""
+        # _last_separate may be up to a step late, which only makes this stricter.
+        persistence = self.space.collision_persistence
+        return not self._open_contacts.any() and self._substep - self._last_separate > persistence
+
+    def _grow_log(self) -> None:
+        """Doubles the log: only while a contact outlasts ``rebase_after`` steps."""
+        self._log_commands = np.concatenate((self._log_commands, np.zeros_like(self._log_commands)))
+        self._log_headings = np.concatenate((self._log_headings, np.zeros_like(self._log_headings)))
+
     def step(self, commands: np.ndarray, headings: np.ndarray) -> StepContacts:
         """Advances one control period.
 
@@ -224,11 +303,21 @@ class World:
             The contacts that began during the period.
         """
         commands = np.asarray(commands, dtype=float)
+        headings = np.asarray(headings, dtype=float)
+        if self._logged >= self.rebase_after and self._quiet():
+            self._build(self.poses, self.velocities)
+        logged = self._logged
+        if logged == len(self._log_headings):
+            self._grow_log()
+        self._log_commands[logged] = commands
+        self._log_headings[logged] = headings
+        self._logged = logged + 1
         self._obstacle_hits[:] = 0
         self._robot_hits[:] = 0
         h = self.dt / self.substeps
         plan = self._plan
-        _velocity_plan(np.asarray(headings, dtype=float), commands, h, self._rows, plan)
+        _velocity_plan(headings, commands, h, self._rows, plan)
+        self._substep += self.substeps
         for k in range(self.substeps):
             self._velocity[...] = plan[k]
             pymunk.batch.set_space_bodies(self.space, _VELOCITY_FIELDS, self._write_buffer)
@@ -236,3 +325,40 @@ class World:
         return StepContacts(
             self._obstacle_hits.copy(), self._robot_hits.copy(), self._open_contacts > 0
         )
+
+    def __deepcopy__(self, memo: dict) -> World:
+        """An independent World in the same state, stepping bit-identically to this one.
+
+        Rebuilt from the checkpoint and the replayed log (see the module docstring): it owns
+        its space, its batch buffers and scratch arrays, and its collision handlers are bound
+        to it, so stepping either World never touches the other.
+
+        Raises:
+            RuntimeError: The replay does not reproduce this World, i.e. its bodies were
+                moved other than by :meth:`step`.
+        """
+        clone = object.__new__(type(self))
+        memo[id(self)] = clone
+        for name in ("dt", "substeps", "robot_radius", "rebase_after", "num_robots"):
+            setattr(clone, name, getattr(self, name))
+        # Immutable: the map (a frozen GridMap) and the box corners built from it are shared.
+        clone.grid, clone._boxes = self.grid, self._boxes
+        clone.num_obstacle_shapes = self.num_obstacle_shapes
+        clone._log_commands = np.zeros_like(self._log_commands)
+        clone._log_headings = np.zeros_like(self._log_headings)
+        clone._build(*self._checkpoint)
+        for commands, headings in zip(
+            self._log_commands[: self._logged], self._log_headings[: self._logged], strict=True
+        ):
+            clone.step(commands, headings)
+        same = (
+            clone._logged == self._logged
+            and np.array_equal(clone.poses, self.poses)
+            and np.array_equal(clone.velocities, self.velocities)
+            and np.array_equal(clone._open_contacts, self._open_contacts)
+        )
+        if not same:
+            raise RuntimeError(
+                "cannot copy this World: its bodies were changed other than by World.step()"
+            )
+        return clone

@@ -107,6 +107,14 @@ def test_bad_policies_fail_before_any_episode(policies, message):
         compare("smoke", policies)
 
 
+@pytest.mark.parametrize("key", ["num_robots", "spacing", "half_angle_deg", "leader_index"])
+def test_formation_overrides_are_refused_on_frozen_entries(tmp_path, key):
+    value = {"num_robots": 9, "spacing": 3.0, "half_angle_deg": 30.0, "leader_index": 1}[key]
+    with pytest.raises(ValueError, match=f"{key}.*change the formation"):
+        compare("smoke", ["pf"], overrides={key: value}, out=tmp_path / "cmp")
+    assert not (tmp_path / "cmp").exists()
+
+
 def test_compare_command(tmp_path, capsys):
     parser = build_parser()
     args = parser.parse_args(

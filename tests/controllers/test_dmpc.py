@@ -13,7 +13,7 @@ from controllers.cost import TERM_NAMES, cost_and_grad
 from controllers.dmpc import DMPCTeam, MessageBus, shift_states
 from controllers.local import solve_local
 from controllers.policy import DMPCPolicy
-from controllers.sqp import SolveResult, minimize_box
+from controllers.sqp import STATUS_NAMES, SolveResult, minimize_box
 from vform_env.formation import FormationSpec
 
 # The paper's Table 2 average position errors, by role.
@@ -83,8 +83,18 @@ def test_paper_run_records_solver_statistics(paper_run):
     assert record.solve_time.shape == record.collisions.shape
     assert np.all(record.solve_time > 0) and np.all(record.iterations >= 1)
     assert metrics["solver"]["max_solve_s"] >= metrics["solver"]["mean_solve_s"] > 0
-    assert len(policy.stats.status) == len(record.t) - 1
-    assert all(status != "error" for step in policy.stats.status for status in step)
+    steps = len(record.t) - 1
+    assert policy.stats.steps == steps and policy.stats.solve_time.count == steps * 5
+    assert sum(policy.stats.status.values()) == steps * 5
+    assert set(policy.stats.status) <= set(STATUS_NAMES) - {"error"}
+    assert policy.stats.last_error is None
+    # The running statistics are Table 3 of the recorded per-step arrays (our arithmetic
+    # against numpy's over the same samples: rounding only).
+    table3 = policy.stats.table3()
+    assert table3["peak_step"] == metrics["solver"]["peak_step"]
+    for key, value in metrics["solver"].items():
+        assert table3[key] == pytest.approx(value, rel=1e-9), key
+    assert policy.stats.iterations.mean == pytest.approx(record.iterations.mean(), rel=1e-9)
 
 
 @pytest.mark.parametrize(("scenario", "n"), [("paper", 3), ("paper", 4), ("open", 9)])
@@ -113,7 +123,8 @@ def test_forced_solver_failures_are_survived_and_counted():
     assert len(record.t) == 81  # the loop never stopped
     assert policy.stats.fallbacks["shifted"] == 3 + 4
     assert policy.stats.fallbacks["stopped"] == 10 - 4
-    assert policy.stats.status[45][3] == "error: forced failure"
+    assert policy.stats.status["error"] == 3 + 10
+    assert policy.stats.last_error == (49, 3, "error: forced failure")
     stopped_steps = [k for k in range(40, 50) if np.allclose(record.commands[k, 3], 0.0)]
     assert len(stopped_steps) == 6
     assert metrics["collisions"] == 0
@@ -133,12 +144,33 @@ def test_policy_checks_that_it_fits_the_env():
 
 @pytest.mark.parametrize("solver", ["slsqp", "slsqp-fd"])
 def test_scipy_backends_drive_the_same_loop(solver):
-    env, policy, record, metrics = run("open", config=DMPCConfig(solver=solver), max_steps=15)
+    solved = []
+
+    def recording(problem, config, warm):
+        result = solve_local(problem, config, warm)
+        solved.append((problem, np.array(warm), result))
+        return result
+
+    config = DMPCConfig(solver=solver)
+    env, policy, record, metrics = run("open", config=config, solver=recording, max_steps=15)
     assert metrics["collisions"] == 0
     assert np.all(record.solve_time > 0)
-    reference_env, _, reference, _ = run("open", max_steps=15)
-    # Different solvers, same problem: the first steps agree closely.
-    assert np.allclose(record.poses[:15], reference.poses[:15], atol=0.02)
+    # Same problem as our SQP's, judged by cost rather than by the trajectory our SQP happens
+    # to drive: every 5-iteration SciPy solve is a descent from its warm start, and lands
+    # near the optimum (the median relative gap is 0.4% on this run; the warm starts' 180%).
+    converged = config.replace(
+        solver="sqp", hessian="gauss-newton", max_iterations=200, optimality_tolerance=1e-8
+    )
+    lower, upper = config.bounds()
+    grad, terms, none = np.empty(3 * config.horizon), np.empty(len(TERM_NAMES)), np.empty((0, 0))
+    gaps = []
+    for problem, warm, result in solved:
+        start = np.ascontiguousarray(np.clip(warm.ravel(), lower, upper))
+        warm_cost = cost_and_grad(start, *problem.arrays(), False, grad, terms, none)
+        assert result.success and result.cost <= warm_cost * (1 + 1e-12)
+        optimum = min(solve_local(problem, converged, warm).cost, result.cost)
+        gaps.append((result.cost - optimum) / max(abs(optimum), 1e-12))
+    assert len(gaps) == 15 * 5 and np.median(gaps) < 0.01
 
 
 def test_paper_literal_switches_run():

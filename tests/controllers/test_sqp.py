@@ -31,6 +31,31 @@ from controllers.sqp import (
 CFG = DMPCConfig()
 H = CFG.horizon
 LOWER, UPPER = CFG.bounds()
+EPS = np.finfo(float).eps
+
+# What these tests check of a minimiser: its cost is no worse than a reference solver's and
+# its projected gradient (the KKT residual of a box problem) is small. Never the digits of
+# another solver's x: on a problem with condition number 100, two minimisers with equal cost
+# to 1e-9 may differ by 1e-5 in x, and which one a solver stops at depends on the CPU's
+# floating-point path.
+
+
+def projected_gradient(x, g, lower, upper):
+    """``||x - clip(x - g, lower, upper)||_inf``: zero exactly at a KKT point of the box
+    problem (free coordinates have ``g = 0``, ones on a bound a gradient pushing outward)."""
+    x = np.ravel(x)
+    return float(np.max(np.abs(x - np.clip(x - np.ravel(g), lower, upper))))
+
+
+def rounding_floor(f, curvature):
+    """The smallest projected gradient a line search on ``f`` can resolve.
+
+    A step along a gradient of size ``r`` lowers ``f`` by about ``r**2 / (2 L)`` (``L``: the
+    largest curvature); once that is below ``f``'s rounding, ``eps |f|``, no Armijo test can
+    see it (that is when the SQP reports ``line_search_failed``). So ``r`` can only be driven
+    to ``sqrt(2 L eps |f|)``; the tests allow 10 times that, for the rounding of ``f``'s sums.
+    """
+    return math.sqrt(2.0 * curvature * EPS * max(abs(f), 1.0))
 
 
 def random_spd(rng, n, cond=1e3):
@@ -62,8 +87,13 @@ def test_box_qp_is_exact(seed):
     exact = lsq_linear(L.T, -np.linalg.solve(L, g), bounds=(lo, hi), method="bvls", tol=1e-14).x
     assert np.all(d >= lo) and np.all(d <= hi)
     q = lambda v: g @ v + 0.5 * v @ B @ v  # noqa: E731
+    # Both are exact solutions: their costs differ by q's rounding, n eps (|g||d| + |d||B||d|),
+    # about 1e-13 of |q| here; 1e-9 leaves room and still catches a wrong active set.
     assert q(d) <= q(exact) + 1e-9 * abs(q(exact))
-    np.testing.assert_allclose(d, exact, atol=1e-7)
+    # "Exact" means KKT to rounding: the free block is solved by Cholesky, whose error in the
+    # gradient B d + g is at most ~ n cond(B) eps times its terms' size; allow 10x that.
+    scale = np.abs(g).max() + np.abs(B).sum(axis=1).max() * np.abs(d).max()
+    assert projected_gradient(d, g + B @ d, lo, hi) <= 10 * n * 1e3 * EPS * scale
 
 
 def test_damped_bfgs_keeps_the_model_positive_definite():
@@ -84,34 +114,70 @@ def quadratic(B, c):
     return lambda x: (0.5 * (x - c) @ B @ (x - c), B @ (x - c))
 
 
-@pytest.mark.parametrize("seed", range(8))
-def test_sqp_matches_scipy_on_random_box_quadratics(seed):
+def box_quadratic(seed, n=15, cond=100.0):
     rng = np.random.default_rng(seed)
-    n = 15
-    B = random_spd(rng, n, cond=100.0)
+    B = random_spd(rng, n, cond=cond)
     centre = rng.normal(0, 2, n)  # optimum outside the box in some coordinates
-    lower, upper = -np.ones(n), np.ones(n)
-    fun = quadratic(B, centre)
-    ours = minimize_box(
-        fun,
-        np.zeros(n),
+    return B, centre, -np.ones(n), np.ones(n)
+
+
+def solve_box_quadratic(B, centre, lower, upper):
+    return minimize_box(
+        quadratic(B, centre),
+        np.zeros(centre.size),
         lower,
         upper,
         max_iterations=200,
         optimality_tolerance=1e-9,
         step_tolerance=1e-14,
     )
+
+
+def is_box_quadratic_optimum(x, B, centre, lower, upper, reference_cost):
+    """Cost no worse than the reference and KKT residual at the rounding floor."""
+    f, g = quadratic(B, centre)(np.ravel(x))
+    # A point with projected gradient r costs at most r^2 / (2 lambda_min) above the optimum
+    # (strong convexity, lambda_min = 1): with r at 10x the floor below that is ~1e-9, under
+    # the 1e-9 |f| allowed here (f ~ 1e2 on these problems).
+    no_worse = f <= reference_cost + 1e-9 * max(1.0, abs(reference_cost))
+    curvature = np.linalg.eigvalsh(B).max()
+    stationary = projected_gradient(x, g, lower, upper) <= 10 * rounding_floor(f, curvature)
+    return no_worse and stationary
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_sqp_matches_scipy_on_random_box_quadratics(seed):
+    B, centre, lower, upper = box_quadratic(seed)
+    ours = solve_box_quadratic(B, centre, lower, upper)
     ref = minimize(
-        fun,
-        np.zeros(n),
+        quadratic(B, centre),
+        np.zeros(centre.size),
         jac=True,
         method="SLSQP",
         bounds=Bounds(lower, upper),
         options={"maxiter": 500, "ftol": 1e-15},
     )
     assert ours.success and ref.success
-    assert ours.cost <= ref.fun + 1e-9 * max(1.0, abs(ref.fun))
-    np.testing.assert_allclose(ours.x, ref.x, atol=1e-5)
+    assert np.all(ours.x >= lower) and np.all(ours.x <= upper)
+    assert is_box_quadratic_optimum(ours.x, B, centre, lower, upper, ref.fun)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_optimality_check_rejects_a_wrong_minimiser(seed):
+    # The check above can fail: one free coordinate moved by 1e-3 (a gradient of at least
+    # lambda_min * 1e-3 there, 16x the largest tolerance), or one binding bound left by 1e-3,
+    # is refused.
+    B, centre, lower, upper = box_quadratic(seed)
+    x = solve_box_quadratic(B, centre, lower, upper).x
+    free = np.flatnonzero((x > lower) & (x < upper))
+    bound = np.flatnonzero((x == lower) | (x == upper))
+    assert free.size and bound.size
+    moved = x.copy()
+    moved[free[0]] += 1e-3 if x[free[0]] < 0 else -1e-3  # towards the middle: still feasible
+    assert not is_box_quadratic_optimum(moved, B, centre, lower, upper, np.inf)
+    inside = x.copy()
+    inside[bound[0]] -= 1e-3 * np.sign(x[bound[0]])
+    assert not is_box_quadratic_optimum(inside, B, centre, lower, upper, np.inf)
 
 
 def test_exact_hessian_solves_a_box_quadratic_in_one_iteration():
@@ -156,8 +222,13 @@ def test_nonconvex_rosenbrock_in_a_box():
         bounds=Bounds(lower, upper),
         options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 10000},
     )
-    assert ours.cost == pytest.approx(ref.fun, rel=1e-6, abs=1e-9)
-    assert ours.x[2] == pytest.approx(0.5)  # the bound is active
+    assert ours.status == "converged"
+    # No worse than L-BFGS-B (nonconvex: a different local minimum would cost more); 1e-9
+    # relative is f's rounding with room, far below the gap between local minima.
+    assert ours.cost <= ref.fun + 1e-9 * max(1.0, abs(ref.fun))
+    gradient = rosen(ours.x)[1]
+    assert projected_gradient(ours.x, gradient, lower, upper) <= 1e-8  # what we asked for
+    assert ours.x[2] == upper[2] and gradient[2] < 0  # the bound is active, and binding
 
 
 # ----------------------------------------------------------------------------- robot problems
@@ -233,9 +304,20 @@ def optima(problems):
 
 def test_converged_sqp_matches_converged_scipy(problems, optima):
     cfg = CFG.replace(max_iterations=200, optimality_tolerance=1e-8, step_tolerance=1e-13)
+    grad, terms = np.empty(3 * H), np.empty(len(TERM_NAMES))
+    hess = np.empty((3 * H, 3 * H))
     for (problem, warm), best in zip(problems, optima, strict=True):
         result = solve_local(problem, cfg, warm)
-        assert result.cost <= best * (1 + 1e-6) + 1e-9
+        # The smallest curvature is at least the effort weight's 2 * 0.1, so a point with a
+        # projected gradient at the 10x floor below (<= 6e-6) costs at most ~1e-10 above the
+        # optimum: 1e-9 relative (or absolute, for costs below 1) is rounding with room.
+        assert result.cost <= best + 1e-9 * max(1.0, abs(best))
+        x = np.ascontiguousarray(result.x.ravel())
+        # The SQP minimises the smooth merit (equal to the paper cost away from r_obs): its
+        # gradient, and the Gauss-Newton model's largest curvature for the floor.
+        f = cost_and_grad(x, *problem.arrays(), True, grad, terms, hess)
+        floor = rounding_floor(f, np.linalg.eigvalsh(hess).max())
+        assert projected_gradient(x, grad, LOWER, UPPER) <= 10 * floor
 
 
 @pytest.mark.parametrize("hessian", ["bfgs", "gauss-newton"])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import time
 
 import numpy as np
 import pytest
@@ -175,8 +174,8 @@ def test_astar_length_equals_dijkstra(seed):
     grid = GridMap(occ, resolution)
     blocked = inflate(grid, clearance)
     free = np.argwhere(~blocked)
-    if len(free) < 2:
-        pytest.skip("no free cells at this clearance")
+    # Every seed's map keeps free cells at its clearance; fewer would mean inflation broke.
+    assert len(free) >= 2, "inflation left fewer than two free cells"
     for _ in range(5):
         s, g = free[rng.choice(len(free), 2, replace=False)]
         expected = dijkstra_length(blocked, s, g, resolution)
@@ -217,13 +216,11 @@ def test_astar_properties(occ, clearance, picks):
     assert path.length == pytest.approx(expected, rel=1e-9, abs=1e-12)
 
 
-def test_astar_is_fast_on_200x200():
+def test_astar_crosses_a_cluttered_200x200_map():
+    # Its speed is benchmarks/planning.py's to measure; a test only checks the answer.
     occ = rect_map(11, 200, 200, 0.2, keep_free=[(0, 8, 0, 8), (192, 200, 192, 200)])
     grid = GridMap(occ)
-    astar(grid, (2.5, 2.5), (197.5, 197.5), 1.5)  # compile / load the cache
-    t0 = time.perf_counter()
     path = astar(grid, (2.5, 2.5), (197.5, 197.5), 1.5)
-    assert time.perf_counter() - t0 < 0.5
     check_grid_path(path, inflate(grid, 1.5), (2, 2), (197, 197))
 
 

@@ -1,3 +1,4 @@
+import dataclasses
 import subprocess
 import sys
 
@@ -9,6 +10,7 @@ import vform_env
 from vform_env import scenarios, suites
 from vform_env.gridmap import GridMap, MapFormatError
 from vform_env.planning import NoPathError, obstacle_distance
+from vform_env.scenario import Scenario
 
 
 @pytest.mark.parametrize("name", scenarios.names())
@@ -142,8 +144,6 @@ def test_scenarios_and_episodes_are_identical_across_processes():
 
 
 def test_user_paths_must_stay_on_the_map_and_types_are_checked():
-    from vform_env.scenario import Scenario
-
     occupancy = np.zeros((20, 40), dtype=bool)
     with pytest.raises(ValueError, match=r"path point .* is outside the map"):
         Scenario.from_waypoints(occupancy, np.array([[5.0, 5.0], [80.0, 5.0]]))
@@ -160,3 +160,65 @@ def test_user_paths_must_stay_on_the_map_and_types_are_checked():
 def test_registry_is_immutable():
     with pytest.raises(TypeError):
         scenarios._BUILDERS["mine"] = scenarios._BUILDERS["open"]
+
+
+def _blocked_scenario(constructor: str, where: str):
+    """A scenario built by ``constructor`` whose start or goal cell is occupied."""
+    occupancy = np.zeros((40, 60), dtype=bool)
+    start, goal = (6.5, 20.5), (54.5, 20.5)
+    row, col = (20, 6) if where == "start" else (20, 54)
+    occupancy[row, col] = True
+    if constructor == "Scenario":
+        return Scenario("mine", GridMap(occupancy), np.array([start, goal]))
+    if constructor == "from_waypoints":
+        return Scenario.from_waypoints(occupancy, np.array([start, goal]), name="mine")
+    return scenarios.from_grid(occupancy, start, goal, name="mine", clearance=0.0)
+
+
+@pytest.mark.parametrize("where", ["start", "goal"])
+@pytest.mark.parametrize("constructor", ["Scenario", "from_waypoints", "from_grid"])
+def test_start_or_goal_in_an_obstacle_is_refused_by_every_constructor(constructor, where):
+    with pytest.raises(ValueError, match=rf"'mine'.*{where} .*inside an obstacle") as exc_info:
+        _blocked_scenario(constructor, where)
+    x = "54.5" if where == "goal" else "6.5"
+    assert x in str(exc_info.value)  # the message gives the point
+
+
+@pytest.mark.parametrize("where", ["start", "goal"])
+@pytest.mark.parametrize("name", scenarios.names())
+def test_no_registry_family_can_hold_a_blocked_start_or_goal(name, where):
+    built = scenarios.get_scenario(name)
+    point = built.path[0] if where == "start" else built.path[-1]
+    assert not built.grid.is_occupied(point)
+    rows, cols = built.grid.world_to_cell(point)
+    blocked = built.grid.with_cells(np.array([[rows, cols]]))
+    with pytest.raises(ValueError, match=rf"scenario '{name}': {where} .*inside an obstacle"):
+        dataclasses.replace(built, grid=blocked)
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda: scenarios.get_scenario("forest", -1), "seed must be an int >= 0"),
+        (lambda: scenarios.get_scenario("forest", 1.5), "seed must be an int >= 0"),
+        (lambda: scenarios.get_scenario("open", formation=5), "formation must be a FormationSpec"),
+        (lambda: scenarios.get_scenario(None), "unknown scenario None"),
+        (
+            lambda: scenarios.from_grid(np.zeros((10, 10), bool), (1, 1), (8, 8), colour=1),
+            r"unknown Scenario field\(s\) \['colour'\]",
+        ),
+        (
+            lambda: Scenario("mine", GridMap(np.zeros((4, 4), bool)), "ab"),
+            "'mine': path must be",
+        ),
+        (
+            lambda: Scenario(
+                "mine", GridMap(np.zeros((4, 4), bool)), [[1, 1], [2, 2]], nominal_speed=10**400
+            ),
+            "'mine': nominal_speed",
+        ),
+    ],
+)
+def test_bad_scenario_arguments_say_what(call, message):
+    with pytest.raises(ValueError, match=message):
+        call()

@@ -1,3 +1,5 @@
+import copy
+
 import numpy as np
 import pytest
 
@@ -78,3 +80,82 @@ def test_free_motion_follows_omni_kinematics():
             pose = pose + h * np.array([c * 0.6 + s * 0.3, s * 0.6 - c * 0.3, np.pi / 4])
     assert np.allclose(world.poses[0], pose, atol=1e-9)
     assert world.poses[0, 2] == pytest.approx(20 * 0.1 * np.pi / 4)
+
+
+# -- copies: a checkpoint plus a replayed log, rebased at quiet moments ----------------------
+def _busy_world(rebase_after: int = 1024) -> World:
+    """Five robots among a wall and two blocks, some starting in contact."""
+    occupancy = np.zeros((20, 30), dtype=bool)
+    occupancy[:, 15] = True
+    occupancy[5:8, 5:9] = True
+    occupancy[12:14, 10:12] = True
+    poses = [[14.6, 10.0, 0.0], [14.6, 10.7, 0.3], [12.0, 10.3, 1.0], [7, 9, 0], [7, 4, 0]]
+    return World(GridMap(occupancy), np.array(poses), 0.3, 0.1, 4, rebase_after=rebase_after)
+
+
+def _commands(steps: int, seed: int = 0, press: bool = True) -> np.ndarray:
+    commands = np.random.default_rng(seed).uniform(-1.2, 1.2, (steps, 5, 3))
+    if press:
+        commands[:, :2, 0] = 1.0  # robot_0 and robot_1 keep pressing on the wall
+    return commands
+
+
+def _world_state(world: World) -> list:
+    return [world.poses, world.velocities, world.touching]
+
+
+def _assert_same_steps(a: World, b: World, commands: np.ndarray) -> int:
+    """Steps both; every pose, velocity and contact must agree bit for bit."""
+    contacts = 0
+    for command in commands:
+        ca, cb = a.step(command, a.poses[:, 2]), b.step(command, b.poses[:, 2])
+        for field in ("obstacle", "robot", "touching"):
+            assert np.array_equal(getattr(ca, field), getattr(cb, field)), field
+        for x, y in zip(_world_state(a), _world_state(b), strict=True):
+            assert np.array_equal(x, y)
+        contacts += int(ca.obstacle.sum() + ca.robot.sum())
+    return contacts
+
+
+@pytest.mark.parametrize("rebase_after", [1024, 7])
+def test_a_copy_made_mid_contact_steps_bit_identically(rebase_after):
+    world = _busy_world(rebase_after)
+    commands = _commands(240)
+    commands[:40] = _commands(40, seed=2, press=False)  # free motion first: quiet moments
+    for command in commands[:90]:
+        world.step(command, world.poses[:, 2])
+    assert world.touching.any()  # pymunk holds bias velocities and cached impulses now
+    if rebase_after < 90:
+        assert world.replay_steps < 90  # the copy starts from a rebased checkpoint
+    clone = copy.deepcopy(world)
+    for x, y in zip(_world_state(world), _world_state(clone), strict=True):
+        assert np.array_equal(x, y)
+    assert _assert_same_steps(world, clone, commands[90:]) > 0
+
+
+def test_rebasing_at_quiet_moments_changes_no_trajectory_and_bounds_the_log():
+    rebasing, plain = _busy_world(rebase_after=1), _busy_world(rebase_after=10**9)
+    commands = _commands(1500, seed=1, press=False)  # contacts begin and end
+    longest = contacts = 0
+    for command in commands:
+        # A rebase needs pymunk's contact cache to be empty: checked against pymunk itself.
+        if rebasing._quiet():
+            assert not rebasing.space._get_arbiters()
+        contacts += _assert_same_steps(rebasing, plain, command[None])
+        longest = max(longest, rebasing.replay_steps)
+    assert contacts > 20
+    assert plain.replay_steps == len(commands)
+    assert longest < len(commands) // 10  # rebased many times, not just once at the start
+
+
+def test_a_world_moved_outside_step_refuses_to_be_copied():
+    world = _busy_world()
+    world.step(_commands(1)[0], world.poses[:, 2])
+    world.bodies[3].position = (3.0, 3.0)
+    with pytest.raises(RuntimeError, match=r"changed other than by World\.step"):
+        copy.deepcopy(world)
+
+
+def test_rebase_after_must_be_positive():
+    with pytest.raises(ValueError, match="rebase_after"):
+        _busy_world(rebase_after=0)

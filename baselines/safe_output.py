@@ -1,0 +1,305 @@
+"""Output folders that never cost a user a file: checked before the work, replaced by a swap.
+
+A *vform run folder* is one whose ``meta.json`` carries :data:`MARKER_KEY` (written by
+:func:`baselines.run_folder.save_run` since format 1), or, for folders written before the
+marker existed, a ``meta.json`` with the keys every vform version wrote (``scenario``,
+``content_hash``, ``seed``) beside a ``run.npz`` that is a zip archive. Either way it may
+hold nothing but the files vform writes (:data:`RUN_FOLDER_FILES`): a run folder into which
+someone dropped a file of their own is not replaced either.
+
+* :func:`check_output_folder` — call it before the work starts, for a folder that will be
+  created or replaced whole: refuses a symbolic link, a file, the current directory or any
+  folder above it, the home directory or any folder above it, the filesystem root, an
+  existing folder without ``overwrite`` (``FileExistsError``), any existing folder that is
+  not a vform run folder, and a place that cannot be written (``os.access`` and a real
+  probe file in the folder that would receive it).
+* :func:`check_writable_folder` — the writability part alone, for commands that write files
+  *into* a folder rather than replacing it.
+* :func:`staging_folder`, :func:`swap_in` — a run is assembled in a hidden sibling
+  ``.NAME.partial-PID-XXXXXXXX`` and swapped in: the old folder is renamed aside to
+  ``.NAME.old-PID-XXXXXXXX``, the new one renamed in, then the old one deleted; a failure in
+  between renames the old one back.
+* :func:`clean_stale` — what a killed run left behind in a parent folder: a partial or
+  aside folder is touched only if its name is vform's, the process in its name is gone, and
+  it holds nothing but run-folder files. A partial is deleted; an aside whose original name
+  is free again (the run was killed mid-swap) is renamed back, otherwise deleted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import secrets
+import shutil
+import tempfile
+from pathlib import Path
+
+__all__ = [
+    "MARKER_KEY",
+    "MARKER_VERSION",
+    "RUN_FOLDER_FILES",
+    "OutputFolderError",
+    "check_output_folder",
+    "check_writable_folder",
+    "clean_stale",
+    "replace_refusal",
+    "staging_folder",
+    "swap_in",
+]
+
+MARKER_KEY = "vform_run_folder"
+MARKER_VERSION = 1
+# Everything save_run writes; a run folder holding anything else is not replaced.
+RUN_FOLDER_FILES = frozenset(
+    {
+        "run.npz",
+        "meta.json",
+        "metrics.json",
+        "table2.md",
+        "table3.md",
+        "trajectories.png",
+        "position_error.png",
+        "heading_error.png",
+        "animation.mp4",
+        "animation.gif",
+    }
+)
+# The keys record_episode has put in meta.json since the first release: a folder written
+# before the marker existed is recognised by them (with a zip archive as run.npz).
+_LEGACY_META_KEYS = frozenset({"scenario", "content_hash", "seed"})
+_ZIP_MAGIC = b"PK\x03\x04"
+# ``.NAME.partial-[PID-]XXXXXXXX``: tempfile's 8 characters; folders of releases before
+# this one carry no PID.
+_STALE = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old)-(?:(?P<pid>\d+)-)?[a-z0-9_]{8}$")
+_PROBE_BYTES = b"\0" * 4096
+
+
+class OutputFolderError(ValueError):
+    """An output path that vform refuses to write or replace (one line: path and reason)."""
+
+
+def _is_run_folder(folder: Path) -> bool:
+    meta_path = folder / "meta.json"
+    if meta_path.is_symlink() or not meta_path.is_file():
+        return False
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    if not isinstance(meta, dict):
+        return False
+    if meta.get(MARKER_KEY) == MARKER_VERSION:
+        return True
+    npz = folder / "run.npz"
+    if not meta.keys() >= _LEGACY_META_KEYS or npz.is_symlink() or not npz.is_file():
+        return False
+    try:
+        with npz.open("rb") as handle:
+            return handle.read(len(_ZIP_MAGIC)) == _ZIP_MAGIC
+    except OSError:
+        return False
+
+
+def _foreign_entries(folder: Path) -> list[str]:
+    """Names in ``folder`` that are not plain files vform writes into a run folder."""
+    return sorted(
+        entry.name
+        for entry in folder.iterdir()
+        if entry.name not in RUN_FOLDER_FILES or entry.is_symlink() or not entry.is_file()
+    )
+
+
+def replace_refusal(folder: str | os.PathLike) -> str | None:
+    """Why the existing folder ``folder`` must not be replaced, or ``None`` when it may."""
+    folder = Path(folder)
+    try:
+        if not _is_run_folder(folder):
+            return "it is not a vform run folder (no meta.json written by vform)"
+        foreign = _foreign_entries(folder)
+    except OSError as exc:
+        return f"it cannot be read ({exc.strerror or exc})"
+    if foreign:
+        more = f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
+        shown = ", ".join(foreign[:5]) + more
+        return f"it holds files vform did not write ({shown})"
+    return None
+
+
+def _protected(real: Path) -> str | None:
+    if real == Path(real.anchor):
+        return "it is the filesystem root"
+    cwd = Path(os.path.realpath(os.getcwd()))
+    if real == cwd:
+        return "it is the current directory"
+    if real in cwd.parents:
+        return "it is a parent of the current directory"
+    try:
+        home = Path(os.path.realpath(Path.home()))
+    except (RuntimeError, KeyError):  # no HOME and no passwd entry: nothing to protect
+        return None
+    if real == home:
+        return "it is the home directory"
+    if real in home.parents:
+        return "it is a parent of the home directory"
+    return None
+
+
+def _probe(folder: Path, shown: str) -> None:
+    """A real write in ``folder``: ``os.access`` is not the whole story (read-only mounts,
+    full disks, ACLs, and root passes every ``os.access`` check)."""
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputFolderError(f"cannot write {shown}: {folder} is not writable")
+    try:
+        handle, name = tempfile.mkstemp(prefix=".vform-write-probe-", dir=folder)
+        try:
+            os.write(handle, _PROBE_BYTES)
+        finally:
+            os.close(handle)
+            os.unlink(name)
+    except OSError as exc:
+        raise OutputFolderError(f"cannot write {shown}: {folder}: {exc.strerror or exc}") from None
+
+
+def _check_creatable_in(parent: Path, shown: str) -> None:
+    # The nearest existing folder above is where the missing folders would be created.
+    ancestor = parent
+    while not os.path.lexists(ancestor) and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise OutputFolderError(f"cannot create {shown}: {ancestor} is not a folder")
+    _probe(ancestor, shown)
+
+
+def check_writable_folder(path: str | os.PathLike) -> Path:
+    """Checks that files can be written in the folder ``path`` (created if missing).
+
+    Returns the absolute path. Raises :class:`OutputFolderError` for a file, a path under a
+    file, or a place that cannot be written. Nothing is created.
+    """
+    shown = str(path)
+    absolute = Path(os.path.abspath(path))
+    if absolute.is_dir():
+        _probe(absolute, shown)
+    elif os.path.lexists(absolute):
+        raise OutputFolderError(f"{shown} is a file, not a folder")
+    else:
+        _check_creatable_in(absolute.parent, shown)
+    return absolute
+
+
+def check_output_folder(path: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Checks, before any work, that a folder may be created or replaced whole at ``path``.
+
+    Returns the absolute path. Nothing is created or removed.
+
+    Raises:
+        FileExistsError: ``path`` is an existing folder and ``overwrite`` is False.
+        OutputFolderError: ``path`` is empty, a symbolic link, a file, the current directory
+            or a folder above it, the home directory or a folder above it, the filesystem
+            root, an existing folder that is not a vform run folder (with ``overwrite``), or
+            its parent cannot be created or written.
+    """
+    shown = str(path)
+    if not shown:
+        raise OutputFolderError("the output folder is an empty path")
+    absolute = Path(os.path.abspath(path))
+    if Path(path).is_symlink() or absolute.is_symlink():
+        raise OutputFolderError(f"refusing to write {shown}: it is a symbolic link")
+    reason = _protected(Path(os.path.realpath(absolute)))
+    if reason is not None:
+        raise OutputFolderError(f"refusing to write {shown}: {reason}")
+    if os.path.lexists(absolute):
+        if not absolute.is_dir():
+            raise OutputFolderError(f"refusing to write {shown}: it is a file, not a run folder")
+        if not overwrite:
+            raise FileExistsError(f"{shown} already exists (pass --overwrite to replace it)")
+        reason = replace_refusal(absolute)
+        if reason is not None:
+            raise OutputFolderError(f"refusing to replace {shown}: {reason}")
+    _check_creatable_in(absolute.parent, shown)
+    return absolute
+
+
+def staging_folder(out: Path) -> Path:
+    """A fresh hidden sibling of ``out`` to assemble it in (its name carries our PID)."""
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{os.getpid()}-", dir=out.parent))
+
+
+def swap_in(staging: Path, out: Path, overwrite: bool = False) -> None:
+    """Moves the complete ``staging`` folder to ``out``, replacing a run folder there.
+
+    The existing folder is checked again (it may have changed while the episode ran),
+    renamed aside, the new one renamed in, and only then the old one deleted; if the second
+    rename fails the old folder is renamed back.
+    """
+    if os.path.lexists(out):
+        if not overwrite:
+            raise FileExistsError(f"{out} already exists (pass --overwrite to replace it)")
+        reason = replace_refusal(out) if not out.is_symlink() else "it is a symbolic link"
+        if reason is not None:
+            raise OutputFolderError(f"refusing to replace {out}: {reason}")
+        aside = out.parent / f".{out.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
+        os.rename(out, aside)
+        try:
+            os.rename(staging, out)
+        except BaseException:
+            os.rename(aside, out)
+            raise
+        # A failure here leaves only the aside, which the next save to this parent removes.
+        shutil.rmtree(aside, ignore_errors=True)
+    else:
+        os.rename(staging, out)
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def clean_stale(parent: str | os.PathLike) -> list[Path]:
+    """Removes (or restores) what killed runs left in ``parent``; returns what it touched.
+
+    Only folders named ``.NAME.partial-...`` / ``.NAME.old-...`` whose process is gone and
+    that hold nothing but run-folder files; an aside must also be a vform run folder. A
+    folder of a run still going (its PID alive) is left alone; a run in another PID
+    namespace (another container writing to the same folder) is not seen, so do not share
+    one output parent between containers. Best effort: a folder that cannot be read or
+    removed is skipped.
+    """
+    parent = Path(parent)
+    touched = []
+    try:
+        entries = list(parent.iterdir())
+    except OSError:
+        return touched
+    for entry in entries:
+        match = _STALE.match(entry.name)
+        if match is None or entry.is_symlink() or not entry.is_dir():
+            continue
+        if match["pid"] is not None and _alive(int(match["pid"])):
+            continue
+        try:
+            if _foreign_entries(entry):
+                continue
+            if match["kind"] == "old":
+                if not _is_run_folder(entry):
+                    continue
+                original = parent / match["name"]
+                if not os.path.lexists(original):
+                    # Killed between the two renames of a swap: the old run is all there is.
+                    os.rename(entry, original)
+                    touched.append(original)
+                    continue
+        except OSError:
+            continue
+        shutil.rmtree(entry, ignore_errors=True)
+        touched.append(entry)
+    return touched
