@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vform_env.geometry import world_to_body, wrap_to_pi
+from vform_model.geometry import world_to_body, wrap_to_pi
 
 __all__ = ["PotentialFieldConfig", "PotentialFieldPolicy", "RandomPolicy"]
 

@@ -19,7 +19,7 @@ adapter keeps:
 The adapter relies on the env's rule that all agents of a V terminate and truncate on the
 same step (:meth:`vform_env.env.VFormationEnv.step`) and checks it on every step.
 
-:class:`SB3Policy` wraps a saved SB3 model as a policy for :mod:`baselines.evaluate`.
+:class:`SB3Policy` wraps a saved SB3 model as a policy for :mod:`vform_eval.record`.
 """
 
 from __future__ import annotations
@@ -383,7 +383,7 @@ def make_vec_env(
 
 
 class SB3Policy:
-    """A trained SB3 model as a policy for :func:`baselines.evaluate.record_episode`.
+    """A trained SB3 model as a policy for :func:`vform_eval.record.record_episode`.
 
     All agents present are answered with one batched, deterministic ``model.predict``.
 

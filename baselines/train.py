@@ -8,7 +8,7 @@ control step; an env step of N robots is N of them), and leaves in ``out_dir``:
 * ``train.json`` — algorithm, scenario or suite (with content hashes), timesteps, seed,
   wall time, env overrides, ``env_options`` (every :class:`vform_env.EnvConfig` field of the
   training envs as resolved, a list where a suite's scenarios differ: what
-  :func:`baselines.policies.make_policy` checks an evaluation env against),
+  :func:`baselines.provenance.make_policy` checks an evaluation env against),
   hyperparameters, torch threads, library versions (after a resume, the earlier run's
   summary is kept under ``previous``);
 * ``tb/`` — TensorBoard logs (``tensorboard --logdir DIR/tb``);
@@ -59,11 +59,11 @@ from baselines.hyperparameters import (
     check_rollout,
     default_hyperparameters,
 )
-from baselines.policies import env_options
-from baselines.safe_output import check_writable_folder
+from baselines.provenance import env_options
 from baselines.sb3 import ALGORITHMS, make_vec_env
 from vform_env import scenarios, suites
 from vform_env.suites import SuiteEntry
+from vform_io.paths import check_writable_folder
 
 __all__ = [
     "DEFAULT_MAX_STEPS",
@@ -265,7 +265,7 @@ def _versions() -> dict[str, str]:
 def _training_options(
     tasks: Sequence[SuiteEntry], overrides: dict, max_steps: int | None
 ) -> dict[str, Any]:
-    """The resolved env options of the training tasks (:func:`~baselines.policies.
+    """The resolved env options of the training tasks (:func:`~baselines.provenance.
     env_options`), a list of the values where tasks differ. Building each task's env here
     also fails on a scenario the overrides cannot be flown on before any worker starts."""
     per_task = []

@@ -32,13 +32,13 @@ import numpy as np
 from numba import njit
 
 import vform_env
-from baselines.evaluate import record_episode
 from controllers.config import DMPCConfig
 from controllers.cost import TERM_NAMES, cost_and_grad, cost_and_grad_numpy, cost_numpy
 from controllers.local import solve_local, warm_up
 from controllers.policy import DMPCPolicy
 from controllers.problem import LocalProblem
 from controllers.sqp import SolveResult, minimize_box
+from vform_eval.rollout import record_episode
 
 from _common import emit, parse_args, require_at_least
 

@@ -128,7 +128,7 @@ def _rollout_kernel(z0, V, dt, z):
 
 
 def _wrap_np(angle: np.ndarray) -> np.ndarray:
-    # Same as vform_env.geometry.wrap_to_pi; copied so that the cost never imports the env
+    # Same as vform_model.geometry.wrap_to_pi; copied so that the cost never imports the env
     # package (whose __init__ may load the simulator).
     return np.mod(angle + np.pi, 2.0 * np.pi) - np.pi
 

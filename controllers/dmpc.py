@@ -1,7 +1,7 @@
 """The distributed layer: one local controller per robot, updated Gauss-Seidel by layer.
 
 Each control step the :class:`DMPCTeam` walks the layered topology from the leader down
-(:meth:`vform_env.formation.Formation.layers`). Every robot builds its local problem from
+(:meth:`vform_model.formation.Formation.layers`). Every robot builds its local problem from
 
 * its own measured pose,
 * the predicted state sequences it *received* on the :class:`MessageBus` — its virtual
@@ -31,7 +31,7 @@ from controllers.cost import rollout
 from controllers.local import solve_local
 from controllers.problem import LocalProblem, select_obstacles
 from controllers.sqp import SolveResult, shift_warm_start
-from vform_env.formation import Formation
+from vform_model.formation import Formation
 
 __all__ = ["DMPCTeam", "MessageBus", "RobotController", "StepReport"]
 

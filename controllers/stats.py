@@ -147,7 +147,7 @@ class PolicyStats:
 
     def table3(self) -> dict[str, float | int]:
         """The paper's Table 3 over the recorded steps, keyed like
-        :func:`vform_env.metrics.solver_metrics` (which computes it from the per-step arrays)."""
+        :func:`vform_eval.metrics.solver_metrics` (which computes it from the per-step arrays)."""
         if not self.steps:
             raise ValueError("PolicyStats.table3: no step recorded yet")
         return {

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from baselines.compare import compare
+from vform_eval.compare import compare
 
 
 def main() -> None:

@@ -13,13 +13,13 @@ import json
 from pathlib import Path
 
 import vform_env
-from baselines.evaluate import episode_metrics, record_episode
-from baselines.run_folder import save_run
-from baselines.safe_output import check_output_folder
 from controllers import DMPCConfig
 from controllers.policy import DMPCPolicy
 from vform_env import scenarios
-from vform_env.formation import FormationSpec
+from vform_eval.rollout import record_episode
+from vform_eval.run_folder import save_run
+from vform_eval.safe_output import check_output_folder
+from vform_model.formation import FormationSpec
 
 
 def main() -> None:
@@ -41,7 +41,7 @@ def main() -> None:
     policy = DMPCPolicy.from_env(env, DMPCConfig(solver="sqp"))
     # 4. One episode, recorded as arrays, then scored.
     record = record_episode(env, policy, seed=args.seed, progress=True)
-    metrics = episode_metrics(record)
+    metrics = record.metrics()
     for agent, row in metrics["robots"].items():
         print(
             f"{agent}: avg position error {row['pos_error']['avg']:.4f}, "
@@ -52,7 +52,7 @@ def main() -> None:
         f"{1e6 * metrics['solver']['mean_solve_s']:.1f} us"
     )
     # 5. The run folder: run.npz, metrics.json, Table 2 / Table 3, Figures 3-5.
-    save_run(record, args.out, scenario.extra_obstacles, overwrite=True)
+    save_run(record, args.out, overwrite=True)
     print(json.dumps({"out": str(args.out), "goal_reached": metrics["goal_reached"]}))
 
 

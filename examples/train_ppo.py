@@ -13,9 +13,9 @@ import json
 from pathlib import Path
 
 import vform_env
-from baselines.evaluate import episode_metrics, record_episode
-from baselines.policies import make_policy
 from baselines.train import train
+from vform_eval.policies import make_policy
+from vform_eval.rollout import record_episode
 
 
 def main() -> None:
@@ -48,7 +48,7 @@ def main() -> None:
     env = vform_env.parallel_env(args.scenario, max_steps=args.eval_steps)
     policy = make_policy(f"ppo:{result.model_path}", env)
     record = record_episode(env, policy, seed=args.seed)
-    metrics = episode_metrics(record)
+    metrics = record.metrics()
     print(
         json.dumps(
             {

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from baselines import run_folder
 from vform_cli.main import main
+from vform_eval import run_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_FILES = {
@@ -195,14 +195,14 @@ def test_existing_folder_is_not_overwritten(short_run, capsys):
 
 
 def test_a_failure_while_writing_leaves_no_folder(tmp_path, monkeypatch, short_run):
-    record, extras = run_folder.load_run(short_run)
+    record = run_folder.load_run(short_run)
 
     def broken(*args, **kwargs):
         raise RuntimeError("disk full")
 
     monkeypatch.setattr(run_folder, "plot_errors", broken)
     with pytest.raises(RuntimeError, match="disk full"):
-        run_folder.save_run(record, tmp_path / "run", extras)
+        run_folder.save_run(record, tmp_path / "run")
     assert list(tmp_path.iterdir()) == []
 
 
@@ -287,8 +287,8 @@ def test_video_is_mp4_where_ffmpeg_exists(short_run, tmp_path, monkeypatch):
     )
     fake.chmod(0o755)
     monkeypatch.setenv("PATH", f"{fake.parent}:{os.environ['PATH']}")
-    record, extras = run_folder.load_run(short_run)
-    run_folder.save_run(record, tmp_path / "run", extras, video=True)
+    record = run_folder.load_run(short_run)
+    run_folder.save_run(record, tmp_path / "run", video=True)
     assert (tmp_path / "run" / "animation.mp4").read_bytes() == b"mp4:%d" % len(range(0, 41, 5))
     assert not (tmp_path / "run" / "animation.gif").exists()
 

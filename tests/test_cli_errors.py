@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from baselines import run_folder
 from vform_cli import run_cmd
 from vform_cli.main import build_parser, main
+from vform_eval import run_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["--scenario", "open", "--policy", "pf", "--steps", "3", "--quiet"]

@@ -13,11 +13,11 @@ import shlex
 import sys
 from pathlib import Path
 
-from baselines.compare import compare
-from baselines.policies import POLICY_NAMES
 from vform_cli.args import add_env_overrides, add_solver, check_solver, count
 from vform_cli.errors import UsageError
 from vform_env import suites
+from vform_eval.compare import compare
+from vform_eval.policies import POLICY_NAMES
 
 
 def add_parser(commands) -> None:

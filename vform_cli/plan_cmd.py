@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from baselines.safe_output import check_writable_folder
 from vform_cli.errors import UsageError
 from vform_env import scenarios
-from vform_env.plots import plot_plan
+from vform_eval.plots import plot_plan
+from vform_eval.safe_output import check_writable_folder
 
 
 def add_parser(commands) -> None:

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from baselines.run_folder import write_report
+from vform_eval.run_folder import write_report
 
 
 def add_parser(commands) -> None:

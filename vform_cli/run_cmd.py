@@ -11,14 +11,14 @@ import json
 from pathlib import Path
 
 import vform_env
-from baselines.evaluate import record_episode
-from baselines.policies import POLICY_NAMES, make_policy
-from baselines.run_folder import save_run
-from baselines.safe_output import check_output_folder
 from vform_cli.args import add_env_overrides, add_solver, check_solver
 from vform_cli.errors import UsageError
 from vform_env import scenarios
-from vform_env.formation import FormationSpec
+from vform_eval.policies import POLICY_NAMES, make_policy
+from vform_eval.rollout import record_episode
+from vform_eval.run_folder import save_run
+from vform_eval.safe_output import check_output_folder
+from vform_model.formation import FormationSpec
 
 
 def _point(text: str) -> tuple[float, float]:
@@ -136,9 +136,7 @@ def run(args: argparse.Namespace) -> int:
     record.meta.update(
         {"policy": args.policy, "solver": args.solver if args.policy == "dmpc" else None}
     )
-    metrics = save_run(
-        record, args.out, env.scenario.extra_obstacles, video=args.video, overwrite=args.overwrite
-    )
+    metrics = save_run(record, args.out, video=args.video, overwrite=args.overwrite)
     summary = {
         "out": str(args.out),
         "goal_reached": metrics["goal_reached"],

@@ -12,10 +12,10 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from vform_env.config import EnvConfig
 from vform_env.env import VFormationEnv
-from vform_env.formation import Formation, FormationSpec
 from vform_env.gridmap import GridMap, MapFormatError
 from vform_env.scenario import Scenario
 from vform_env.trajectory import ReferenceTrajectory
+from vform_model.formation import Formation, FormationSpec
 
 __all__ = [
     "EnvConfig",

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from vform_env.formation import MAX_ROBOTS
+from vform_model.formation import MAX_ROBOTS
 
 __all__ = [
     "MAX_DT",

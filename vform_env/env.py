@@ -13,7 +13,7 @@
 A V of omnidirectional robots tracks a reference path on an occupancy-grid map (the paper's
 hierarchical virtual-leader task). The physical leader tracks the reference; every follower
 tracks its *virtual leader* (its parent in the layered topology of
-:mod:`vform_env.formation`) at a fixed offset in the parent's body frame. Robots are discs
+:mod:`vform_model.formation`) at a fixed offset in the parent's body frame. Robots are discs
 simulated with pymunk (:mod:`vform_env.world`): they really collide with obstacle cells and
 with each other, and every collision is counted.
 
@@ -117,13 +117,13 @@ from pettingzoo import ParallelEnv
 
 from vform_env.actions import action_matrix
 from vform_env.config import EnvConfig
-from vform_env.formation import Formation, FormationSpec
 from vform_env.observation import fill_observations, nearby_robots
 from vform_env.render import Renderer
 from vform_env.rewards import TERM_NAMES, stage_terms
 from vform_env.scenario import Scenario
 from vform_env.scenarios import get_scenario
 from vform_env.world import World
+from vform_model.formation import Formation, FormationSpec
 
 __all__ = ["VFormationEnv"]
 

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vform_env.formation import FormationSpec
 from vform_env.gridmap import GridMap
 from vform_env.trajectory import ReferenceTrajectory, resample_polyline, time_parameterize
+from vform_model.formation import FormationSpec
 
 __all__ = ["Scenario"]
 

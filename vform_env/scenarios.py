@@ -31,11 +31,11 @@ from types import MappingProxyType
 
 import numpy as np
 
-from vform_env.formation import FormationSpec
 from vform_env.gridmap import GridMap
 from vform_env.planning import NoPathError, plan_path
 from vform_env.scenario import Scenario
 from vform_env.trajectory import resample_polyline
+from vform_model.formation import FormationSpec
 
 __all__ = [
     "PAPER_CLEARANCE",

@@ -3,7 +3,7 @@ import pytest
 
 import vform_env
 from baselines.classic import PotentialFieldConfig, PotentialFieldPolicy, RandomPolicy
-from baselines.evaluate import episode_metrics, record_episode
+from vform_eval.rollout import record_episode
 
 
 def leader_infos(obstacles):
@@ -35,7 +35,7 @@ def test_obstacles_repel_and_far_ones_do_not():
 
 def test_pf_tracks_the_open_scenario_and_random_is_reproducible():
     env = vform_env.parallel_env("open", max_steps=300)
-    metrics = episode_metrics(record_episode(env, PotentialFieldPolicy(env), seed=0))
+    metrics = record_episode(env, PotentialFieldPolicy(env), seed=0).metrics()
     assert metrics["collisions"] == 0 and metrics["mean_pos_error"] < 0.5
     policy = RandomPolicy(env, seed=3)
     first = policy.act({}, {agent: {} for agent in env.possible_agents})

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 
 import vform_env
-from baselines.compare import compare
-from baselines.policies import EnvMismatchError, ProvenanceWarning, make_policy
+from baselines.provenance import EnvMismatchError, ProvenanceWarning
 from baselines.sb3 import SB3Policy
 from baselines.train import train
 from vform_cli.main import main
 from vform_env import EnvConfig, suites
+from vform_eval.compare import compare
+from vform_eval.policies import make_policy
 
 TINY_PPO = {"n_steps": 32, "batch_size": 80, "n_epochs": 2}
 # Trained with a non-default observation radius (compared) and collision weight (not).

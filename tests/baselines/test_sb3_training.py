@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 import vform_env
-from baselines.policies import make_policy
 from baselines.sb3 import SB3Policy
 from baselines.train import train
 from vform_cli import train_cmd
 from vform_cli.main import build_parser
+from vform_eval.policies import make_policy
 
 # Tiny rollouts so that a few hundred transitions make several updates.
 TINY_PPO = {"n_steps": 32, "batch_size": 80, "n_epochs": 2}

@@ -20,7 +20,7 @@ from controllers.cost import (
 )
 from controllers.local import solve_local
 from controllers.problem import LocalProblem, select_obstacles
-from vform_env.geometry import euler_rollout
+from vform_model.geometry import euler_rollout
 
 CFG = DMPCConfig()
 H = CFG.horizon

@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 
 import vform_env
-from baselines.evaluate import episode_metrics, record_episode
-from baselines.run_folder import role_names
 from controllers.config import DMPCConfig
 from controllers.cost import TERM_NAMES, cost_and_grad
 from controllers.dmpc import DMPCTeam, MessageBus, shift_states
 from controllers.local import solve_local
 from controllers.policy import DMPCPolicy
 from controllers.sqp import STATUS_NAMES, SolveResult, minimize_box
-from vform_env.formation import FormationSpec
+from vform_eval.rollout import record_episode
+from vform_eval.run_folder import role_names
+from vform_model.formation import FormationSpec
 
 # The paper's Table 2 average position errors, by role.
 PAPER_AVG_POS_ERROR = {"Leader": 0.4284, "F1": 0.2064, "F2": 0.2941, "F3": 0.5606, "F4": 0.3350}
@@ -24,7 +24,7 @@ def run(scenario="paper", seed=0, config=None, solver=solve_local, **overrides):
     env = vform_env.parallel_env(scenario, **overrides)
     policy = DMPCPolicy.from_env(env, config, solver=solver)
     record = record_episode(env, policy, seed=seed)
-    return env, policy, record, episode_metrics(record)
+    return env, policy, record, record.metrics()
 
 
 def test_bus_delivers_only_along_the_topology_and_aligns_old_messages():

@@ -11,7 +11,7 @@ import vform_env
 from controllers.dmpc import MessageBus, shift_states
 from controllers.local import solve_local
 from controllers.policy import DMPCPolicy
-from vform_env.formation import FormationSpec
+from vform_model.formation import FormationSpec
 
 AGENT = "robot_3"  # a follower
 LEADER = "robot_2"

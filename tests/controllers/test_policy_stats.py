@@ -14,7 +14,7 @@ from controllers.dmpc import StepReport
 from controllers.policy import DMPCPolicy
 from controllers.sqp import STATUS_NAMES
 from controllers.stats import PolicyStats, RunningStats
-from vform_env.metrics import solver_metrics
+from vform_eval.metrics import solver_metrics
 
 # These compare our running arithmetic with numpy's over the same samples: both are exact
 # up to rounding, so 1e-9 relative is generous and any real slip (a wrong count, ddof=1,

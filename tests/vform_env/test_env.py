@@ -5,8 +5,8 @@ import pytest
 from pettingzoo.test import api_test, parallel_api_test
 
 import vform_env
-from vform_env.geometry import world_to_body, wrap_to_pi
 from vform_env.scenario import Scenario
+from vform_model.geometry import world_to_body, wrap_to_pi
 
 
 def short_scenario(**kwargs) -> Scenario:

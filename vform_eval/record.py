@@ -1,26 +1,28 @@
-"""Roll out any policy on the env and record what happened: the one scoring path for all.
+"""One episode as plain arrays, and its score: :class:`EpisodeRecord`.
 
-A *policy* is anything with ``reset()`` and ``act(observations, infos) -> actions`` (the
-:class:`controllers.policy.DMPCPolicy`, the classical controllers, SB3 models through
-:class:`baselines.sb3.SB3Policy`). :func:`record_episode` drives one episode and returns an
-:class:`EpisodeRecord` of plain arrays; :func:`episode_metrics` scores it. Every number is a
-function of the record alone, which is what ``run.npz`` stores.
+A record is what ``run.npz`` stores, checked when it is built (:class:`RunFormatError`), and
+:meth:`EpisodeRecord.metrics` scores it: every number of ``metrics.json`` is a function of
+the record alone, so ``vform report`` recomputes it from the file.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field, fields
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
-from vform_env.env import VFormationEnv
 from vform_env.gridmap import GridMap
-from vform_env.metrics import episode_metrics as _episode_metrics
+from vform_eval.metrics import (
+    finite_or_none,
+    goal_reached_step,
+    heading_error_deg,
+    position_error,
+    solver_metrics,
+    summary,
+)
 
-__all__ = ["EpisodeRecord", "Policy", "RunFormatError", "episode_metrics", "record_episode"]
+__all__ = ["EpisodeRecord", "RunFormatError"]
 
 
 class RunFormatError(ValueError):
@@ -70,14 +72,6 @@ def _scalar(name: str, value: Any, kind: type) -> Any:
     return kind(array)
 
 
-class Policy(Protocol):
-    """What :func:`record_episode` drives."""
-
-    def reset(self) -> None: ...
-
-    def act(self, observations: dict, infos: dict) -> dict: ...
-
-
 @dataclass
 class EpisodeRecord:
     """One episode, as arrays (``T`` control steps, ``N`` robots).
@@ -106,6 +100,8 @@ class EpisodeRecord:
         goal_tolerance: Termination tolerance of the leader [map units].
         slot_tolerance: Termination tolerance of the followers [map units].
         terminated: Whether the episode ended at the goal.
+        extra_obstacles: ``(k, 4)`` the scenario's extra obstacles ``(row, col, rows, cols)``
+            in cells, for the figures.
         meta: Free-form facts (scenario, seed, policy, fallbacks, content hash).
     """
 
@@ -132,6 +128,7 @@ class EpisodeRecord:
     goal_tolerance: float
     slot_tolerance: float
     terminated: bool
+    extra_obstacles: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.int64))
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -184,6 +181,9 @@ class EpisodeRecord:
         if not 0 <= leader < n:
             raise RunFormatError(f"leader must be an index in [0, {n - 1}], got {leader}")
         _scalar("terminated", self.terminated, bool)
+        _non_negative(
+            "extra_obstacles", _array("extra_obstacles", self.extra_obstacles, (-1, 4), "int")
+        )
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Everything as named arrays (the layout of ``run.npz``)."""
@@ -202,7 +202,7 @@ class EpisodeRecord:
 
     @classmethod
     def array_names(cls) -> frozenset[str]:
-        """The names :meth:`arrays` writes (the arrays of ``run.npz`` but ``extra_obstacles``)."""
+        """The names :meth:`arrays` writes: the arrays of ``run.npz``."""
         return frozenset({f.name for f in fields(cls)} - {"meta"} | {"resolution", "origin"})
 
     @classmethod
@@ -251,119 +251,50 @@ class EpisodeRecord:
                 values[f.name] = np.asarray(data[f.name])
         return cls(**values)
 
-
-def record_episode(
-    env: VFormationEnv,
-    policy: Policy,
-    seed: int | None = None,
-    progress: bool = False,
-    description: str = "",
-) -> EpisodeRecord:
-    """Runs ``policy`` on ``env`` for one episode and records it.
-
-    Args:
-        env: A :class:`VFormationEnv` (not a wrapper: the true state is read from it).
-        policy: Anything with ``reset()`` and ``act(observations, infos)``.
-        seed: Passed to ``env.reset``.
-        progress: Show a tqdm progress bar.
-        description: The progress bar's label.
-    """
-    n = len(env.possible_agents)
-    observations, infos = env.reset(seed=seed)
-    policy.reset()
-    poses, measured, targets = [env.true_poses], [env.measured_poses], [env.targets]
-    reference = [env.reference.sample(0.0)]
-    commands, collisions, rewards, act_time = [], [], [], []
-    solve_time, cycle_time, iterations = [], [], []
-    terminated = False
-    bar = None
-    if progress:
-        bar = tqdm(total=env.max_steps, desc=description or "episode", unit="step")
-    try:
-        while env.agents:
-            start = time.perf_counter()
-            actions = policy.act(observations, infos)
-            elapsed = time.perf_counter() - start
-            observations, reward, terminations, _, infos = env.step(actions)
-            report = getattr(policy, "last_report", None)
-            commands.append(env.commands)
-            collisions.append([infos[a]["collisions"] for a in env.possible_agents])
-            rewards.append([reward[a] for a in env.possible_agents])
-            act_time.append(elapsed)
-            solve_time.append(np.full(n, np.nan) if report is None else report.solve_time)
-            iterations.append(np.zeros(n, dtype=np.int64) if report is None else report.iterations)
-            cycle_time.append(elapsed if report is None else report.cycle_time)
-            poses.append(env.true_poses)
-            measured.append(env.measured_poses)
-            targets.append(env.targets)
-            reference.append(env.reference.sample(env.time))
-            terminated = any(terminations.values())
-            if bar is not None:
-                bar.update(1)
-    finally:
-        # Closed on an interrupt too: the bar's last line must come before the error's.
-        if bar is not None:
-            bar.close()
-    fallbacks = getattr(getattr(policy, "stats", None), "fallbacks", None)
-    meta = {
-        "scenario": env.scenario.name,
-        "content_hash": env.scenario.content_hash(),
-        "seed": seed,
-        "num_robots": n,
-        "noise": env.noise,
-        "steps": env.steps,
-        "fallbacks": dict(fallbacks) if fallbacks is not None else None,
-    }
-    return EpisodeRecord(
-        t=env.config.dt * np.arange(env.steps + 1),
-        poses=np.array(poses),
-        measured=np.array(measured),
-        targets=np.array(targets),
-        commands=np.array(commands).reshape(-1, n, 3),
-        reference=np.array(reference),
-        collisions=np.array(collisions, dtype=np.int64).reshape(-1, n),
-        rewards=np.array(rewards).reshape(-1, n),
-        act_time=np.array(act_time),
-        solve_time=np.array(solve_time).reshape(-1, n),
-        cycle_time=np.array(cycle_time),
-        iterations=np.array(iterations, dtype=np.int64).reshape(-1, n),
-        grid=env.grid,
-        robot_radius=env.config.robot_radius,
-        agents=list(env.possible_agents),
-        leader=env.formation.leader,
-        layer=np.asarray(env.formation.layer),
-        branch=np.asarray(env.formation.branch),
-        goal=env.reference.poses[-1, :2].copy(),
-        reference_duration=env.reference.duration,
-        goal_tolerance=env.config.goal_tolerance,
-        slot_tolerance=env.config.slot_tolerance,
-        terminated=terminated,
-        meta=meta,
-    )
-
-
-def episode_metrics(record: EpisodeRecord) -> dict:
-    """Every metric of one episode (see :func:`vform_env.metrics.episode_metrics`), plus
-    ``compute_time_per_step_s`` (mean wall time of ``policy.act``)."""
-    metrics = _episode_metrics(
-        t=record.t,
-        poses=record.poses,
-        targets=record.targets,
-        collisions=record.collisions,
-        grid=record.grid,
-        robot_radius=record.robot_radius,
-        agents=record.agents,
-        leader=record.leader,
-        goal=record.goal,
-        reference_duration=record.reference_duration,
-        goal_tolerance=record.goal_tolerance,
-        slot_tolerance=record.slot_tolerance,
-        commands=record.commands,
+    def metrics(self) -> dict:
+        """Every number of ``metrics.json``: per robot the position and heading errors (the
+        true state against its target), collisions and minimum clearance; the formation's
+        goal time, control effort, compute per step and, for a policy that reports solver
+        times (the DMPC), the paper's Table 3."""
+        pos = position_error(self.poses, self.targets)
+        head = heading_error_deg(self.poses, self.targets)
+        clearance = self.grid.clearance(self.poses[..., :2], self.robot_radius)
+        hits = np.asarray(self.collisions).sum(axis=0)
+        robots = {}
+        for i, name in enumerate(self.agents):
+            robots[name] = {
+                "role": "leader" if i == self.leader else "follower",
+                "pos_error": summary(pos[:, i]),
+                "heading_error_deg": summary(head[:, i]),
+                "collisions": int(hits[i]),
+                "min_clearance": finite_or_none(clearance[:, i].min()),
+            }
+        reached = goal_reached_step(
+            self.poses,
+            self.targets,
+            self.t,
+            self.leader,
+            np.asarray(self.goal),
+            self.reference_duration,
+            self.goal_tolerance,
+            self.slot_tolerance,
+        )
+        out = {
+            "robots": robots,
+            "collisions": int(hits.sum()),
+            "min_clearance": finite_or_none(clearance.min()),
+            "goal_reached": reached is not None,
+            "time_to_goal_s": None if reached is None else float(self.t[reached]),
+            "steps": int(len(self.t) - 1),
+            "mean_pos_error": float(pos.mean()),
+            "mean_abs_heading_error_deg": float(np.abs(head).mean()),
+        }
+        if len(self.commands):
+            out["control_effort"] = float(np.mean(np.sum(np.asarray(self.commands) ** 2, axis=-1)))
         # Table 3 only for policies that report solver times (the DMPC).
-        solve_time=record.solve_time if np.isfinite(record.solve_time).all() else None,
-        cycle_time=record.cycle_time,
-    )
-    metrics["compute_time_per_step_s"] = (
-        float(np.mean(record.act_time)) if len(record.act_time) else 0.0
-    )
-    return metrics
+        if len(self.solve_time) and np.isfinite(self.solve_time).all():
+            out["solver"] = solver_metrics(self.solve_time, self.cycle_time)
+        out["compute_time_per_step_s"] = (
+            float(np.mean(self.act_time)) if len(self.act_time) else 0.0
+        )
+        return out

@@ -8,11 +8,11 @@ import pytest
 from stable_baselines3 import PPO
 
 import vform_env
-from baselines.compare import aggregate, compare
 from baselines.sb3 import AgentVecEnv
 from vform_cli import compare_cmd
 from vform_cli.main import build_parser, main
 from vform_env import suites
+from vform_eval.compare import aggregate, compare
 
 
 @pytest.fixture(scope="module")

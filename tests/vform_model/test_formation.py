@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from vform_env.formation import FormationSpec
+from vform_model.formation import FormationSpec
 
 
 def test_paper_v_of_five():

@@ -2,13 +2,13 @@ import numpy as np
 import pytest
 
 from vform_env.gridmap import GridMap
-from vform_env.metrics import (
-    episode_metrics,
+from vform_eval.metrics import (
     goal_reached_step,
     heading_error_deg,
     position_error,
     solver_metrics,
 )
+from vform_eval.record import EpisodeRecord
 
 
 def test_errors_are_distance_and_signed_wrapped_heading():
@@ -39,46 +39,49 @@ def test_goal_is_reached_only_after_the_reference_with_everyone_in_slot():
     assert goal_reached_step(poses, targets, t, 0, np.array([10.0, 0.0]), 5.0, 0.5, 0.5) is None
 
 
-def test_episode_metrics_collisions_and_clearance():
-    occupancy = np.zeros((10, 10), dtype=bool)
-    occupancy[5, 5] = True
-    grid = GridMap(occupancy)
-    poses = np.zeros((3, 2, 3))
-    poses[:, 0, :2] = [1.5, 1.5]
-    poses[:, 1, :2] = [[3.0, 5.5], [4.8, 5.5], [3.0, 5.5]]  # overlaps the cell at step 1
-    collisions = np.array([[0, 0], [0, 1]])
-    metrics = episode_metrics(
-        t=np.arange(3) * 0.1,
+def _record(grid: GridMap, poses: np.ndarray, collisions: np.ndarray) -> EpisodeRecord:
+    steps, n = collisions.shape
+    return EpisodeRecord(
+        t=np.arange(steps + 1) * 0.1,
         poses=poses,
+        measured=poses,
         targets=poses,
+        commands=np.zeros((steps, n, 3)),
+        reference=poses[:, 0],
         collisions=collisions,
+        rewards=np.zeros((steps, n)),
+        act_time=np.full(steps, 1e-3),
+        solve_time=np.full((steps, n), np.nan),
+        cycle_time=np.full(steps, 1e-3),
+        iterations=np.zeros((steps, n), dtype=np.int64),
         grid=grid,
         robot_radius=0.3,
         agents=["a", "b"],
         leader=0,
+        layer=np.array([0, 1]),
+        branch=np.array([0, 1]),
         goal=np.array([9.0, 9.0]),
         reference_duration=0.2,
         goal_tolerance=0.5,
         slot_tolerance=0.5,
+        terminated=False,
     )
+
+
+def test_a_record_scores_its_collisions_and_clearance():
+    occupancy = np.zeros((10, 10), dtype=bool)
+    occupancy[5, 5] = True
+    poses = np.zeros((3, 2, 3))
+    poses[:, 0, :2] = [1.5, 1.5]
+    poses[:, 1, :2] = [[3.0, 5.5], [4.8, 5.5], [3.0, 5.5]]  # overlaps the cell at step 1
+    collisions = np.array([[0, 0], [0, 1]])
+    metrics = _record(GridMap(occupancy), poses, collisions).metrics()
     assert metrics["collisions"] == 1 and metrics["robots"]["b"]["collisions"] == 1
     assert metrics["robots"]["b"]["min_clearance"] == pytest.approx(0.2 - 0.3)  # overlap
     assert metrics["robots"]["a"]["min_clearance"] == pytest.approx(np.hypot(3.5, 3.5) - 0.3)
     assert metrics["min_clearance"] == pytest.approx(-0.1)
     assert metrics["goal_reached"] is False and metrics["time_to_goal_s"] is None
-    assert "solver" not in metrics
-    empty = episode_metrics(
-        t=np.arange(3) * 0.1,
-        poses=poses,
-        targets=poses,
-        collisions=collisions,
-        grid=GridMap(np.zeros((10, 10), dtype=bool)),
-        robot_radius=0.3,
-        agents=["a", "b"],
-        leader=0,
-        goal=np.array([9.0, 9.0]),
-        reference_duration=0.2,
-        goal_tolerance=0.5,
-        slot_tolerance=0.5,
-    )
+    assert "solver" not in metrics  # NaN solve times: a policy without a solver
+    assert metrics["compute_time_per_step_s"] == pytest.approx(1e-3)
+    empty = _record(GridMap(np.zeros((10, 10), dtype=bool)), poses, collisions).metrics()
     assert empty["min_clearance"] is None  # no obstacles: JSON-safe

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from vform_env.geometry import (
+from vform_model.geometry import (
     body_to_world,
     euler_rollout,
     euler_step,

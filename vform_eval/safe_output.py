@@ -1,7 +1,7 @@
 """Output folders that never cost a user a file: checked before the work, replaced by a swap.
 
 A *vform run folder* is one whose ``meta.json`` carries :data:`MARKER_KEY` (written by
-:func:`baselines.run_folder.save_run` since format 1), or, for folders written before the
+:func:`vform_eval.run_folder.save_run` since format 1), or, for folders written before the
 marker existed, a ``meta.json`` with the keys every vform version wrote (``scenario``,
 ``content_hash``, ``seed``) beside a ``run.npz`` that is a zip archive. Either way it may
 hold nothing but the files vform writes (:data:`RUN_FOLDER_FILES`): a run folder into which
@@ -34,6 +34,13 @@ import secrets
 import shutil
 import tempfile
 from pathlib import Path
+
+from vform_io.paths import (
+    OutputFolderError,
+    check_creatable_in,
+    check_writable_folder,
+    protected_reason,
+)
 
 __all__ = [
     "MARKER_KEY",
@@ -72,11 +79,6 @@ _ZIP_MAGIC = b"PK\x03\x04"
 # ``.NAME.partial-[PID-]XXXXXXXX``: tempfile's 8 characters; folders of releases before
 # this one carry no PID.
 _STALE = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old)-(?:(?P<pid>\d+)-)?[a-z0-9_]{8}$")
-_PROBE_BYTES = b"\0" * 4096
-
-
-class OutputFolderError(ValueError):
-    """An output path that vform refuses to write or replace (one line: path and reason)."""
 
 
 def _is_run_folder(folder: Path) -> bool:
@@ -126,68 +128,6 @@ def replace_refusal(folder: str | os.PathLike) -> str | None:
     return None
 
 
-def _protected(real: Path) -> str | None:
-    if real == Path(real.anchor):
-        return "it is the filesystem root"
-    cwd = Path(os.path.realpath(os.getcwd()))
-    if real == cwd:
-        return "it is the current directory"
-    if real in cwd.parents:
-        return "it is a parent of the current directory"
-    try:
-        home = Path(os.path.realpath(Path.home()))
-    except (RuntimeError, KeyError):  # no HOME and no passwd entry: nothing to protect
-        return None
-    if real == home:
-        return "it is the home directory"
-    if real in home.parents:
-        return "it is a parent of the home directory"
-    return None
-
-
-def _probe(folder: Path, shown: str) -> None:
-    """A real write in ``folder``: ``os.access`` is not the whole story (read-only mounts,
-    full disks, ACLs, and root passes every ``os.access`` check)."""
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise OutputFolderError(f"cannot write {shown}: {folder} is not writable")
-    try:
-        handle, name = tempfile.mkstemp(prefix=".vform-write-probe-", dir=folder)
-        try:
-            os.write(handle, _PROBE_BYTES)
-        finally:
-            os.close(handle)
-            os.unlink(name)
-    except OSError as exc:
-        raise OutputFolderError(f"cannot write {shown}: {folder}: {exc.strerror or exc}") from None
-
-
-def _check_creatable_in(parent: Path, shown: str) -> None:
-    # The nearest existing folder above is where the missing folders would be created.
-    ancestor = parent
-    while not os.path.lexists(ancestor) and ancestor != ancestor.parent:
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise OutputFolderError(f"cannot create {shown}: {ancestor} is not a folder")
-    _probe(ancestor, shown)
-
-
-def check_writable_folder(path: str | os.PathLike) -> Path:
-    """Checks that files can be written in the folder ``path`` (created if missing).
-
-    Returns the absolute path. Raises :class:`OutputFolderError` for a file, a path under a
-    file, or a place that cannot be written. Nothing is created.
-    """
-    shown = str(path)
-    absolute = Path(os.path.abspath(path))
-    if absolute.is_dir():
-        _probe(absolute, shown)
-    elif os.path.lexists(absolute):
-        raise OutputFolderError(f"{shown} is a file, not a folder")
-    else:
-        _check_creatable_in(absolute.parent, shown)
-    return absolute
-
-
 def check_output_folder(path: str | os.PathLike, overwrite: bool = False) -> Path:
     """Checks, before any work, that a folder may be created or replaced whole at ``path``.
 
@@ -206,7 +146,7 @@ def check_output_folder(path: str | os.PathLike, overwrite: bool = False) -> Pat
     absolute = Path(os.path.abspath(path))
     if Path(path).is_symlink() or absolute.is_symlink():
         raise OutputFolderError(f"refusing to write {shown}: it is a symbolic link")
-    reason = _protected(Path(os.path.realpath(absolute)))
+    reason = protected_reason(Path(os.path.realpath(absolute)))
     if reason is not None:
         raise OutputFolderError(f"refusing to write {shown}: {reason}")
     if os.path.lexists(absolute):
@@ -217,7 +157,7 @@ def check_output_folder(path: str | os.PathLike, overwrite: bool = False) -> Pat
         reason = replace_refusal(absolute)
         if reason is not None:
             raise OutputFolderError(f"refusing to replace {shown}: {reason}")
-    _check_creatable_in(absolute.parent, shown)
+    check_creatable_in(absolute.parent, shown)
     return absolute
 
 

@@ -20,11 +20,13 @@ import numpy as np
 import pytest
 
 import vform_env
-from baselines import safe_output
 from baselines.classic import PotentialFieldPolicy
-from baselines.evaluate import record_episode
-from baselines.run_folder import load_run, save_run
-from baselines.safe_output import (
+from vform_cli import run_cmd
+from vform_cli.main import main
+from vform_eval import safe_output
+from vform_eval.rollout import record_episode
+from vform_eval.run_folder import load_run, save_run
+from vform_eval.safe_output import (
     MARKER_KEY,
     OutputFolderError,
     check_output_folder,
@@ -33,8 +35,6 @@ from baselines.safe_output import (
     staging_folder,
     swap_in,
 )
-from vform_cli import run_cmd
-from vform_cli.main import main
 
 
 def _tree(root: Path) -> dict[str, str]:
@@ -338,6 +338,7 @@ def test_a_replaced_run_loads_like_the_original(tmp_path, record):
     run = tmp_path / "run"
     save_run(record, run)
     save_run(record, run, overwrite=True)
-    loaded, extra = load_run(run)
+    loaded = load_run(run)
     assert MARKER_KEY not in loaded.meta  # the marker is the folder's, not the episode's
-    assert np.array_equal(loaded.poses, record.poses) and extra.shape == (0, 4)
+    assert np.array_equal(loaded.poses, record.poses)
+    assert np.array_equal(loaded.extra_obstacles, record.extra_obstacles)

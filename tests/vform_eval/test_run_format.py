@@ -24,12 +24,13 @@ import pytest
 from PIL import Image
 
 import vform_env
-from baselines import run_folder
 from baselines.classic import PotentialFieldPolicy
-from baselines.evaluate import EpisodeRecord, RunFormatError, record_episode
-from baselines.run_folder import load_run, save_run
 from vform_cli.main import main
 from vform_env import render
+from vform_eval import run_folder, video
+from vform_eval.record import EpisodeRecord, RunFormatError
+from vform_eval.rollout import record_episode
+from vform_eval.run_folder import load_run, save_run
 
 
 @pytest.fixture(scope="module")
@@ -182,7 +183,10 @@ BAD_RECORDS = {
     "resolution": (_set("resolution", np.float64(-1.0)), "grid: resolution"),
     "origin": (_set("origin", np.zeros(3)), "origin has shape"),
     "extra-shape": (_set("extra_obstacles", np.zeros((2, 3), dtype=np.int64)), "extra_obstacles"),
-    "extra-float": (_set("extra_obstacles", np.zeros((1, 4))), "extra_obstacles must be integer"),
+    "extra-float": (
+        _set("extra_obstacles", np.zeros((1, 4))),
+        "extra_obstacles must hold integers",
+    ),
 }
 
 
@@ -199,10 +203,10 @@ def test_an_inconsistent_record(good_run, tmp_path, damage, fault):
 def test_solve_times_all_nan_or_all_real_are_both_valid(good_run, tmp_path, record):
     # A policy without a solver stores NaN everywhere (record_episode); the DMPC, reals.
     assert np.isnan(record.solve_time).all()
-    assert np.isnan(load_run(good_run)[0].solve_time).all()
+    assert np.isnan(load_run(good_run).solve_time).all()
     folder = _copy(good_run, tmp_path)
     np.savez_compressed(folder / "run.npz", **_solver(_arrays(good_run)))
-    assert (load_run(folder)[0].solve_time == 1e-4).all()
+    assert (load_run(folder).solve_time == 1e-4).all()
 
 
 @pytest.mark.parametrize(
@@ -261,8 +265,8 @@ def test_report_on_damaged_runs_is_one_line_exit_2(good_run, tmp_path, capsys):
 
 
 def test_the_good_run_reloads_unchanged(good_run, record):
-    loaded, extra = load_run(good_run)
-    assert isinstance(loaded, EpisodeRecord) and extra.dtype.kind == "i"
+    loaded = load_run(good_run)
+    assert isinstance(loaded, EpisodeRecord) and loaded.extra_obstacles.dtype.kind == "i"
     for key, value in record.arrays().items():
         assert np.array_equal(value, loaded.arrays()[key], equal_nan=value.dtype.kind == "f"), key
 
@@ -311,7 +315,7 @@ def test_video_frames_are_streamed_not_held(tmp_path, monkeypatch, encoder):
         path.mkdir()
     monkeypatch.setenv("PATH", str(path))
     alive, peak = [], [0]
-    written = render.write_video(_tracked_frames(200, alive, peak), tmp_path / "v", fps=20)
+    written = video.write_video(_tracked_frames(200, alive, peak), tmp_path / "v", fps=20)
     assert written.name == f"v.{encoder}"
     assert len(alive) == 200 and peak[0] <= 2  # the frame being encoded and the one before
     if encoder == "mp4":
@@ -330,10 +334,10 @@ def test_a_failing_encoder_is_one_error_and_leaves_no_folder(tmp_path, monkeypat
         "sys.stdin.buffer.read(10)\nsys.stderr.write('Unknown encoder libx264\\n')\nsys.exit(1)\n",
     )
     monkeypatch.setenv("PATH", str(path))
-    record, extras = run_folder.load_run(good_run)
+    record = run_folder.load_run(good_run)
     with pytest.raises(
         OSError,
         match=r"ffmpeg failed writing .*animation\.mp4 \(exit status 1\): Unknown encoder libx264",
     ):
-        run_folder.save_run(record, tmp_path / "run", extras, video=True)
+        run_folder.save_run(record, tmp_path / "run", video=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bin"]

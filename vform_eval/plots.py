@@ -1,4 +1,5 @@
-"""Figures from saved arrays: the map and paths (Figures 2-3), errors over time (Figures 4-5).
+"""Figures from saved arrays: the map and paths (Figures 2-3), errors over time (Figures 4-5),
+and a comparison's bars and trajectory overlays.
 
 Pure matplotlib on numpy arrays, through ``matplotlib.figure.Figure`` (no pyplot, so no
 global backend or figure state and no screen needed); nothing here runs an env, so a run
@@ -16,8 +17,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
 from vform_env.gridmap import GridMap
+from vform_eval.record import EpisodeRecord
 
-__all__ = ["plot_errors", "plot_map", "plot_plan", "plot_trajectories"]
+__all__ = ["plot_bars", "plot_errors", "plot_map", "plot_overlay", "plot_plan", "plot_trajectories"]
 
 _ROBOT_COLOURS = matplotlib.colormaps["tab10"]
 
@@ -175,4 +177,69 @@ def plot_errors(
     ax.legend(fontsize=8, ncol=min(len(agents), 6))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    return Path(path)
+
+
+def plot_bars(path: Path, result: dict, key: str, label: str, names: dict[str, str]) -> Path:
+    """One bar per policy of a comparison (``result``, the content of ``comparison.json``):
+    the metric's mean, with its 95 % CI as the error bar; ``names`` labels the policies."""
+    policies = result["policies"]
+    stats = [result["aggregates"][p][key] for p in policies]
+    means = [s["mean"] if s["mean"] is not None else 0.0 for s in stats]
+    errors = [s["ci95"] if s["ci95"] is not None else 0.0 for s in stats]
+    fig = Figure(figsize=(max(4.0, 1.2 * len(policies) + 1.5), 3.6))
+    ax = fig.subplots()
+    x = np.arange(len(policies))
+    ax.bar(x, means, yerr=errors, capsize=4, color=[_ROBOT_COLOURS(i % 10) for i in x])
+    for i, s in enumerate(stats):
+        if s["mean"] is None:
+            ax.annotate("n/a", (i, 0), ha="center", va="bottom")
+    ax.set_xticks(x, [names[p] for p in policies], fontsize=8)
+    ax.set_ylabel(label)
+    ax.set_title(f"{label} — suite {result['suite']}", fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return Path(path)
+
+
+def plot_overlay(
+    path: Path,
+    title: str,
+    reference: np.ndarray,
+    records: dict[str, EpisodeRecord],
+    names: dict[str, str],
+) -> Path:
+    """The map and the ``(K, 3)`` reference path with each record's leader (thick) and robot
+    paths, labelled by ``names``; every record is of the same scenario."""
+    first = next(iter(records.values()))
+    grid = first.grid
+    fig = Figure(figsize=(9, 9 * grid.shape[0] / max(grid.shape[1], 1) + 0.8))
+    ax = fig.subplots()
+    plot_map(ax, grid, first.extra_obstacles)
+    ax.plot(reference[:, 0], reference[:, 1], "--", color="black", lw=1, label="reference")
+    for i, (spec, record) in enumerate(records.items()):
+        colour = _ROBOT_COLOURS(i % 10)
+        for j in range(record.poses.shape[1]):
+            leader = j == record.leader
+            ax.plot(
+                record.poses[:, j, 0],
+                record.poses[:, j, 1],
+                color=colour,
+                lw=2.0 if leader else 0.8,
+                alpha=1.0 if leader else 0.6,
+                label=names[spec] if leader else None,
+            )
+        ax.plot(*record.poses[-1, :, :2].T, "o", color=colour, ms=3)
+    # Short (capped) episodes cover a corner of the map: zoom on where the robots went.
+    visited = np.concatenate([r.poses[:, :, :2].reshape(-1, 2) for r in records.values()])
+    if len(visited):
+        xmin, xmax, ymin, ymax = grid.extent
+        low, high = visited.min(axis=0) - 5.0, visited.max(axis=0) + 5.0
+        ax.set_xlim(max(xmin, low[0]), min(xmax, high[0]))
+        ax.set_ylim(max(ymin, low[1]), min(ymax, high[1]))
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
     return Path(path)

@@ -1,11 +1,9 @@
-"""Policies by name, as the command line spells them: ``dmpc``, ``pf``, ``random``,
-``ppo:PATH``, ``sac:PATH``; and the check that a trained model meets the env it was
-trained for.
+"""Where a trained model came from, and the check that it meets the env it is asked to drive.
 
 A model trained by ``vform train`` has a ``train.json`` beside it (or, for a checkpoint in
 ``DIR/checkpoints/``, in ``DIR``) whose ``env_options`` are every
 :class:`vform_env.EnvConfig` field of its training envs, as resolved (the scenario's robot
-count, spacing, leader and noise filled in). :func:`make_policy` refuses to drive an env
+count, spacing, leader and noise filled in). :func:`load_trained` refuses to drive an env
 whose options differ, with one line that lists every difference (``field: trained vs
 now``), unless ``allow_mismatch=True``. Fields that change neither what the model observes
 nor what its commands do are not compared (:data:`UNCOMPARED_OPTIONS`): episode length,
@@ -24,26 +22,20 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from baselines.classic import PotentialFieldPolicy, RandomPolicy
-from controllers.config import DMPCConfig
-from controllers.policy import DMPCPolicy
+from baselines.sb3 import SB3Policy
 from vform_env.config import EnvConfig
 
 __all__ = [
-    "POLICY_NAMES",
     "UNCOMPARED_OPTIONS",
     "EnvMismatchError",
     "ProvenanceWarning",
     "check_env_options",
     "env_options",
     "load_trained",
-    "make_policy",
     "model_file",
     "training_summary",
     "warn_provenance",
 ]
-
-POLICY_NAMES = ("dmpc", "pf", "random", "ppo:PATH", "sac:PATH")
 
 # EnvConfig fields a feed-forward policy is indifferent to: they shape episode length,
 # termination, the reward, or only infos (which SB3Policy never reads). local_radius is
@@ -205,8 +197,6 @@ def load_trained(spec: str, envs: Sequence, allow_mismatch: bool = False):
         EnvMismatchError: The model's training env options differ from an env's.
         ValueError: Not a loadable model, or its spaces differ from an env's.
     """
-    from baselines.sb3 import SB3Policy  # the `rl` extra: torch is imported only here
-
     kind, _, path = spec.partition(":")
     model = model_file(path)
     if not model.is_file():
@@ -222,36 +212,3 @@ def load_trained(spec: str, envs: Sequence, allow_mismatch: bool = False):
         SB3Policy.bind(policy.model, env, kind, spec)
     warn_provenance(messages)
     return policy
-
-
-def make_policy(spec: str, env, solver: str = "sqp", seed: int = 0, allow_mismatch: bool = False):
-    """Builds the policy ``spec`` for ``env``.
-
-    Args:
-        spec: ``dmpc``, ``pf``, ``random``, or ``ppo:PATH`` / ``sac:PATH`` (a saved model, or
-            a training folder holding ``model.zip``).
-        env: The env it will drive.
-        solver: DMPC backend: ``sqp``, ``slsqp`` or ``slsqp-fd``.
-        seed: Seed of the random policy.
-        allow_mismatch: Let a saved model drive an env built with other options than its
-            ``train.json`` records (see :func:`check_env_options`); a warning lists them.
-
-    Raises:
-        ValueError: Unknown policy or solver (the message lists the valid ones).
-        EnvMismatchError: A saved model's training env options differ from ``env``'s.
-        FileNotFoundError: No saved model at ``PATH``.
-    """
-    kind, _, path = spec.partition(":")
-    if path and kind in ("dmpc", "pf", "random"):
-        raise ValueError(f"policy {spec!r}: {kind} takes no path (only ppo:PATH / sac:PATH do)")
-    if kind == "dmpc":
-        return DMPCPolicy.from_env(env, DMPCConfig(solver=solver))
-    if kind == "pf":
-        return PotentialFieldPolicy(env)
-    if kind == "random":
-        return RandomPolicy(env, seed)
-    if kind in ("ppo", "sac"):
-        if not path:
-            raise ValueError(f"policy {spec!r}: give the saved model as {kind}:PATH")
-        return load_trained(spec, [env], allow_mismatch)
-    raise ValueError(f"unknown policy {spec!r}; choose from {', '.join(POLICY_NAMES)}")

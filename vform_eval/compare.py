@@ -1,0 +1,201 @@
+"""Every policy on the same frozen suite entries, scored by the same code (``vform compare``).
+
+For each entry of a suite (:mod:`vform_env.suites`) and each ``k < episodes``, every policy
+drives one episode with reset seed ``entry.seed + k`` (the random policy is seeded the same
+way), recorded by :func:`vform_eval.record.record_episode` and scored by
+:meth:`vform_eval.record.EpisodeRecord.metrics`. :func:`compare` returns, and writes to ``out``:
+
+* ``comparison.json`` — one row per (policy, entry, episode), aggregates per policy and
+  per (policy, entry) with 95 % confidence intervals, the entries with their content
+  hashes, the settings and the exact command;
+* ``comparison.md`` — the same as tables;
+* ``bars_<metric>.png`` — a bar per policy with its confidence interval;
+* ``trajectories_<scenario>-<seed>.png`` — the map with each policy's paths (episode 0).
+
+Confidence intervals: Student-t on the mean over episodes (over entries and seeds for the
+overall aggregate); Wilson for the goal-reached rate. ``time_to_goal_s`` is averaged over
+the episodes that reached the goal; ``min_clearance`` is ``null`` on a map without
+obstacles. A ``None`` cap keeps each entry's own episode length.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+
+from tqdm import tqdm
+
+import vform_env
+from vform_env import suites
+from vform_env.suites import SuiteEntry
+from vform_eval.compare_report import comparison_markdown, display_names
+from vform_eval.plots import plot_bars, plot_overlay
+from vform_eval.policies import PolicyFactory, PolicySpec
+from vform_eval.rollout import record_episode
+from vform_eval.stats import METRICS, aggregate, episode_row
+from vform_io.paths import check_writable_folder
+from vform_model.formation import FormationSpec
+
+__all__ = ["compare"]
+
+
+def _entry_env(entry: SuiteEntry, max_steps: int | None, overrides: dict | None = None):
+    caps = [m for m in (entry.max_steps, max_steps) if m is not None]
+    return vform_env.parallel_env(
+        suites.build(entry), **{**(overrides or {}), "max_steps": min(caps) if caps else None}
+    )
+
+
+def _check_replaceable(path: Path, overwrite: bool) -> None:
+    """An existing ``comparison.json`` is replaced only with ``overwrite``, and only if it
+    is one ``vform compare`` wrote (a user's file of that name is never lost)."""
+    if not path.exists():
+        return
+    if not overwrite:
+        raise FileExistsError(f"{path} exists (pass --overwrite)")
+    try:
+        content = json.loads(path.read_text(encoding="utf-8"))
+        ours = isinstance(content, dict) and {"suite", "policies", "rows"} <= content.keys()
+    except (OSError, UnicodeDecodeError, ValueError):
+        ours = False
+    if not ours:
+        raise ValueError(f"refusing to replace {path}: vform compare did not write it")
+
+
+def compare(
+    suite: str | Sequence[SuiteEntry],
+    policies: Sequence[str],
+    episodes: int = 1,
+    out: str | Path | None = None,
+    max_steps: int | None = None,
+    overrides: dict | None = None,
+    solver: str = "sqp",
+    dmpc: dict | None = None,
+    command: str | None = None,
+    plots: bool = True,
+    progress: bool = False,
+    overwrite: bool = False,
+    allow_mismatch: bool = False,
+) -> dict:
+    """Runs every policy on every entry of ``suite`` and scores them alike.
+
+    Args:
+        suite: A suite name or its entries.
+        policies: Policy specs (:class:`vform_eval.policies.PolicySpec`), e.g.
+            ``["dmpc", "ppo:runs/ppo/model.zip", "pf", "random"]``.
+        episodes: Episodes per entry (seeds ``entry.seed + k``).
+        out: Folder for the JSON, markdown and plots; ``None`` writes nothing.
+        max_steps: Cap on every episode's length (control steps).
+        overrides: :class:`vform_env.EnvConfig` options for every episode (``max_steps``
+            is set by the cap above).
+        solver: The DMPC backend.
+        dmpc: Other :class:`controllers.DMPCConfig` fields for the DMPC.
+        command: The command line, recorded in the outputs.
+        plots: Write the figures.
+        progress: Show a progress bar.
+        overwrite: Replace an existing ``out/comparison.json`` (only one that ``vform
+            compare`` wrote).
+        allow_mismatch: Let saved models drive entries built with other env options than
+            their ``train.json`` records (a warning lists the differences).
+
+    Returns:
+        The content of ``comparison.json``.
+
+    Everything is checked before the first episode: the policies, every saved model
+    against every entry's env, and that ``out`` can be written; ``out`` is created only
+    when the results are written.
+
+    Raises:
+        ValueError: No policies, duplicate or unknown policies, bad sizes, unknown suite, an
+            ``out`` that cannot be written or holds a ``comparison.json`` vform did not
+            write.
+        EnvMismatchError: A saved model was trained under other env options than an
+            entry's (and ``allow_mismatch`` is False).
+        FileExistsError: ``out/comparison.json`` exists and ``overwrite`` is False.
+    """
+    specs = [PolicySpec.parse(p) for p in policies]
+    policies = [spec.text for spec in specs]
+    if not policies:
+        raise ValueError("give at least one policy")
+    if len(set(policies)) != len(policies):
+        raise ValueError(f"policy listed twice in {policies}")
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    name = suite if isinstance(suite, str) else "custom"
+    entries = list(suites.suite(suite)) if isinstance(suite, str) else list(suite)
+    if not entries:
+        raise ValueError("the suite has no entries")
+    if out is not None:
+        out = Path(out)
+        check_writable_folder(out)
+        _check_replaceable(out / "comparison.json", overwrite)
+    if overrides and "max_steps" in overrides:
+        raise ValueError("give the episode cap as max_steps, not as an env override")
+    # A suite entry is a frozen, hashed scenario built for its own V; flying another V on it
+    # would score a scenario whose map and path were sized for a formation it does not fly.
+    reshaping = sorted(set(overrides or {}) & {f.name for f in dataclasses.fields(FormationSpec)})
+    if reshaping:
+        raise ValueError(
+            f"env override(s) {', '.join(reshaping)} change the formation a frozen suite entry "
+            "was built for; compare on a suite of that formation instead"
+        )
+    envs = [_entry_env(entry, max_steps, overrides) for entry in entries]
+    factory = PolicyFactory(specs, envs, solver, dmpc, allow_mismatch)
+    rows, overlays = [], []
+    bar = tqdm(total=len(entries) * episodes * len(policies), disable=not progress, unit="ep")
+    for entry, env in zip(entries, envs, strict=True):
+        paths = {}
+        for k in range(episodes):
+            seed = entry.seed + k
+            for spec in specs:
+                bar.set_description(f"{spec.text} on {entry.label} #{k}")
+                record = record_episode(env, factory.make(spec, env, seed), seed=seed)
+                rows.append(episode_row(record, spec.text, entry, k))
+                if k == 0:
+                    paths[spec.text] = record
+                bar.update(1)
+        overlays.append((entry, env, paths))
+    bar.close()
+    result = {
+        "suite": name,
+        "entries": [asdict(entry) for entry in entries],
+        "policies": policies,
+        "episodes_per_entry": episodes,
+        "max_steps": max_steps,
+        "env_overrides": dict(overrides or {}),
+        "allow_mismatch": bool(allow_mismatch),
+        "solver": solver,
+        "dmpc": factory.dmpc_config.to_dict(),
+        "command": command,
+        "metrics": {key: {"label": label, "better": better} for key, label, better in METRICS},
+        "aggregates": {p: aggregate([r for r in rows if r["policy"] == p]) for p in policies},
+        "per_entry": {
+            p: {
+                e.label: aggregate([r for r in rows if r["policy"] == p and r["entry"] == e.label])
+                for e in entries
+            }
+            for p in policies
+        },
+        "rows": rows,
+    }
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "comparison.json").write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
+        (out / "comparison.md").write_text(comparison_markdown(result))
+        if plots:
+            for key, label, _ in METRICS:
+                plot_bars(out / f"bars_{key}.png", result, key, label, display_names(policies))
+            for entry, env, paths in overlays:
+                plot_overlay(
+                    out / f"trajectories_{entry.scenario}-{entry.seed}.png",
+                    f"{entry.label}: leader (thick) and robot paths, episode 0",
+                    env.reference.poses,
+                    paths,
+                    display_names(list(paths)),
+                )
+    return result

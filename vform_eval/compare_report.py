@@ -1,0 +1,71 @@
+"""``comparison.md``: a comparison's tables, from the content of ``comparison.json``."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from vform_eval.policies import PolicySpec
+from vform_eval.stats import METRICS
+
+__all__ = ["comparison_markdown", "display_names"]
+
+
+def display_names(policies: Sequence[str]) -> dict[str, str]:
+    """Short labels for tables and plots: ``ppo:runs/ppo_open/model.zip`` -> ``ppo:ppo_open``
+    (the full spec where two would collide)."""
+    short = {spec: PolicySpec.parse(spec).short_name for spec in policies}
+    if len(set(short.values())) < len(short):
+        return {spec: spec for spec in policies}
+    return short
+
+
+def _cell(stat: dict, digits: int = 3) -> str:
+    if stat["mean"] is None:
+        return "n/a"
+    text = f"{stat['mean']:.{digits}g}"
+    return text if stat["ci95"] is None else f"{text} ± {stat['ci95']:.2g}"
+
+
+def comparison_markdown(result: dict) -> str:
+    """``comparison.md``: the overall table, then the main metrics per entry."""
+    policies = result["policies"]
+    names = display_names(policies)
+    lines = [
+        f"# Policy comparison on suite `{result['suite']}`",
+        "",
+        f"{len(result['entries'])} entries x {result['episodes_per_entry']} episode(s) per "
+        f"policy; episode cap: {result['max_steps'] or 'the entries’ own'}; "
+        "mean ± 95 % CI half-width (Student t; Wilson for the goal rate).",
+        "",
+    ]
+    if result["command"]:
+        lines += [f"Command: `{result['command']}`", ""]
+    renamed = [f"`{names[p]}` = `{p}`" for p in policies if names[p] != p]
+    if renamed:
+        lines += ["Policies: " + ", ".join(renamed), ""]
+    keys = [key for key, _, _ in METRICS]
+    labels = {key: f"{label} ({better})" for key, label, better in METRICS}
+    lines += ["| policy | " + " | ".join(labels[k] for k in keys) + " |"]
+    lines += ["|---" * (len(keys) + 1) + "|"]
+    for p in policies:
+        agg = result["aggregates"][p]
+        digits = {"compute_time_per_step_s": 2}
+        cells = " | ".join(_cell(agg[k], digits.get(k, 3)) for k in keys)
+        lines.append(f"| {names[p]} | {cells} |")
+    main = ("mean_pos_error", "collisions", "goal_reached")
+    lines += ["", "## Per entry", ""]
+    lines += ["| entry | policy | " + " | ".join(labels[k] for k in main) + " |"]
+    lines += ["|---" * (len(main) + 2) + "|"]
+    for entry in result["entries"]:
+        label = f"{entry['scenario']}/{entry['seed']}"
+        for p in policies:
+            agg = result["per_entry"][p][label]
+            cells = " | ".join(_cell(agg[k]) for k in main)
+            lines.append(f"| {label} | {names[p]} | {cells} |")
+    lines += ["", "## Entries", "", "| entry | content hash | max steps |", "|---|---|---|"]
+    for entry in result["entries"]:
+        lines.append(
+            f"| {entry['scenario']}/{entry['seed']} | `{entry['content_hash'][:16]}` | "
+            f"{entry['max_steps'] or 'scenario'} |"
+        )
+    return "\n".join(lines) + "\n"

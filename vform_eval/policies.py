@@ -1,0 +1,162 @@
+"""Policies by name, as the command line spells them: ``dmpc``, ``pf``, ``random``,
+``ppo:PATH``, ``sac:PATH``.
+
+Every policy is driven through one protocol (:class:`vform_eval.rollout.Policy`:
+``reset()`` and ``act(observations, infos) -> actions``). A spec string is parsed once, by
+:meth:`PolicySpec.parse`; :class:`PolicyFactory` builds the policies of a run or a
+comparison from parsed specs, loading each saved model once and checking it against every
+env it will drive.
+
+The DMPC is this package's own dependency; the RL baselines and the classical controllers
+are named in :data:`BASELINE_FACTORIES` as ``"module:attribute"`` and imported when a spec
+asks for them, so ``vform run --policy dmpc`` loads neither ``baselines`` nor torch (the
+``rl`` extra). A new policy kind is one entry there.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from controllers.config import DMPCConfig
+from controllers.policy import DMPCPolicy
+
+__all__ = [
+    "BASELINE_FACTORIES",
+    "POLICY_NAMES",
+    "TRAINED_KINDS",
+    "PolicyFactory",
+    "PolicySpec",
+    "make_policy",
+]
+
+TRAINED_KINDS = ("ppo", "sac")
+"""Kinds that take a saved model as ``KIND:PATH``."""
+BASELINE_FACTORIES = MappingProxyType(
+    {
+        "pf": "baselines.classic:PotentialFieldPolicy",  # called as (env)
+        "random": "baselines.classic:RandomPolicy",  # called as (env, seed)
+        # Saved models: (spec, envs, allow_mismatch) -> a policy for envs[0] with `.model`,
+        # checked against every env; then SB3Policy.bind(model, env, kind, spec) per env.
+        "trained": "baselines.provenance:load_trained",
+        "bind": "baselines.sb3:SB3Policy",
+    }
+)
+POLICY_NAMES = ("dmpc", "pf", "random", *(f"{kind}:PATH" for kind in TRAINED_KINDS))
+
+
+def _resolve(name: str) -> Any:
+    module, _, attribute = BASELINE_FACTORIES[name].partition(":")
+    return getattr(importlib.import_module(module), attribute)
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A parsed policy spec.
+
+    Attributes:
+        text: The spec as given (``ppo:runs/ppo/model.zip``); the policy's name in tables.
+        kind: ``dmpc``, ``pf``, ``random``, ``ppo`` or ``sac``.
+        path: The saved model of a trained kind, else ``None``.
+    """
+
+    text: str
+    kind: str
+    path: str | None
+
+    @classmethod
+    def parse(cls, text: str) -> PolicySpec:
+        """Raises a one-line ``ValueError`` for an unknown kind, a path where none belongs
+        or a trained kind without one (the message lists the valid names)."""
+        kind, sep, path = str(text).strip().partition(":")
+        if kind not in ("dmpc", "pf", "random", *TRAINED_KINDS):
+            raise ValueError(f"unknown policy {text!r}; choose from {', '.join(POLICY_NAMES)}")
+        if kind in TRAINED_KINDS and not path:
+            raise ValueError(f"policy {text!r}: give the saved model as {kind}:PATH")
+        if kind not in TRAINED_KINDS and sep:
+            raise ValueError(
+                f"policy {text!r}: {kind} takes no path (only "
+                f"{' / '.join(f'{k}:PATH' for k in TRAINED_KINDS)} do)"
+            )
+        return cls(str(text).strip(), kind, path or None)
+
+    @property
+    def trained(self) -> bool:
+        """A saved model (``ppo:PATH`` / ``sac:PATH``)."""
+        return self.kind in TRAINED_KINDS
+
+    @property
+    def short_name(self) -> str:
+        """``ppo:runs/ppo_open/model.zip`` -> ``ppo:ppo_open``; the text itself otherwise."""
+        if self.path is None:
+            return self.text
+        where = Path(self.path)
+        label = where.parent.name if where.name == "model.zip" else where.stem
+        return f"{self.kind}:{label}" if label else self.text
+
+
+class PolicyFactory:
+    """Builds the policies ``specs`` for episodes on ``envs``, everything checked up front.
+
+    Args:
+        specs: Policy specs (strings or :class:`PolicySpec`).
+        envs: Every env the policies will drive; a saved model is loaded once and checked
+            against each (its ``train.json`` env options, then its spaces).
+        solver: The DMPC backend (``DMPCConfig.solver``).
+        dmpc: Other :class:`controllers.DMPCConfig` fields for the DMPC.
+        allow_mismatch: Let saved models drive envs built with other options than their
+            ``train.json`` records (a warning lists the differences).
+
+    Raises:
+        ValueError: A bad spec, a bad DMPC option, or a saved model that does not fit an env.
+        FileNotFoundError: No saved model at a ``PATH``.
+    """
+
+    def __init__(
+        self,
+        specs: Sequence[str | PolicySpec],
+        envs: Sequence,
+        solver: str = "sqp",
+        dmpc: Mapping[str, Any] | None = None,
+        allow_mismatch: bool = False,
+    ) -> None:
+        self.specs = [s if isinstance(s, PolicySpec) else PolicySpec.parse(s) for s in specs]
+        dmpc = dict(dmpc or {})
+        if "solver" in dmpc and dmpc["solver"] != solver:
+            raise ValueError(
+                f"the solver is given twice: {solver!r} and dmpc solver={dmpc['solver']!r}"
+            )
+        self.dmpc_config = DMPCConfig.from_dict({**dmpc, "solver": solver})
+        self._models: dict[str, Any] = {}
+        for spec in self.specs:
+            if spec.trained:
+                self._models[spec.text] = _resolve("trained")(
+                    spec.text, list(envs), allow_mismatch
+                ).model
+
+    def make(self, spec: str | PolicySpec, env, seed: int = 0):
+        """A fresh policy ``spec`` for ``env`` (``seed``: the random policy's)."""
+        spec = spec if isinstance(spec, PolicySpec) else PolicySpec.parse(spec)
+        if spec.kind == "dmpc":
+            return DMPCPolicy.from_env(env, self.dmpc_config)
+        if spec.kind == "pf":
+            return _resolve("pf")(env)
+        if spec.kind == "random":
+            return _resolve("random")(env, seed)
+        return _resolve("bind").bind(self._models[spec.text], env, spec.kind, spec.text)
+
+
+def make_policy(
+    spec: str,
+    env,
+    solver: str = "sqp",
+    seed: int = 0,
+    allow_mismatch: bool = False,
+    dmpc: Mapping[str, Any] | None = None,
+):
+    """The policy ``spec`` for ``env``: :class:`PolicyFactory` for one spec and one env."""
+    return PolicyFactory([spec], [env], solver, dmpc, allow_mismatch).make(spec, env, seed)

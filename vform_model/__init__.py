@@ -1,0 +1,11 @@
+"""vform_model: what the simulator and the controller share, and nothing else.
+
+The formation (its V geometry, layered virtual-leader topology and slot offsets) and the
+planar geometry of omnidirectional robots (angle wrap, body and world frames, the Euler
+model of the paper's eq. 12). numpy and numba only: importing it loads neither the
+simulator (pymunk) nor pettingzoo, so ``controllers`` can depend on it alone.
+"""
+
+from vform_model.formation import MAX_ROBOTS, Formation, FormationSpec
+
+__all__ = ["MAX_ROBOTS", "Formation", "FormationSpec"]
