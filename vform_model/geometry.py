@@ -13,29 +13,40 @@ The rollout state is never wrapped; only heading *errors* are wrapped to ``[-pi,
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 __all__ = [
     "body_to_world",
     "euler_rollout",
     "euler_step",
+    "offset_point",
     "rotation",
     "world_to_body",
     "wrap_to_pi",
 ]
 
 
-def wrap_to_pi(angle: np.ndarray | float) -> np.ndarray | float:
-    """Wraps angles to ``[-pi, pi)``.
+@numba.vectorize(["float64(float64)"], cache=True)
+def wrap_to_pi(angle):
+    """Wraps angles to ``[-pi, pi)``: the one definition in vform, for numpy and kernels.
 
-    Args:
-        angle: Angle(s) in radians, any shape.
-
-    Returns:
-        The wrapped angle(s), same shape (a float for a float input).
+    A numpy ufunc compiled by numba: it takes a float or an array of any shape (returning
+    the same), and compiled kernels call it on scalars. ``a - 2 pi floor((a + pi) / 2 pi)``
+    returns an angle already in range unchanged, to the bit.
     """
-    wrapped = np.mod(np.asarray(angle) + np.pi, 2.0 * np.pi) - np.pi
-    return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
+    return angle - 2.0 * math.pi * math.floor((angle + math.pi) / (2.0 * math.pi))
+
+
+@numba.njit(cache=True)
+def offset_point(x: float, y: float, theta: float, dx: float, dy: float) -> tuple[float, float]:
+    """The world point at body-frame offset ``(dx, dy)`` of the pose ``(x, y, theta)``:
+    ``[x, y] + R(theta) [dx, dy]`` — a slot of the V composed with its (virtual) leader's
+    pose. Compiled, so kernels and Python share it."""
+    c, s = math.cos(theta), math.sin(theta)
+    return x + c * dx - s * dy, y + s * dx + c * dy
 
 
 def rotation(theta: float) -> np.ndarray:

@@ -1,10 +1,14 @@
+import numba
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vform_model.geometry import (
     body_to_world,
     euler_rollout,
     euler_step,
+    offset_point,
     rotation,
     world_to_body,
     wrap_to_pi,
@@ -64,3 +68,35 @@ def test_rollout_iterates_step():
     states = euler_rollout(np.zeros(3), commands, 0.1)
     assert states.shape == (6, 3)
     assert np.allclose(states[3], euler_step(states[2], commands[2], 0.1))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-1e6, 1e6, allow_nan=False))
+def test_wrap_lands_in_range_on_the_same_angle(angle):
+    wrapped = wrap_to_pi(angle)
+    assert -np.pi <= wrapped < np.pi
+    turns = (angle - wrapped) / (2 * np.pi)
+    assert turns == pytest.approx(round(turns), abs=1e-6)
+
+
+@given(st.floats(-np.pi, np.pi, allow_nan=False, exclude_max=True))
+def test_wrap_leaves_an_angle_in_range_unchanged_to_the_bit(angle):
+    assert wrap_to_pi(angle) == angle
+
+
+def test_wrap_is_one_definition_for_arrays_and_kernels():
+    @numba.njit
+    def kernel(values):
+        out = np.empty_like(values)
+        for i in range(values.size):
+            out[i] = wrap_to_pi(values[i])
+        return out
+
+    values = np.linspace(-20.0, 20.0, 101)
+    assert np.array_equal(kernel(values), wrap_to_pi(values))
+    assert wrap_to_pi(values.reshape(-1, 1)).shape == (101, 1)
+
+
+def test_offset_point_is_the_rotated_offset():
+    x, y = offset_point(1.0, 2.0, np.pi / 2, 3.0, 0.5)
+    assert (x, y) == pytest.approx((1.0 - 0.5, 2.0 + 3.0))
