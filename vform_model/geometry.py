@@ -35,9 +35,16 @@ def wrap_to_pi(angle):
 
     A numpy ufunc compiled by numba: it takes a float or an array of any shape (returning
     the same), and compiled kernels call it on scalars. ``a - 2 pi floor((a + pi) / 2 pi)``
-    returns an angle already in range unchanged, to the bit.
+    returns an angle already in range unchanged, to the bit, except within an ulp below
+    ``pi``, where ``(a + pi) / 2 pi`` rounds up to 1; the correction keeps the result in
+    range there too.
     """
-    return angle - 2.0 * math.pi * math.floor((angle + math.pi) / (2.0 * math.pi))
+    wrapped = angle - 2.0 * math.pi * math.floor((angle + math.pi) / (2.0 * math.pi))
+    if wrapped < -math.pi:
+        return wrapped + 2.0 * math.pi
+    if wrapped >= math.pi:
+        return wrapped - 2.0 * math.pi
+    return wrapped
 
 
 @numba.njit(cache=True)
