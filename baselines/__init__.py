@@ -1,8 +1,23 @@
-"""RL baselines and classical controllers, scored with the same code as the DMPC.
+"""The baselines the DMPC is compared with, scored by the same code (:mod:`vform_eval`).
 
-Importing the package registers the gymnasium view :data:`FOLLOWER_ENV_ID`
-(:class:`baselines.gym_follower.FollowerEnv`); the registration is by name, so nothing
-heavy is imported here, and it is skipped when the id is already registered.
+What each module holds:
+
+* :mod:`baselines.sb3` — the RL adapters: the PettingZoo env as an SB3 ``VecEnv`` with a
+  slot per robot (one shared policy), and :class:`~baselines.sb3.SB3Policy`, a saved model
+  as a :class:`vform_eval.rollout.Policy`;
+* :mod:`baselines.train` (``vform train``), with :mod:`baselines.training_envs` (the
+  training envs) and :mod:`baselines.hyperparameters` (defaults and checks) — training;
+* :mod:`baselines.provenance` — the check that a trained model meets the env it is asked to
+  drive (its ``train.json`` env options against the env's);
+* :mod:`baselines.gym_follower` — the gymnasium view: one learner drives one follower, the
+  DMPC the rest;
+* :mod:`baselines.classic` — the classical controllers (potential field, random).
+
+The evaluation (:mod:`vform_eval.policies`) names these by module and imports them only
+when a policy spec asks for one. Importing the package registers the gymnasium view
+:data:`FOLLOWER_ENV_ID` (:class:`baselines.gym_follower.FollowerEnv`); the registration is
+by name, so nothing heavy is imported here, and it is skipped when the id is already
+registered.
 """
 
 import gymnasium

@@ -1,5 +1,9 @@
 """Classical baselines: a leader-follower feedback controller with potential-field obstacle
 repulsion, and a random policy. Both read only ``infos`` (or the action space), like the DMPC.
+
+Both are :class:`vform_eval.rollout.Policy` objects, driven by ``reset()`` and
+``act(observations, infos) -> actions``; the evaluation names them ``pf`` and ``random``
+(:mod:`vform_eval.policies`).
 """
 
 from __future__ import annotations
@@ -8,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vform_model.geometry import world_to_body, wrap_to_pi
+from vform_model.geometry import offset_point, world_to_body, wrap_to_pi
 
 __all__ = ["PotentialFieldConfig", "PotentialFieldPolicy", "RandomPolicy"]
 
@@ -38,9 +42,6 @@ class RandomPolicy:
             for agent in self.agents
             if agent in infos
         }
-
-    def predict(self, observations: dict, infos: dict):
-        return self.act(observations, infos), None
 
 
 @dataclass(frozen=True)
@@ -102,11 +103,8 @@ class PotentialFieldPolicy:
                 target_rate = velocity[2]
             else:
                 parent = np.asarray(info["neighbour_poses"][0], dtype=float)
-                c, s = np.cos(parent[2]), np.sin(parent[2])
                 ox, oy = info["offset"]
-                target = np.array(
-                    [parent[0] + c * ox - s * oy, parent[1] + s * ox + c * oy, parent[2]]
-                )
+                target = np.array([*offset_point(*parent, ox, oy), parent[2]])
                 world_velocity, target_rate = np.zeros(2), 0.0
             push = np.zeros(2)
             cells = np.asarray(info["obstacles"], dtype=float).reshape(-1, 2)
@@ -126,6 +124,3 @@ class PotentialFieldPolicy:
             command = np.array([*world_to_body(world, pose[2]), rate])
             actions[agent] = np.clip(command, -self.high, self.high).astype(np.float32)
         return actions
-
-    def predict(self, observations: dict, infos: dict):
-        return self.act(observations, infos), None

@@ -187,28 +187,36 @@ def warn_provenance(messages: list[str]) -> None:
         warnings.warn(message, ProvenanceWarning, stacklevel=4)
 
 
-def load_trained(spec: str, envs: Sequence, allow_mismatch: bool = False):
-    """The saved model ``spec`` (``ppo:PATH`` / ``sac:PATH``) as a policy for ``envs[0]``,
-    after checking it against every env of ``envs`` (options, then spaces); each warning is
-    given once however many envs share it.
+def load_trained(
+    kind: str,
+    path: str | Path,
+    envs: Sequence,
+    allow_mismatch: bool = False,
+    name: str | None = None,
+):
+    """The saved ``kind`` (``"ppo"`` / ``"sac"``) model at ``path`` as a policy for
+    ``envs[0]``, after checking it against every env of ``envs`` (options, then spaces);
+    each warning is given once however many envs share it. The caller has parsed the policy
+    spec (:meth:`vform_eval.policies.PolicySpec.parse`); ``name`` is how messages call the
+    model (default ``KIND:PATH``).
 
     Raises:
-        FileNotFoundError: No model at ``PATH``.
+        FileNotFoundError: No model at ``path``.
         EnvMismatchError: The model's training env options differ from an env's.
         ValueError: Not a loadable model, or its spaces differ from an env's.
     """
-    kind, _, path = spec.partition(":")
+    name = f"{kind}:{path}" if name is None else name
     model = model_file(path)
     if not model.is_file():
         raise FileNotFoundError(f"{kind} model {model} not found")
     # Before loading: a mismatch explains itself better than the space check would.
     messages: list[str] = []
     for env in envs:
-        for message in check_env_options(spec, model, env, allow_mismatch):
+        for message in check_env_options(name, model, env, allow_mismatch):
             if message not in messages:
                 messages.append(message)
     policy = SB3Policy.load(kind, model, envs[0])
     for env in envs[1:]:
-        SB3Policy.bind(policy.model, env, kind, spec)
+        SB3Policy.bind(policy.model, env, kind, name)
     warn_provenance(messages)
     return policy

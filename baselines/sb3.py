@@ -19,7 +19,9 @@ adapter keeps:
 The adapter relies on the env's rule that all agents of a V terminate and truncate on the
 same step (:meth:`vform_env.env.VFormationEnv.step`) and checks it on every step.
 
-:class:`SB3Policy` wraps a saved SB3 model as a policy for :mod:`vform_eval.record`.
+:class:`SB3Policy` wraps a saved SB3 model as a :class:`vform_eval.rollout.Policy`
+(``reset()``, ``act(observations, infos)``); the model's own SB3 ``predict`` stays on
+``SB3Policy.model``.
 """
 
 from __future__ import annotations
@@ -383,9 +385,11 @@ def make_vec_env(
 
 
 class SB3Policy:
-    """A trained SB3 model as a policy for :func:`vform_eval.record.record_episode`.
+    """A trained SB3 model as a policy for :func:`vform_eval.rollout.record_episode`.
 
-    All agents present are answered with one batched, deterministic ``model.predict``.
+    ``act(observations, infos)`` answers all agents present with one batched,
+    deterministic ``model.predict`` on their observations (``infos`` are not read). There
+    is no ``predict`` of its own: SB3's, with SB3's signature, is ``self.model.predict``.
 
     Args:
         model: A loaded SB3 model.
@@ -450,7 +454,3 @@ class SB3Policy:
         matrix = np.stack([np.asarray(observations[a], dtype=np.float32) for a in present])
         actions, _ = self.model.predict(matrix, deterministic=True)
         return {a: np.asarray(actions[i], dtype=np.float32) for i, a in enumerate(present)}
-
-    def predict(self, observations: dict, infos: dict) -> tuple[dict[str, np.ndarray], None]:
-        """SB3-style ``(actions, state)``."""
-        return self.act(observations, infos), None

@@ -8,7 +8,7 @@ control step; an env step of N robots is N of them), and leaves in ``out_dir``:
 * ``train.json`` — algorithm, scenario or suite (with content hashes), timesteps, seed,
   wall time, env overrides, ``env_options`` (every :class:`vform_env.EnvConfig` field of the
   training envs as resolved, a list where a suite's scenarios differ: what
-  :func:`baselines.provenance.make_policy` checks an evaluation env against),
+  :func:`baselines.provenance.load_trained` checks an evaluation env against),
   hyperparameters, torch threads, library versions (after a resume, the earlier run's
   summary is kept under ``previous``);
 * ``tb/`` — TensorBoard logs (``tensorboard --logdir DIR/tb``);
@@ -39,17 +39,15 @@ import json
 import platform
 import re
 import time
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import stable_baselines3
 import torch
-from pettingzoo import ParallelEnv
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
-from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
 import vform_env
@@ -59,9 +57,14 @@ from baselines.hyperparameters import (
     check_rollout,
     default_hyperparameters,
 )
-from baselines.provenance import env_options
-from baselines.sb3 import ALGORITHMS, make_vec_env
-from vform_env import scenarios, suites
+from baselines.sb3 import ALGORITHMS
+from baselines.training_envs import (
+    DEFAULT_MAX_STEPS,
+    TaskCycle,
+    make_training_env,
+    resolve_tasks,
+    training_options,
+)
 from vform_env.suites import SuiteEntry
 from vform_io.paths import check_writable_folder
 
@@ -75,7 +78,6 @@ __all__ = [
     "train",
 ]
 
-DEFAULT_MAX_STEPS = 500
 # The learner's intra-op threads. Its 64x64 nets gain ~3 % from a second thread (one PPO
 # update, 2 sub-envs: 0.20 s vs 0.195 s on the 2-core machine), but a thread on a busy core
 # stalls every op: with torch's default count and one core taken, in-process PPO ran at
@@ -84,134 +86,6 @@ DEFAULT_MAX_STEPS = 500
 # The other cores are the env workers'.
 DEFAULT_TORCH_THREADS = 1
 _CHECKPOINT = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip$")
-
-
-class TaskCycle(ParallelEnv):
-    """Several parallel envs with the same agents and spaces, one episode each in turn.
-
-    ``reset(seed=s)`` starts the next env's episode with seed ``s`` and seeds a stream from
-    which every later ``reset(seed=None)`` draws its env's seed, so a seeded cycle replays.
-
-    Args:
-        envs: The envs to cycle over.
-        start: Index of the first env.
-    """
-
-    metadata: ClassVar[dict[str, Any]] = {
-        "name": "vform_task_cycle",
-        "render_modes": [],
-        "is_parallelizable": True,
-    }
-
-    def __init__(self, envs: Sequence[ParallelEnv], start: int = 0) -> None:
-        if not envs:
-            raise ValueError("TaskCycle needs at least one env")
-        first = envs[0]
-        for env in envs[1:]:
-            if list(env.possible_agents) != list(first.possible_agents):
-                raise ValueError("every env of a TaskCycle must have the same agents")
-        self.envs = list(envs)
-        self.possible_agents = list(first.possible_agents)
-        self.render_mode = None
-        self._next = start % len(self.envs)
-        self.current = self.envs[self._next]
-        self._seeds: np.random.Generator | None = None
-
-    @property
-    def agents(self) -> list[str]:
-        return self.current.agents
-
-    def observation_space(self, agent: str):
-        return self.current.observation_space(agent)
-
-    def action_space(self, agent: str):
-        return self.current.action_space(agent)
-
-    def reset(self, seed: int | None = None, options: dict | None = None):
-        self.current = self.envs[self._next]
-        self._next = (self._next + 1) % len(self.envs)
-        if seed is not None:
-            self._seeds = np.random.default_rng(seed)
-        elif self._seeds is not None:
-            seed = int(self._seeds.integers(2**31 - 1))
-        return self.current.reset(seed=seed, options=options)
-
-    def step(self, actions: dict):
-        return self.current.step(actions)
-
-    def close(self) -> None:
-        for env in self.envs:
-            env.close()
-
-
-@dataclass(frozen=True)
-class EnvFactory:
-    """Builds one training sub-env (picklable, so it can be built in a worker process).
-
-    Attributes:
-        tasks: The scenarios, as suite entries (the hash is checked at build time).
-        overrides: :class:`vform_env.EnvConfig` overrides for every task.
-        max_steps: Episode cap (``None``: each task's own length).
-        start: Index of the sub-env's first task.
-    """
-
-    tasks: tuple[SuiteEntry, ...]
-    overrides: dict = field(default_factory=dict)
-    max_steps: int | None = DEFAULT_MAX_STEPS
-    start: int = 0
-
-    def __call__(self) -> ParallelEnv:
-        envs = []
-        for task in self.tasks:
-            caps = [m for m in (task.max_steps, self.max_steps) if m is not None]
-            overrides = {**self.overrides, "max_steps": min(caps) if caps else None}
-            envs.append(vform_env.parallel_env(suites.build(task), **overrides))
-        return envs[0] if len(envs) == 1 else TaskCycle(envs, self.start)
-
-
-def resolve_tasks(scenario_or_suite: str, seed: int) -> tuple[str, str, tuple[SuiteEntry, ...]]:
-    """``("scenario" | "suite", name, entries)`` for a scenario name, a suite name or
-    ``suite:NAME``. A single scenario is built with ``seed`` (like ``vform run``)."""
-    kind, _, rest = scenario_or_suite.partition(":")
-    if rest and kind == "suite":
-        return "suite", rest, tuple(suites.suite(rest))
-    if rest and kind == "scenario":
-        scenario_or_suite = rest
-    elif rest:
-        raise ValueError(f"expected a scenario, a suite or suite:NAME, got {scenario_or_suite!r}")
-    if scenario_or_suite in scenarios.names():
-        scenario = scenarios.get_scenario(scenario_or_suite, seed)
-        entry = SuiteEntry(scenario_or_suite, seed, scenario.content_hash(), None)
-        return "scenario", scenario_or_suite, (entry,)
-    if scenario_or_suite in suites.suite_names():
-        return "suite", scenario_or_suite, tuple(suites.suite(scenario_or_suite))
-    raise ValueError(
-        f"unknown scenario or suite {scenario_or_suite!r}; scenarios: "
-        f"{', '.join(scenarios.names())}; suites: {', '.join(suites.suite_names())}"
-    )
-
-
-def make_training_env(
-    tasks: Sequence[SuiteEntry],
-    n_envs: int,
-    overrides: dict | None = None,
-    max_steps: int | None = DEFAULT_MAX_STEPS,
-    processes: bool | None = None,
-    gamma: float = 0.99,
-) -> VecNormalize:
-    """The agent-slot ``VecEnv`` of ``n_envs`` sub-envs over ``tasks``, monitored (episode
-    returns in the raw reward) and with rewards scaled by their running return deviation.
-
-    Only rewards are normalised, never observations, so a trained model needs no saved
-    statistics to act: ``SB3Policy`` feeds it raw observations.
-    """
-    if n_envs < 1:
-        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-    fns = [
-        EnvFactory(tuple(tasks), dict(overrides or {}), max_steps, start=k) for k in range(n_envs)
-    ]
-    monitored = VecMonitor(make_vec_env(fns, processes))
-    return VecNormalize(monitored, norm_obs=False, norm_reward=True, gamma=gamma)
 
 
 class TqdmCallback(BaseCallback):
@@ -260,33 +134,6 @@ def _versions() -> dict[str, str]:
         "stable_baselines3": stable_baselines3.__version__,
         "torch": torch.__version__,
     }
-
-
-def _training_options(
-    tasks: Sequence[SuiteEntry], overrides: dict, max_steps: int | None
-) -> dict[str, Any]:
-    """The resolved env options of the training tasks (:func:`~baselines.provenance.
-    env_options`), a list of the values where tasks differ. Building each task's env here
-    also fails on a scenario the overrides cannot be flown on before any worker starts."""
-    per_task = []
-    for task in tasks:
-        env = EnvFactory((task,), overrides, max_steps)()
-        per_task.append(env_options(env))
-        env.close()
-    robots = sorted({options["num_robots"] for options in per_task})
-    if len(robots) > 1:
-        raise ValueError(
-            f"the training scenarios fly V's of {robots} robots: one shared policy needs the "
-            "same number in every one (set num_robots)"
-        )
-    merged = {}
-    for name in per_task[0]:
-        values = []
-        for options in per_task:
-            if options[name] not in values:
-                values.append(options[name])
-        merged[name] = values[0] if len(values) == 1 else values
-    return merged
 
 
 def _load_checkpoint(cls, resume: Path, env, algo: str, tb: str, verbose: int):
@@ -362,6 +209,80 @@ def train(
         FileExistsError: ``out_dir/model.zip`` exists (without ``resume`` or ``overwrite``).
         FileNotFoundError: ``resume`` does not exist.
     """
+    plan = _check_and_resolve(
+        algo,
+        scenario_or_suite,
+        timesteps,
+        seed,
+        out_dir,
+        n_envs,
+        resume,
+        max_steps,
+        overrides,
+        hyperparameters,
+        checkpoint_every,
+        torch_threads,
+        overwrite,
+    )
+    torch.set_num_threads(plan.threads)
+    start = time.perf_counter()
+    env = make_training_env(
+        plan.tasks, n_envs, plan.overrides, plan.max_steps, processes, plan.params["gamma"]
+    )
+    try:
+        model, env = _build_or_load_model(plan, env, verbose)
+        resumed_from = model.num_timesteps
+        # Only now, every check passed: a refused run leaves no folder behind.
+        plan.out_dir.mkdir(parents=True, exist_ok=True)
+        _learn(model, plan, env.num_envs, progress)
+        model.save(plan.model_path)
+    finally:
+        env.close()
+    wall = time.perf_counter() - start
+    summary = _write_summary(plan, model, resumed_from, env.num_envs // n_envs, wall, command)
+    return TrainResult(model, plan.model_path, summary)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """A training run as :func:`_check_and_resolve` left it, before anything starts."""
+
+    algo: str
+    timesteps: int
+    seed: int
+    out_dir: Path
+    model_path: Path
+    n_envs: int
+    resume: str | Path | None  # as given: train.json records it so
+    max_steps: int | None
+    overrides: dict
+    given: dict  # the hyperparameters given
+    params: dict  # the defaults updated with them
+    checkpoint_every: int
+    threads: int
+    source: str  # "scenario" or "suite"
+    name: str
+    tasks: tuple[SuiteEntry, ...]
+    options: dict  # the resolved env options (train.json's env_options)
+
+
+def _check_and_resolve(
+    algo: str,
+    scenario_or_suite: str,
+    timesteps: int,
+    seed: int,
+    out_dir: str | Path,
+    n_envs: int,
+    resume: str | Path | None,
+    max_steps: int | None,
+    overrides: dict | None,
+    hyperparameters: dict | None,
+    checkpoint_every: int,
+    torch_threads: int | None,
+    overwrite: bool,
+) -> _Plan:
+    """Every check of :func:`train` that needs no worker and writes nothing, in the order
+    their errors are reported; resolves the tasks and their env options."""
     if algo not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
     for name, value, low in (
@@ -392,88 +313,120 @@ def train(
     if resume is not None and not Path(resume).is_file():
         raise FileNotFoundError(f"checkpoint {resume} not found")
     source, name, tasks = resolve_tasks(scenario_or_suite, seed)
-    options = _training_options(tasks, overrides, max_steps)
+    options = training_options(tasks, overrides, max_steps)
     if resume is None:
         check_rollout(algo, params, n_envs * options["num_robots"], n_envs)
+    return _Plan(
+        algo=algo,
+        timesteps=timesteps,
+        seed=seed,
+        out_dir=out_dir,
+        model_path=model_path,
+        n_envs=n_envs,
+        resume=resume,
+        max_steps=max_steps,
+        overrides=overrides,
+        given=given,
+        params=params,
+        checkpoint_every=checkpoint_every,
+        threads=threads,
+        source=source,
+        name=name,
+        tasks=tasks,
+        options=options,
+    )
 
-    torch.set_num_threads(threads)
-    start = time.perf_counter()
-    env = make_training_env(tasks, n_envs, overrides, max_steps, processes, params["gamma"])
-    try:
-        cls = ALGORITHMS[algo]
-        tb = str(out_dir / "tb")
-        if resume is None:
-            try:
-                model = cls(
-                    "MlpPolicy",
-                    env,
-                    seed=seed,
-                    tensorboard_log=tb,
-                    verbose=verbose,
-                    device="cpu",
-                    **params,
-                )
-            except (TypeError, ValueError, AssertionError) as exc:
-                raise ValueError(f"bad {algo} hyperparameters {sorted(given)}: {exc}") from None
-        else:
-            model, env = _load_checkpoint(cls, Path(resume), env, algo, tb, verbose)
-            # Fresh but reproducible randomness for the continuation.
-            model.set_random_seed(seed + model.num_timesteps)
-            check_resume_hyperparameters(model, given, Path(resume))
-            check_rollout(algo, vars(model), env.num_envs, n_envs)
-        resumed_from = model.num_timesteps
-        # Only now, every check passed: a refused run leaves no folder behind.
-        out_dir.mkdir(parents=True, exist_ok=True)
-        callbacks = [
-            CheckpointCallback(
-                save_freq=max(checkpoint_every // env.num_envs, 1),
-                save_path=str(out_dir / "checkpoints"),
-                name_prefix=algo,
-                save_replay_buffer=algo == "sac",
-                save_vecnormalize=True,
+
+def _build_or_load_model(plan: _Plan, env: VecNormalize, verbose: int) -> tuple[Any, VecNormalize]:
+    """A new model on ``env``, or the ``resume`` checkpoint's (whose reward statistics
+    replace ``env``'s: the env it returns is the one to train and close)."""
+    cls = ALGORITHMS[plan.algo]
+    tb = str(plan.out_dir / "tb")
+    if plan.resume is None:
+        try:
+            model = cls(
+                "MlpPolicy",
+                env,
+                seed=plan.seed,
+                tensorboard_log=tb,
+                verbose=verbose,
+                device="cpu",
+                **plan.params,
             )
-        ]
-        use_rich = progress and importlib.util.find_spec("rich") is not None
-        if progress and not use_rich:
-            callbacks.append(TqdmCallback())
-        remaining = timesteps - model.num_timesteps
-        if remaining > 0:
-            model.learn(
-                total_timesteps=remaining,
-                callback=CallbackList(callbacks),
-                reset_num_timesteps=resume is None,
-                tb_log_name=algo,
-                progress_bar=use_rich,
-            )
-        model.save(model_path)
-    finally:
-        env.close()
-    wall = time.perf_counter() - start
-    previous = out_dir / "train.json"
+        except (TypeError, ValueError, AssertionError) as exc:
+            raise ValueError(
+                f"bad {plan.algo} hyperparameters {sorted(plan.given)}: {exc}"
+            ) from None
+        return model, env
+    model, env = _load_checkpoint(cls, Path(plan.resume), env, plan.algo, tb, verbose)
+    # Fresh but reproducible randomness for the continuation.
+    model.set_random_seed(plan.seed + model.num_timesteps)
+    check_resume_hyperparameters(model, plan.given, Path(plan.resume))
+    check_rollout(plan.algo, vars(model), env.num_envs, plan.n_envs)
+    return model, env
+
+
+def _learn(model, plan: _Plan, num_slots: int, progress: bool) -> None:
+    """Learns up to ``plan.timesteps`` with the checkpoint and progress callbacks."""
+    callbacks = [
+        CheckpointCallback(
+            save_freq=max(plan.checkpoint_every // num_slots, 1),
+            save_path=str(plan.out_dir / "checkpoints"),
+            name_prefix=plan.algo,
+            save_replay_buffer=plan.algo == "sac",
+            save_vecnormalize=True,
+        )
+    ]
+    use_rich = progress and importlib.util.find_spec("rich") is not None
+    if progress and not use_rich:
+        callbacks.append(TqdmCallback())
+    remaining = plan.timesteps - model.num_timesteps
+    if remaining > 0:
+        model.learn(
+            total_timesteps=remaining,
+            callback=CallbackList(callbacks),
+            reset_num_timesteps=plan.resume is None,
+            tb_log_name=plan.algo,
+            progress_bar=use_rich,
+        )
+
+
+def _write_summary(
+    plan: _Plan,
+    model,
+    resumed_from: int,
+    num_agents: int,
+    wall: float,
+    command: str | None,
+) -> dict:
+    """Writes ``train.json`` (keeping a resumed run's earlier one under ``previous``) and
+    returns its content."""
+    resume = plan.resume
+    path = plan.out_dir / "train.json"
     summary = {
-        "algo": algo,
-        "source": source,
-        "scenario": name if source == "scenario" else None,
-        "suite": name if source == "suite" else None,
-        "tasks": [asdict(task) for task in tasks],
-        "timesteps": int(timesteps),
+        "algo": plan.algo,
+        "source": plan.source,
+        "scenario": plan.name if plan.source == "scenario" else None,
+        "suite": plan.name if plan.source == "suite" else None,
+        "tasks": [asdict(task) for task in plan.tasks],
+        "timesteps": int(plan.timesteps),
         "num_timesteps": int(model.num_timesteps),
         "resumed_from": str(resume) if resume is not None else None,
         "resumed_at_timesteps": int(resumed_from) if resume is not None else None,
-        "seed": int(seed),
-        "n_envs": int(n_envs),
-        "num_agents": int(env.num_envs // n_envs),
-        "max_steps": max_steps,
-        "env_overrides": overrides,
-        "env_options": options,
-        "hyperparameters": params if resume is None else None,
-        "torch_threads": threads,
+        "seed": int(plan.seed),
+        "n_envs": int(plan.n_envs),
+        "num_agents": int(num_agents),
+        "max_steps": plan.max_steps,
+        "env_overrides": plan.overrides,
+        "env_options": plan.options,
+        "hyperparameters": plan.params if resume is None else None,
+        "torch_threads": plan.threads,
         "wall_time_s": round(wall, 3),
         "versions": _versions(),
         "command": command,
     }
-    if resume is not None and previous.is_file():
-        summary["previous"] = json.loads(previous.read_text())
+    if resume is not None and path.is_file():
+        summary["previous"] = json.loads(path.read_text())
     # default=repr: an API caller's objects (an action noise) are recorded by their repr.
-    (out_dir / "train.json").write_text(json.dumps(summary, indent=2, default=repr) + "\n")
-    return TrainResult(model, model_path, summary)
+    path.write_text(json.dumps(summary, indent=2, default=repr) + "\n")
+    return summary

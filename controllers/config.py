@@ -16,12 +16,43 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PARAM_NAMES", "DMPCConfig"]
+from controllers.sqp import METHODS
+from vform_model.validation import check_keys, is_int, is_real, require
 
-SOLVERS = ("sqp", "slsqp", "slsqp-fd")
+__all__ = ["PARAM_NAMES", "SOLVERS", "DMPCConfig"]
+
+# The DMPC's backends are exactly the generic solver's (controllers.sqp.minimize_box).
+SOLVERS = METHODS
 HESSIANS = ("bfgs", "gauss-newton", "bfgs-identity")
 SECOND_LAYER_MODES = ("virtual_leader", "none")
 NEIGHBOUR_MODES = ("in", "undirected")
+
+# Real-valued fields by the sign they need (the relations between fields are checked in
+# DMPCConfig.__post_init__).
+_NON_NEGATIVE = (
+    "formation_weight",
+    "formation_heading_weight",
+    "consensus_distance_weight",
+    "consensus_heading_weight",
+    "effort_weight",
+    "barrier_weight",
+    "collision_cost",
+    "separation_weight",
+)
+_POSITIVE = (
+    "dt",
+    "obstacle_radius",
+    "safety_radius",
+    "obstacle_filter_radius",
+    "separation_radius",
+    "separation_safety_radius",
+    "rho_clip",
+    "barrier_smoothing_rho",
+    "v_max",
+    "w_max",
+    "optimality_tolerance",
+    "step_tolerance",
+)
 
 # Order of the packed cost-parameter vector handed to the compiled cost (controllers.cost).
 PARAM_NAMES = (
@@ -148,65 +179,57 @@ class DMPCConfig:
     consensus_neighbours: str = "in"
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "max_iterations", "max_obstacles"):
-            _check_int(name, getattr(self, name), minimum=0 if name == "max_obstacles" else 1)
-        for name in (
-            "formation_weight",
-            "formation_heading_weight",
-            "consensus_distance_weight",
-            "consensus_heading_weight",
-            "effort_weight",
-            "barrier_weight",
-            "collision_cost",
-            "separation_weight",
-        ):
-            _check_real(name, getattr(self, name), positive=False)
-        for name in (
-            "dt",
-            "obstacle_radius",
-            "obstacle_filter_radius",
-            "v_max",
-            "w_max",
-            "optimality_tolerance",
-            "step_tolerance",
-        ):
-            _check_real(name, getattr(self, name), positive=True)
-        _check_real("safety_radius", self.safety_radius, positive=True)
-        if self.safety_radius <= self.obstacle_radius:
-            raise ValueError(
-                f"safety_radius must exceed obstacle_radius={self.obstacle_radius}, "
-                f"got {self.safety_radius!r}"
-            )
-        _check_real("separation_radius", self.separation_radius, positive=True)
-        _check_real("separation_safety_radius", self.separation_safety_radius, positive=True)
-        if self.separation_safety_radius <= self.separation_radius:
-            raise ValueError(
-                f"separation_safety_radius must exceed separation_radius="
-                f"{self.separation_radius}, got {self.separation_safety_radius!r}"
-            )
+        for name, minimum in (("horizon", 1), ("max_iterations", 1), ("max_obstacles", 0)):
+            value = getattr(self, name)
+            require(name, is_int(value) and value >= minimum, f"an integer >= {minimum}", value)
+        for name in _NON_NEGATIVE:
+            value = getattr(self, name)
+            require(name, is_real(value) and value >= 0, "a finite number >= 0", value)
+        for name in _POSITIVE:
+            value = getattr(self, name)
+            require(name, is_real(value) and value > 0, "a finite number > 0", value)
+        require(
+            "safety_radius",
+            self.safety_radius > self.obstacle_radius,
+            f"greater than obstacle_radius={self.obstacle_radius}",
+            self.safety_radius,
+        )
+        require(
+            "separation_safety_radius",
+            self.separation_safety_radius > self.separation_radius,
+            f"greater than separation_radius={self.separation_radius}",
+            self.separation_safety_radius,
+        )
         tw = self.terminal_weight
-        if not isinstance(tw, tuple | list | np.ndarray) or len(tw) != 3:
-            raise ValueError(f"terminal_weight must be 3 numbers (x, y, theta), got {tw!r}")
+        require(
+            "terminal_weight",
+            isinstance(tw, tuple | list | np.ndarray) and len(tw) == 3,
+            "3 numbers (x, y, theta)",
+            tw,
+        )
         for k, value in enumerate(tw):
-            _check_real(f"terminal_weight[{k}]", value, positive=False)
-        object.__setattr__(self, "terminal_weight", tuple(float(v) for v in tw))
-        _check_real("rho_clip", self.rho_clip, positive=True)
-        if not self.rho_clip < 0.5:
-            raise ValueError(f"rho_clip must lie in (0, 0.5), got {self.rho_clip!r}")
-        _check_real("barrier_smoothing_rho", self.barrier_smoothing_rho, positive=True)
-        if not self.rho_clip < self.barrier_smoothing_rho < 1.0:
-            raise ValueError(
-                f"barrier_smoothing_rho must lie in (rho_clip={self.rho_clip}, 1), "
-                f"got {self.barrier_smoothing_rho!r}"
+            require(
+                f"terminal_weight[{k}]",
+                is_real(value) and value >= 0,
+                "a finite number >= 0",
+                value,
             )
+        object.__setattr__(self, "terminal_weight", tuple(float(v) for v in tw))
+        require("rho_clip", self.rho_clip < 0.5, "in (0, 0.5)", self.rho_clip)
+        require(
+            "barrier_smoothing_rho",
+            self.rho_clip < self.barrier_smoothing_rho < 1.0,
+            f"in (rho_clip={self.rho_clip}, 1)",
+            self.barrier_smoothing_rho,
+        )
         for name, allowed in (
             ("solver", SOLVERS),
             ("hessian", HESSIANS),
             ("second_layer_formation", SECOND_LAYER_MODES),
             ("consensus_neighbours", NEIGHBOUR_MODES),
         ):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+            value = getattr(self, name)
+            require(name, isinstance(value, str) and value in allowed, f"one of {allowed}", value)
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> DMPCConfig:
@@ -216,12 +239,12 @@ class DMPCConfig:
             ValueError: On an unknown key (naming it and listing the valid ones) or an
                 invalid value.
         """
-        _check_keys(values)
+        check_keys("DMPCConfig key", _FIELD_NAMES, values)
         return cls(**dict(values))
 
     def replace(self, **overrides: Any) -> DMPCConfig:
         """Returns a copy with some fields changed; unknown names raise ``ValueError``."""
-        _check_keys(overrides)
+        check_keys("DMPCConfig key", _FIELD_NAMES, overrides)
         return dataclasses.replace(self, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
@@ -260,26 +283,5 @@ class DMPCConfig:
         return self.bounds()
 
 
-def _check_keys(values: Mapping[str, Any]) -> None:
-    valid = [f.name for f in dataclasses.fields(DMPCConfig)]
-    unknown = [key for key in values if key not in valid]
-    if unknown:
-        raise ValueError(f"unknown DMPCConfig key(s) {unknown}; valid keys are: {', '.join(valid)}")
-
-
-def _check_int(name: str, value: Any, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
-
-
-def _check_real(name: str, value: Any, positive: bool) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ValueError(f"{name} must be a real number, got {value!r}")
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if positive and value <= 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-    if not positive and value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value!r}")
+# Computed once the class exists: the keys from_dict and replace accept.
+_FIELD_NAMES = tuple(f.name for f in dataclasses.fields(DMPCConfig))

@@ -1,5 +1,4 @@
-"""Robot i's local DMPC cost ``J_i(V)`` (paper eq. 6-12, section 4.1.3), its gradient, and the
-glue that solves one local problem.
+"""Robot i's local DMPC cost ``J_i(V)`` (paper eq. 6-12, section 4.1.3) and its gradient.
 
 Decision variable: ``V`` = ``(H, 3)`` body-frame commands ``[vx, vy, w]`` flattened to
 ``(3 H,)``. The prediction is the forward-Euler rollout of eq. (12) from the measured pose
@@ -9,9 +8,11 @@ Summation convention: state terms (formation, consensus, obstacle) are summed ov
 predicted states ``h = 1..H`` (``z[0]`` is fixed, it cannot be changed by ``V``); the effort
 term over the commands ``h = 0..H-1``; the terminal term is evaluated once at ``z[H]``.
 
-Terms (``p`` position, ``theta`` heading, ``T[h] = anchor[h,:2] + R(anchor[h,2]) offset``):
+Terms (``p`` position, ``theta`` heading, ``T[h] = anchor[h,:2] + R(anchor[h,2]) offset``, the
+slot composed once per problem in :attr:`controllers.problem.LocalProblem.target`):
 
-* formation: ``track * (lambda_f ||p - T||^2 + lambda_ft wrap(theta - theta_anchor)^2)``;
+* formation: ``track * (lambda_f ||p - T||^2 + lambda_ft wrap(theta - theta_anchor)^2)``, with
+  ``wrap`` = :func:`vform_model.geometry.wrap_to_pi` in both implementations;
 * consensus: ``sum_j lambda_d (||p - p_j|| - d_ref_j)^2 + lambda_theta wrap(theta - theta_j)^2``;
 * obstacle: ``sum_m barrier(||p - c_m||)`` (section 4.1.3, see :func:`barrier`);
 * separation: ``sum_r sep(||p - q_r||)`` over other robots' positions ``q_r[h]`` (predicted
@@ -25,9 +26,10 @@ Terms (``p`` position, ``theta`` heading, ``T[h] = anchor[h,:2] + R(anchor[h,2])
   the robot at the end of the horizon is the only terminal reference it defines.
 
 Two implementations agree to rounding: a readable numpy reference
-(:func:`cost_numpy`, :func:`cost_and_grad_numpy`) and the compiled hot path
-(:func:`cost_and_grad`, which can also return a Gauss-Newton Hessian model). Gradients are
-exact adjoints (backpropagation through the Euler rollout). The problem data is
+(:func:`cost_numpy`, :func:`cost_and_grad_numpy`, built on :mod:`vform_model.geometry`'s
+Euler rollout and frame rotations, so it checks the kernel against the shared model) and the
+compiled hot path (:func:`cost_and_grad`, which can also return a Gauss-Newton Hessian model).
+Gradients are exact adjoints (backpropagation through the Euler rollout). The problem data is
 :class:`controllers.problem.LocalProblem`; :mod:`controllers.local` solves it.
 """
 
@@ -40,6 +42,7 @@ from numba import njit
 
 from controllers.config import PARAM_NAMES, DMPCConfig
 from controllers.problem import LocalProblem
+from vform_model.geometry import body_to_world, euler_rollout, world_to_body, wrap_to_pi
 
 __all__ = [
     "SEPARATION_RHO0",
@@ -72,9 +75,9 @@ TERM_NAMES = ("formation", "consensus", "obstacle", "effort", "terminal", "separ
     _COLL,
     _CLIP,
     _RHO0,
-    _SIN,
-    _SOUT,
-    _SMU,
+    _SEP_R,
+    _SEP_SAFE,
+    _SEP_MU,
 ) = (
     PARAM_NAMES.index(name)
     for name in (
@@ -106,7 +109,12 @@ _TINY = 1e-12  # below this a distance has no direction: its gradient is taken a
 
 
 def rollout(z0: np.ndarray, V: np.ndarray, dt: float) -> np.ndarray:
-    """Eq. (12) iterated: ``(H+1, 3)`` predicted states (never wrapped) from ``z0`` under ``V``."""
+    """Eq. (12) iterated: ``(H+1, 3)`` predicted states (never wrapped) from ``z0`` under ``V``.
+
+    :func:`vform_model.geometry.euler_rollout` compiled (the same formula in the same order,
+    ``z + dt (R(theta) v)``): ~1 us instead of ~50 us at H = 5, and every robot publishes
+    one every step.
+    """
     V = np.ascontiguousarray(V, dtype=np.float64).reshape(-1, 3)
     z = np.empty((V.shape[0] + 1, 3))
     _rollout_kernel(np.asarray(z0, dtype=np.float64), V, float(dt), z)
@@ -115,7 +123,8 @@ def rollout(z0: np.ndarray, V: np.ndarray, dt: float) -> np.ndarray:
 
 @njit(cache=True, error_model="numpy")
 def _rollout_kernel(z0, V, dt, z):
-    # Compiled because every robot publishes its rollout every step.
+    # Written out, not offset_point: euler_step's order is z + dt (R v), offset_point's
+    # would be (z + R (dt v)), which rounds differently.
     z[0, 0], z[0, 1], z[0, 2] = z0[0], z0[1], z0[2]
     for h in range(V.shape[0]):
         c, s = math.cos(z[h, 2]), math.sin(z[h, 2])
@@ -125,12 +134,6 @@ def _rollout_kernel(z0, V, dt, z):
 
 
 # --------------------------------------------------------------------------- numpy reference
-
-
-def _wrap_np(angle: np.ndarray) -> np.ndarray:
-    # Same as vform_model.geometry.wrap_to_pi; copied so that the cost never imports the env
-    # package (whose __init__ may load the simulator).
-    return np.mod(angle + np.pi, 2.0 * np.pi) - np.pi
 
 
 def barrier(d: np.ndarray, config: DMPCConfig, smooth: bool = False):
@@ -213,14 +216,14 @@ def cost_and_grad_numpy(
     cfg = problem.config
     V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
     H, dt = V.shape[0], cfg.dt
-    z = rollout(problem.z0, V, dt)
+    z = euler_rollout(problem.z0, V, dt)
     ref = problem.target
     lam = np.zeros((H + 1, 3))  # dJ/dz[h] from the state terms, h = 1..H
     terms = dict.fromkeys(TERM_NAMES, 0.0)
 
     if problem.track:
         e = z[1:] - ref[1:]
-        e[:, 2] = _wrap_np(e[:, 2])
+        e[:, 2] = wrap_to_pi(e[:, 2])
         w = np.array([cfg.formation_weight, cfg.formation_weight, cfg.formation_heading_weight])
         terms["formation"] = float(np.sum(w * e**2))
         lam[1:] += 2 * w * e
@@ -229,7 +232,7 @@ def cost_and_grad_numpy(
         diff = z[1:, :2] - nbr[1:, :2]
         dist = np.linalg.norm(diff, axis=1)
         unit = np.where(dist[:, None] > _TINY, diff / np.maximum(dist, _TINY)[:, None], 0.0)
-        eth = _wrap_np(z[1:, 2] - nbr[1:, 2])
+        eth = wrap_to_pi(z[1:, 2] - nbr[1:, 2])
         terms["consensus"] += float(
             cfg.consensus_distance_weight * np.sum((dist - d_ref) ** 2)
             + cfg.consensus_heading_weight * np.sum(eth**2)
@@ -255,22 +258,25 @@ def cost_and_grad_numpy(
 
     terms["effort"] = float(cfg.effort_weight * np.sum(V**2))
     eH = z[H] - ref[H]
-    eH[2] = _wrap_np(eH[2])
+    eH[2] = wrap_to_pi(eH[2])
     qf = np.asarray(cfg.terminal_weight)
     terms["terminal"] = float(np.sum(qf * eH**2))
     lam[H] += 2 * qf * eH
 
     if not want_grad:
         return sum(terms.values()), None, terms
-    # Adjoint sweep: mu = dJ/dz[h+1] including every later state's influence.
+    # Adjoint sweep: mu = dJ/dz[h+1] including every later state's influence. Step h maps
+    # (p, theta) to (p + dt R(theta) v, theta + dt w): dV gets dt (R' mu_p, mu_theta), and
+    # theta also moves p through dR/dtheta v = R(theta) [-vy, vx].
     grad = 2 * cfg.effort_weight * V
     mu = lam[H].copy()
     for h in range(H - 1, -1, -1):
-        c, s = math.cos(z[h, 2]), math.sin(z[h, 2])
-        vx, vy, _ = V[h]
-        grad[h] += dt * np.array([c * mu[0] + s * mu[1], -s * mu[0] + c * mu[1], mu[2]])
+        theta, (vx, vy, _) = z[h, 2], V[h]
+        grad[h, :2] += dt * world_to_body(mu[:2], theta)
+        grad[h, 2] += dt * mu[2]
         if h >= 1:
-            mu[2] += dt * (mu[0] * (-s * vx - c * vy) + mu[1] * (c * vx - s * vy))
+            turned = body_to_world(np.array([-vy, vx]), theta)
+            mu[2] += dt * (mu[0] * turned[0] + mu[1] * turned[1])
             mu += lam[h]
     return sum(terms.values()), grad.ravel(), terms
 
@@ -284,11 +290,6 @@ def cost_numpy(V: np.ndarray, problem: LocalProblem, smooth: bool = False):
 # --------------------------------------------------------------------------- compiled hot path
 # One monolithic kernel on purpose: numba passes each array argument as a refcounted struct,
 # so a helper called per stage with eight arrays cost more than the maths it did.
-
-
-@njit(cache=True, error_model="numpy")
-def _wrap(a):
-    return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
 
 
 @njit(cache=True, error_model="numpy")
@@ -327,9 +328,9 @@ def _radial(dx, dy, dist, slope, curv):
 @njit(cache=True, error_model="numpy")
 def _separation_scalar(d, p):
     """``(value, slope, curvature)`` of :func:`separation_barrier` at ``d < r_sep_safe``."""
-    width = p[_SOUT] - p[_SIN]
-    mu, rho0 = p[_SMU], SEPARATION_RHO0
-    rho = (d - p[_SIN]) / width
+    width = p[_SEP_SAFE] - p[_SEP_R]
+    mu, rho0 = p[_SEP_MU], SEPARATION_RHO0
+    rho = (d - p[_SEP_R]) / width
     if rho < rho0:
         t = rho - rho0
         value = mu * (-math.log(rho0) - t / rho0 + t * t / (2.0 * rho0 * rho0))
@@ -391,6 +392,7 @@ def cost_and_grad(
         terms[k] = 0.0
     z[0, 0], z[0, 1], z[0, 2] = z0[0], z0[1], z0[2]
     for h in range(H):
+        # The rollout of _rollout_kernel, inline: the adjoint sweep reuses cos and sin.
         c, s = math.cos(z[h, 2]), math.sin(z[h, 2])
         cs[h, 0], cs[h, 1] = c, s
         vx, vy, w = V[3 * h], V[3 * h + 1], V[3 * h + 2]
@@ -403,12 +405,12 @@ def cost_and_grad(
     if want_hess:
         hess[:, :] = 0.0
     rs2 = p[_RSAFE] * p[_RSAFE]
-    ss2 = p[_SOUT] * p[_SOUT]
-    separate = p[_SMU] > 0.0
+    ss2 = p[_SEP_SAFE] * p[_SEP_SAFE]
+    separate = p[_SEP_MU] > 0.0
     for h in range(1, H + 1):
         x, y, th = z[h, 0], z[h, 1], z[h, 2]
         gx = gy = gt = wxx = wxy = wyy = wtt = 0.0
-        ex, ey, et = x - target[h, 0], y - target[h, 1], _wrap(th - target[h, 2])
+        ex, ey, et = x - target[h, 0], y - target[h, 1], wrap_to_pi(th - target[h, 2])
         if track:
             terms[0] += p[_WF] * (ex * ex + ey * ey) + p[_WFT] * et * et
             gx, gy, gt = 2.0 * p[_WF] * ex, 2.0 * p[_WF] * ey, 2.0 * p[_WFT] * et
@@ -425,7 +427,7 @@ def cost_and_grad(
             dx, dy = x - neighbours[j, h, 0], y - neighbours[j, h, 1]
             dist = math.sqrt(dx * dx + dy * dy)
             e = dist - neighbour_distance[j]
-            ejt = _wrap(th - neighbours[j, h, 2])
+            ejt = wrap_to_pi(th - neighbours[j, h, 2])
             terms[1] += p[_WD] * e * e + p[_WDT] * ejt * ejt
             gt += 2.0 * p[_WDT] * ejt
             wtt += 2.0 * p[_WDT]

@@ -11,7 +11,7 @@ Each control step the :class:`DMPCTeam` walks the layered topology from the lead
 * the robots its range sensor sees nearby (measured poses, held over the horizon; or the
   received prediction when the robot is also a topology neighbour), for the separation term,
 
-solves it (:func:`controllers.cost.solve_local`), applies the first command and publishes
+solves it (:func:`controllers.local.solve_local`), applies the first command and publishes
 its own predicted states. Only predicted state sequences travel on the bus, never commands.
 
 A failed solve never stops the loop: the robot falls back to its previous plan shifted by
@@ -30,17 +30,28 @@ from controllers.config import DMPCConfig
 from controllers.cost import rollout
 from controllers.local import solve_local
 from controllers.problem import LocalProblem, select_obstacles
-from controllers.sqp import SolveResult, shift_warm_start
+from controllers.sqp import SolveResult
 from vform_model.formation import Formation
 
-__all__ = ["DMPCTeam", "MessageBus", "RobotController", "StepReport"]
+__all__ = ["DMPCTeam", "MessageBus", "RobotController", "StepReport", "shift_horizon"]
 
 Solver = Callable[[LocalProblem, DMPCConfig, np.ndarray], SolveResult]
 
 
-def shift_states(states: np.ndarray) -> np.ndarray:
-    """A predicted state sequence one step later: drop the first, repeat the last."""
-    return np.concatenate((states[1:], states[-1:]), axis=0)
+def shift_horizon(sequence: np.ndarray) -> np.ndarray:
+    """A sequence over the horizon one control step later: drop the first row, repeat the last.
+
+    The receding-horizon shift of both things a robot carries between steps: its plan
+    (``(H, 3)`` commands, the next warm start and the fallback) and a received prediction
+    (``(H + 1, 3)`` states, aligned to the step it is read at).
+
+    Returns:
+        A new ``(n, m)`` array ``[sequence[1], ..., sequence[n-1], sequence[n-1]]``.
+    """
+    sequence = np.asarray(sequence, dtype=np.float64)
+    if sequence.ndim != 2 or sequence.shape[0] < 1:
+        raise ValueError(f"sequence must have shape (n, m) with n >= 1, got {sequence.shape}")
+    return np.concatenate((sequence[1:], sequence[-1:]), axis=0)
 
 
 class MessageBus:
@@ -48,7 +59,8 @@ class MessageBus:
 
     A robot may only read what a robot it receives from (``adjacency[i, j] = 1``, or the
     reverse edge in ``"undirected"`` mode) has published; reading anything else is an error,
-    so the controllers cannot cheat on the topology. Later work adds delay and loss here.
+    so the controllers cannot cheat on the topology. Delivery is perfect: every message
+    arrives at once, none is lost.
 
     Args:
         formation: The topology.
@@ -82,7 +94,7 @@ class MessageBus:
             return None
         published, states = self._latest[sender]
         for _ in range(min(step - published, len(states) - 1)):
-            states = shift_states(states)
+            states = shift_horizon(states)
         return states
 
 
@@ -157,7 +169,7 @@ class RobotController:
             result, and ``"solved"``, ``"shifted"`` (previous plan, shifted) or ``"stopped"``.
         """
         H = self.config.horizon
-        warm = np.zeros((H, 3)) if self.plan is None else shift_warm_start(self.plan)
+        warm = np.zeros((H, 3)) if self.plan is None else shift_horizon(self.plan)
         try:
             result = self.solver(problem, self.config, warm)
         except (ValueError, ArithmeticError, RuntimeError) as exc:
@@ -166,7 +178,7 @@ class RobotController:
             self.plan, self.plan_age = np.asarray(result.x, dtype=float), 0
             return self.plan, result, "solved"
         if self.plan is not None and self.plan_age + 1 < H:
-            self.plan, self.plan_age = shift_warm_start(self.plan), self.plan_age + 1
+            self.plan, self.plan_age = shift_horizon(self.plan), self.plan_age + 1
             return self.plan, result, "shifted"
         # No plan left: stand still, and keep stopping until a solve succeeds again.
         self.plan, self.plan_age = None, 0

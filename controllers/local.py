@@ -137,7 +137,8 @@ def solve_local(
         problem: The local problem (its ``config`` supplies the cost parameters).
         config: Solver settings (``solver``, ``hessian``, iterations, tolerances, bounds);
             defaults to ``problem.config``.
-        warm_start: ``(H, 3)`` initial commands, e.g. ``shift_warm_start(previous.x)``;
+        warm_start: ``(H, 3)`` initial commands, e.g. the previous solution shifted by
+            :func:`controllers.dmpc.shift_horizon`;
             zeros when omitted. Clipped into the bounds; a non-finite one gives an
             ``"error"`` result (``success`` False) rather than an exception.
 

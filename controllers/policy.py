@@ -1,5 +1,8 @@
 """The DMPC as a policy for the env: ``DMPCPolicy.from_env(env).act(observations, infos)``.
 
+It follows vform's one policy protocol, ``reset()`` and ``act(observations, infos) ->
+actions`` (:class:`vform_eval.rollout.Policy`), which is what the evaluation drives.
+
 The policy reads only ``infos`` (measured poses, local obstacle cells, the leader's
 reference): everything a robot would know on real hardware, nothing sliced from observation
 vectors. Malformed ``infos`` are refused with a ``ValueError`` naming the agent before any
@@ -89,7 +92,7 @@ class DMPCPolicy:
         self.last_report = None
 
     def act(self, observations: dict, infos: dict) -> dict[str, np.ndarray]:
-        """Commands for every agent, from their ``infos``.
+        """Commands for every agent, from their ``infos`` (``observations`` are not read).
 
         Raises:
             ValueError: Naming the agent and the entry when ``infos`` lack an agent, name one
@@ -103,7 +106,3 @@ class DMPCPolicy:
         self.last_report = report
         self.stats.record(report)
         return {a: report.commands[i].astype(np.float32) for i, a in enumerate(self.agents)}
-
-    def predict(self, observations: dict, infos: dict) -> tuple[dict[str, np.ndarray], None]:
-        """SB3-style ``(actions, state)``: what the shared evaluation code calls."""
-        return self.act(observations, infos), None

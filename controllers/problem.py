@@ -10,8 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from controllers.config import DMPCConfig
+from vform_model.geometry import offset_point
 
 __all__ = ["LocalProblem", "select_obstacles"]
 
@@ -26,7 +28,8 @@ class LocalProblem:
         z0: ``(3,)`` measured pose.
         anchor: ``(H+1, 3)`` predicted states of the robot's (virtual) leader for
             ``h = 0..H``; for the physical leader its reference trajectory samples.
-        offset: ``(2,)`` desired position in the anchor's body frame (zeros for the leader).
+        offset: ``(2,)`` desired position in the anchor's body frame (zeros for the leader);
+            :attr:`target` composes it with every anchor pose.
         track: Whether the formation term is active (False: paper-literal second layer).
         neighbours: ``(K, H+1, 3)`` predicted states of the consensus neighbours (K >= 0).
         neighbour_distance: ``(K,)`` desired distances ``d_ref,ij`` [map units].
@@ -94,10 +97,9 @@ class LocalProblem:
                 f"max_obstacles={self.config.max_obstacles}; use select_obstacles()"
             )
         object.__setattr__(self, "track", bool(self.track))
-        a, (ox, oy) = self.anchor, self.offset
-        c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
-        target = np.stack((a[:, 0] + c * ox - s * oy, a[:, 1] + s * ox + c * oy, a[:, 2]), 1)
-        object.__setattr__(self, "_target", np.ascontiguousarray(target))
+        target = np.empty((H + 1, 3))
+        _slot_targets(self.anchor, self.offset, target)
+        object.__setattr__(self, "_target", target)
 
     @property
     def target(self) -> np.ndarray:
@@ -116,6 +118,16 @@ class LocalProblem:
             self.others,
             self.config._packed_parameters,
         )
+
+
+@njit(cache=True)
+def _slot_targets(anchor, offset, out):
+    """``out[h] = (anchor[h] composed with offset, anchor heading)`` for every stage ``h``."""
+    # Compiled: one call per problem costs less than numpy's temporaries for six rows.
+    for h in range(anchor.shape[0]):
+        x, y, theta = anchor[h, 0], anchor[h, 1], anchor[h, 2]
+        out[h, 0], out[h, 1] = offset_point(x, y, theta, offset[0], offset[1])
+        out[h, 2] = theta
 
 
 def select_obstacles(cells: np.ndarray, position: np.ndarray, config: DMPCConfig) -> np.ndarray:

@@ -23,8 +23,8 @@ calls the objective itself; it *asks* for evaluations::
 Why not pass a jitted objective as an argument? That works and is fast inside jitted code,
 but numba cannot cache a function that receives a dispatcher, so every process would pay
 the compile again; calling it from Python also costs ~14 us of argument boxing per solve.
-With reverse communication every piece is ``cache=True`` and a caller (like
-``controllers.cost``) writes the five-line loop above in its own jitted function.
+With reverse communication every piece is ``cache=True`` and a caller writes the loop above
+in its own jitted function (``controllers.local._solve_sqp`` does, with the cost kernel).
 :func:`minimize_box` runs the same loop in Python for arbitrary callables.
 """
 
@@ -51,7 +51,6 @@ __all__ = [
     "STATUS_NAMES",
     "SolveResult",
     "minimize_box",
-    "shift_warm_start",
     "sqp_continue",
     "sqp_start",
     "sqp_summary",
@@ -98,7 +97,7 @@ class SolveResult:
 
     Attributes:
         x: The solution, in the shape of the initial guess; always within the bounds.
-        cost: Objective value at ``x`` (``controllers.cost.solve_local`` reports the paper's
+        cost: Objective value at ``x`` (``controllers.local.solve_local`` reports the paper's
             cost there, not the solver's smoothed merit).
         iterations: SQP iterations taken (accepted steps for ``"sqp"``; SciPy's ``nit``).
         status: ``"converged"`` (projected gradient within tolerance), ``"step_tolerance"``,
@@ -114,21 +113,6 @@ class SolveResult:
     status: str
     time_s: float
     success: bool
-
-
-def shift_warm_start(V_prev: np.ndarray) -> np.ndarray:
-    """Receding-horizon warm start: drop the applied command, repeat the last one.
-
-    Args:
-        V_prev: ``(H, m)`` previous optimal command sequence.
-
-    Returns:
-        ``(H, m)`` new array ``[V_prev[1], ..., V_prev[H-1], V_prev[H-1]]``.
-    """
-    V_prev = np.asarray(V_prev, dtype=np.float64)
-    if V_prev.ndim != 2 or V_prev.shape[0] < 1:
-        raise ValueError(f"V_prev must have shape (H, m) with H >= 1, got {V_prev.shape}")
-    return np.concatenate((V_prev[1:], V_prev[-1:]), axis=0)
 
 
 # --------------------------------------------------------------------------- compiled core

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from controllers.config import PARAM_NAMES, DMPCConfig
 from vform_cli.main import main
-from vform_eval import run_folder
+from vform_eval import policies, run_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_FILES = {
@@ -444,3 +445,84 @@ def test_set_passes_env_options(tmp_path, capsys):
     assert json.loads((cmp / "comparison.json").read_text())["env_overrides"] == {
         "obs_obstacles": 4
     }
+
+
+def _spy_on_dmpc_configs(monkeypatch) -> list:
+    """Records the DMPCConfig of every DMPC policy built (then builds it as usual)."""
+    configs = []
+    real = policies.DMPCPolicy.from_env
+
+    def spy(env, config, *args, **kwargs):
+        configs.append(config)
+        return real(env, config, *args, **kwargs)
+
+    monkeypatch.setattr(policies.DMPCPolicy, "from_env", spy)
+    return configs
+
+
+def test_dmpc_options_reach_the_controller_and_are_recorded(tmp_path, monkeypatch, short_run):
+    configs = _spy_on_dmpc_configs(monkeypatch)
+    out = tmp_path / "literal"
+    argv = ["run", "--scenario", "open", "--steps", "3", "--quiet", "--out", str(out)]
+    assert main([*argv, "--dmpc", "separation_weight=0", "--dmpc", "terminal_weight=[1,2,3]"]) == 0
+    (config,) = configs
+    # The paper's exact cost: no robot-robot term; every other field keeps its default.
+    assert config.separation_weight == 0 and config.terminal_weight == (1.0, 2.0, 3.0)
+    assert config.cost_parameters()[PARAM_NAMES.index("separation_weight")] == 0.0
+    assert config.replace(separation_weight=8.0, terminal_weight=(20.0, 20.0, 2.0)) == DMPCConfig()
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["solver"] == "sqp"
+    assert meta["dmpc"] == {"separation_weight": 0, "terminal_weight": [1.0, 2.0, 3.0]}
+    # Without --dmpc the run folder's meta.json is what it always was.
+    assert "dmpc" not in json.loads((short_run / "meta.json").read_text())
+
+
+def test_dmpc_solver_names_the_backend_when_solver_is_not_given(tmp_path, monkeypatch):
+    configs = _spy_on_dmpc_configs(monkeypatch)
+    out = tmp_path / "slsqp"
+    argv = ["run", "--scenario", "open", "--steps", "2", "--quiet", "--out", str(out)]
+    assert main([*argv, "--dmpc", "solver=slsqp"]) == 0
+    assert configs[0].solver == "slsqp"
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["solver"] == "slsqp" and "dmpc" not in meta  # the backend has its own key
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--dmpc", "separaton_weight=0"], "unknown DMPCConfig key(s) ['separaton_weight']"),
+        (["--dmpc", "separation_weight=-1"], "separation_weight must be"),
+        (["--dmpc", "horizon=two"], "horizon must be"),
+        (["--dmpc", "hessian=newton"], "hessian must be"),
+        (["--dmpc", "horizon=3", "--dmpc", "horizon=4"], "--dmpc horizon given more than once"),
+        (["--dmpc", "solver=slsqp", "--solver", "sqp"], "the solver is given twice"),
+        (["--dmpc", "solver=ipopt"], "unknown solver 'ipopt'"),
+        (["--policy", "pf", "--dmpc", "horizon=3"], "--dmpc horizon: --dmpc sets options"),
+    ],
+)
+def test_bad_dmpc_options_are_one_line_before_the_episode(tmp_path, capsys, extra, message):
+    out = tmp_path / "run"
+    _fails(["run", "--scenario", "open", "--quiet", "--out", str(out), *extra], capsys, message)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_compare_takes_dmpc_options(tmp_path, capsys, monkeypatch):
+    configs = _spy_on_dmpc_configs(monkeypatch)
+    cmp = tmp_path / "cmp"
+    argv = ["compare", "--suite", "smoke", "--max-steps", "2", "--no-plots", "--quiet"]
+    assert main([*argv, "--policies", "dmpc,pf", "--dmpc", "separation_weight=0",
+                 "--out", str(cmp)]) == 0  # fmt: skip
+    assert configs and all(c.separation_weight == 0 for c in configs)
+    saved = json.loads((cmp / "comparison.json").read_text())
+    assert DMPCConfig.from_dict(saved["dmpc"]) == DMPCConfig(separation_weight=0)
+    _fails(
+        [*argv, "--policies", "pf,random", "--dmpc", "horizon=3", "--out", str(tmp_path / "x")],
+        capsys,
+        "--dmpc sets options of the dmpc policy",
+    )
+    _fails(
+        [*argv, "--policies", "dmpc", "--dmpc", "horizon=0", "--out", str(tmp_path / "y")],
+        capsys,
+        "horizon must be",
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cmp"]

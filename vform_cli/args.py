@@ -7,8 +7,22 @@ import ast
 
 from controllers.config import SOLVERS
 from vform_cli.errors import UsageError
+from vform_eval.policies import dmpc_config
 
-__all__ = ["add_env_overrides", "add_solver", "cap", "check_solver", "count", "key_value"]
+__all__ = [
+    "DEFAULT_SOLVER",
+    "add_dmpc",
+    "add_env_overrides",
+    "add_solver",
+    "cap",
+    "check_solver",
+    "count",
+    "dmpc_options",
+    "key_value",
+    "unique_pairs",
+]
+
+DEFAULT_SOLVER = "sqp"
 
 
 def count(text: str) -> int:
@@ -53,12 +67,70 @@ def add_env_overrides(parser: argparse.ArgumentParser, help_text: str) -> None:
     )
 
 
+def unique_pairs(flag: str, pairs: list[tuple[str, object]]) -> dict[str, object]:
+    """The ``KEY=VALUE`` pairs of a repeatable ``flag`` as a dict; a key given twice is a
+    one-line :class:`UsageError` (which of the two was meant cannot be guessed)."""
+    keys = [key for key, _ in pairs]
+    twice = sorted({key for key in keys if keys.count(key) > 1})
+    if twice:
+        raise UsageError(f"{flag} {', '.join(twice)} given more than once")
+    return dict(pairs)
+
+
 def add_solver(parser: argparse.ArgumentParser) -> None:
-    """``--solver``: the DMPC backend."""
-    parser.add_argument("--solver", default="sqp", help="DMPC backend: " + ", ".join(SOLVERS))
+    """``--solver``: the DMPC backend (``None`` when not given, so that ``--dmpc solver=``
+    can name it instead; :func:`dmpc_options` resolves the two)."""
+    parser.add_argument(
+        "--solver",
+        default=None,
+        help=f"DMPC backend: {', '.join(SOLVERS)} (default {DEFAULT_SOLVER})",
+    )
 
 
-def check_solver(name: str) -> None:
+def add_dmpc(parser: argparse.ArgumentParser) -> None:
+    """``--dmpc KEY=VALUE`` (repeatable) into ``args.dmpc``: DMPCConfig fields."""
+    parser.add_argument(
+        "--dmpc",
+        type=key_value,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="DMPC option (controllers.DMPCConfig field), repeatable, e.g. --dmpc "
+        "separation_weight=0 for the paper's exact cost; checked before the episode",
+    )
+
+
+def dmpc_options(args: argparse.Namespace, uses_dmpc: bool) -> tuple[str, dict[str, object]]:
+    """``(solver, fields)``: the DMPC backend (``--solver``, else ``--dmpc solver=``, else
+    :data:`DEFAULT_SOLVER`) and the other ``--dmpc`` fields with their values as the config
+    holds them, all checked as one :class:`controllers.DMPCConfig`
+    (:func:`vform_eval.policies.dmpc_config`) before any episode. ``uses_dmpc``: whether
+    the command runs the ``dmpc`` policy at all.
+
+    Raises:
+        UsageError: An unknown backend, a ``--dmpc`` key given twice, an unknown key or a
+            bad value (naming it), a ``--dmpc solver=`` that differs from ``--solver``, or
+            ``--dmpc`` for a command that runs no DMPC.
+    """
+    fields = unique_pairs("--dmpc", args.dmpc)
+    if fields and not uses_dmpc:
+        raise UsageError(
+            f"--dmpc {', '.join(fields)}: --dmpc sets options of the dmpc policy, "
+            "which this command does not run"
+        )
+    solver = args.solver
+    if solver is None:
+        solver = fields.get("solver", DEFAULT_SOLVER)
+    check_solver(solver)
+    try:
+        resolved = dmpc_config(solver, fields).to_dict()
+    except ValueError as exc:
+        raise UsageError(f"--dmpc: {exc}") from None
+    # As the config holds them (three weights as a tuple of floats), ready to record.
+    return solver, {key: resolved[key] for key in fields if key != "solver"}
+
+
+def check_solver(name: object) -> None:
     """Raises a one-line :class:`UsageError` for an unknown DMPC backend."""
     if name not in SOLVERS:
         raise UsageError(f"unknown solver {name!r}; choose from {', '.join(SOLVERS)}")

@@ -1,6 +1,7 @@
 """``vform compare``: every policy on the same frozen suite, scored by the same code.
 
 vform compare --suite smoke --policies dmpc,pf,random --out /tmp/cmp
+vform compare --suite smoke --policies dmpc,pf --dmpc separation_weight=0 --out /tmp/cmp_literal
 vform compare --suite standard --policies dmpc,ppo:/tmp/ppo/model.zip,pf,random \
     --episodes 3 --max-steps 600 --out /tmp/cmp_standard
 """
@@ -13,11 +14,11 @@ import shlex
 import sys
 from pathlib import Path
 
-from vform_cli.args import add_env_overrides, add_solver, check_solver, count
+from vform_cli.args import add_dmpc, add_env_overrides, add_solver, count, dmpc_options
 from vform_cli.errors import UsageError
 from vform_env import suites
 from vform_eval.compare import compare
-from vform_eval.policies import POLICY_NAMES
+from vform_eval.policies import POLICY_NAMES, PolicySpec
 
 
 def add_parser(commands) -> None:
@@ -37,6 +38,7 @@ def add_parser(commands) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--max-steps", type=count, default=None, help="cap on episode length")
     add_solver(parser)
+    add_dmpc(parser)
     add_env_overrides(
         parser,
         "env option for every episode (e.g. the ones a model was trained with)",
@@ -57,8 +59,9 @@ def run(args: argparse.Namespace) -> int:
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not policies:
         raise UsageError("--policies is empty")
-    check_solver(args.solver)
-    result = _compare(args, policies)
+    kinds = {PolicySpec.parse(p).kind for p in policies}
+    solver, dmpc = dmpc_options(args, uses_dmpc="dmpc" in kinds)
+    result = _compare(args, policies, solver, dmpc)
     summary = {
         p: {
             key: result["aggregates"][p][key]["mean"]
@@ -70,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _compare(args: argparse.Namespace, policies: list[str]) -> dict:
+def _compare(args: argparse.Namespace, policies: list[str], solver: str, dmpc: dict) -> dict:
     return compare(
         args.suite,
         policies,
@@ -78,7 +81,8 @@ def _compare(args: argparse.Namespace, policies: list[str]) -> dict:
         out=args.out,
         max_steps=args.max_steps,
         overrides=dict(args.overrides),
-        solver=args.solver,
+        solver=solver,
+        dmpc=dmpc,
         command=shlex.join(["vform", *sys.argv[1:]]),
         plots=not args.no_plots,
         progress=not args.quiet,

@@ -1,6 +1,7 @@
 """``vform run``: one episode of a policy on a scenario, written as a run folder.
 
 vform run --scenario paper --policy dmpc --out runs/paper
+vform run --scenario paper --dmpc separation_weight=0 --out runs/paper_literal
 vform run --map my_map.png --start 5,5 --goal 90,40 --policy dmpc --out runs/mine
 """
 
@@ -11,10 +12,10 @@ import json
 from pathlib import Path
 
 import vform_env
-from vform_cli.args import add_env_overrides, add_solver, check_solver
+from vform_cli.args import add_dmpc, add_env_overrides, add_solver, dmpc_options
 from vform_cli.errors import UsageError
 from vform_env import scenarios
-from vform_eval.policies import POLICY_NAMES, make_policy
+from vform_eval.policies import POLICY_NAMES, PolicySpec, make_policy
 from vform_eval.rollout import record_episode
 from vform_eval.run_folder import save_run
 from vform_eval.safe_output import check_output_folder
@@ -41,6 +42,7 @@ def add_parser(commands) -> None:
     parser.add_argument("--seed", type=int, default=0, help="scenario and noise seed")
     parser.add_argument("--robots", type=int, default=None, help="number of robots N")
     add_solver(parser)
+    add_dmpc(parser)
     parser.add_argument(
         "--noise",
         action=argparse.BooleanOptionalAction,
@@ -97,7 +99,6 @@ def formation_spec(overrides: dict) -> FormationSpec:
 
 
 def build_env(args: argparse.Namespace):
-    check_solver(args.solver)
     overrides = env_overrides(args)
     formation = formation_spec(overrides)
     if args.map is not None:
@@ -116,15 +117,19 @@ def build_env(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    # Before the episode: a refused or unwritable --out must not cost a whole run.
+    # Before the episode: a refused or unwritable --out, a bad policy or DMPC option must
+    # not cost a whole run.
     check_output_folder(args.out, args.overwrite)
+    spec = PolicySpec.parse(args.policy)
+    solver, dmpc = dmpc_options(args, uses_dmpc=spec.kind == "dmpc")
     env = build_env(args)
     policy = make_policy(
-        args.policy,
+        spec,
         env,
-        solver=args.solver,
+        solver=solver,
         seed=args.seed,
         allow_mismatch=args.allow_mismatch,
+        dmpc=dmpc,
     )
     record = record_episode(
         env,
@@ -133,9 +138,10 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         description=f"{args.policy} on {env.scenario.name}",
     )
-    record.meta.update(
-        {"policy": args.policy, "solver": args.solver if args.policy == "dmpc" else None}
-    )
+    record.meta.update({"policy": args.policy, "solver": solver if spec.kind == "dmpc" else None})
+    if dmpc:
+        # Only the fields given, and only then: a default run's meta.json stays as it was.
+        record.meta["dmpc"] = dmpc
     metrics = save_run(record, args.out, video=args.video, overwrite=args.overwrite)
     summary = {
         "out": str(args.out),

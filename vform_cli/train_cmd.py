@@ -14,8 +14,9 @@ import shlex
 import sys
 from pathlib import Path
 
-from vform_cli.args import add_env_overrides, cap, count, key_value
+from vform_cli.args import add_env_overrides, cap, count, key_value, unique_pairs
 from vform_cli.errors import UsageError
+from vform_eval.policies import TRAINED_KINDS
 
 VEC_CHOICES = ("auto", "subproc", "inproc")
 
@@ -28,7 +29,7 @@ def add_parser(commands) -> None:
         "DIR/train.json, TensorBoard logs in DIR/tb and checkpoints in DIR/checkpoints. "
         "Timesteps count robot transitions (an env step of N robots counts N).",
     )
-    parser.add_argument("--algo", required=True, choices=("ppo", "sac"))
+    parser.add_argument("--algo", required=True, choices=TRAINED_KINDS)
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--scenario", help="train on one scenario (built with --seed)")
     source.add_argument("--suite", help="cycle training episodes over a suite's scenarios")
@@ -90,12 +91,8 @@ def run(args: argparse.Namespace) -> int:
     # SB3 and torch load only when a training actually starts: `vform --help` stays fast.
     from baselines.train import train
 
-    for flag, pairs in (("--set", args.overrides), ("--hp", args.hp)):
-        keys = [key for key, _ in pairs]
-        twice = sorted({key for key in keys if keys.count(key) > 1})
-        if twice:
-            raise UsageError(f"{flag} {', '.join(twice)} given more than once")
-    overrides, hyperparameters = dict(args.overrides), dict(args.hp)
+    overrides = unique_pairs("--set", args.overrides)
+    hyperparameters = unique_pairs("--hp", args.hp)
     if "max_steps" in overrides:
         raise UsageError("give the episode cap as --max-steps, not --set max_steps=...")
     if args.resume is not None and not args.resume.is_file():

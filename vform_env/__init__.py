@@ -1,20 +1,21 @@
 """vform_env: a PettingZoo environment of omnidirectional robots flying a V among grid obstacles.
 
-``parallel_env(scenario=..., **overrides)`` is the parallel API, ``env(...)`` the AEC form.
-See :mod:`vform_env.env` for spaces, observations, rewards and arguments.
+``parallel_env(scenario=..., **overrides)`` is the parallel API, ``env(...)`` the AEC form
+(in PettingZoo's ``OrderEnforcingWrapper``) and ``raw_env(...)`` the AEC form without
+wrappers: those of :mod:`vform_env.vform_v0`, the current version, which
+``from vform_env import vform_v0`` names explicitly. See :mod:`vform_env.env` for spaces,
+observations, rewards, arguments and the version history.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
-from pettingzoo.utils.conversions import parallel_to_aec
-
+from vform_env import vform_v0
 from vform_env.config import EnvConfig
 from vform_env.env import VFormationEnv
 from vform_env.gridmap import GridMap, MapFormatError
 from vform_env.scenario import Scenario
 from vform_env.trajectory import ReferenceTrajectory
+from vform_env.vform_v0 import env, parallel_env, raw_env
 from vform_model.formation import Formation, FormationSpec
 
 __all__ = [
@@ -28,16 +29,6 @@ __all__ = [
     "VFormationEnv",
     "env",
     "parallel_env",
+    "raw_env",
+    "vform_v0",
 ]
-
-
-def parallel_env(
-    scenario: str | Scenario = "paper", render_mode: str | None = None, **overrides: Any
-) -> VFormationEnv:
-    """The parallel env (see :mod:`vform_env.env`)."""
-    return VFormationEnv(scenario, render_mode=render_mode, **overrides)
-
-
-def env(scenario: str | Scenario = "paper", render_mode: str | None = None, **overrides: Any):
-    """The AEC form of :func:`parallel_env`."""
-    return parallel_to_aec(parallel_env(scenario, render_mode=render_mode, **overrides))

@@ -21,7 +21,7 @@ __all__ = ["action_matrix"]
 # Array dtypes taken without a per-agent look: floats up to float64 and every integer type
 # (a float128 could overflow the cast to float64; bool, complex, object and strings are
 # refused by the per-agent check).
-_PLAIN_ACTION_CHARS = frozenset("efdbhilqpBHILQP")
+_UNCHECKED_DTYPE_CHARS = frozenset("efdbhilqpBHILQP")
 
 
 def action_matrix(
@@ -53,7 +53,7 @@ def action_matrix(
     values = [actions[a] for a in agents]
     for value in values:
         if type(value) is np.ndarray:  # checked inline: this loop runs every step
-            if value.dtype.char not in _PLAIN_ACTION_CHARS:
+            if value.dtype.char not in _UNCHECKED_DTYPE_CHARS:
                 break
         elif not _plain_sequence(value):
             break

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from vform_model.formation import MAX_ROBOTS
+from vform_model.validation import check_keys, is_int, is_real, require
 
 __all__ = [
     "MAX_DT",
@@ -133,25 +134,6 @@ class EnvConfig:
     barrier_outer: float = 4.0
 
     def __post_init__(self) -> None:
-        def check(name: str, ok: bool, requirement: str) -> None:
-            if not ok:
-                got = repr(getattr(self, name))
-                got = got if len(got) <= 60 else got[:57] + "..."  # a 400-digit int stays one line
-                raise ValueError(f"{name} must be {requirement}, got {got}")
-
-        def is_int(value: Any) -> bool:
-            return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
-
-        def is_real(value: Any) -> bool:
-            if isinstance(value, bool | np.bool_) or not isinstance(
-                value, int | float | np.integer | np.floating
-            ):
-                return False
-            try:
-                return math.isfinite(value)
-            except OverflowError:  # a Python int beyond float range
-                return False
-
         # leader_index's upper bound is num_robots - 1, checked by FormationSpec.
         optional_int = {
             "num_robots": (2, MAX_ROBOTS),
@@ -162,14 +144,16 @@ class EnvConfig:
             value = getattr(self, name)
             bounds = f">= {low}" if high == math.inf else f"in [{low}, {high}]"
             ok = value is None or (is_int(value) and low <= value <= high)
-            check(name, ok, f"None or an int {bounds}")
+            require(name, ok, f"None or an int {bounds}", value)
         for name in ("spacing", "half_angle_deg"):
             value = getattr(self, name)
-            check(name, value is None or (is_real(value) and value > 0), "None or > 0")
-        check(
+            require(name, value is None or (is_real(value) and value > 0), "None or > 0", value)
+        noise = self.noise
+        require(
             "noise",
-            self.noise is None or isinstance(self.noise, bool | np.bool_),
+            noise is None or isinstance(noise, bool | np.bool_),
             "None, True or False",
+            noise,
         )
         positive = (
             "sensing_radius",
@@ -184,7 +168,8 @@ class EnvConfig:
             "barrier_inner",
         )
         for name in positive:
-            check(name, is_real(getattr(self, name)) and getattr(self, name) > 0, "finite and > 0")
+            value = getattr(self, name)
+            require(name, is_real(value) and value > 0, "finite and > 0", value)
         non_negative = (
             "extra_time",
             "sigma_pos",
@@ -196,9 +181,8 @@ class EnvConfig:
             "collision",
         )
         for name in non_negative:
-            check(
-                name, is_real(getattr(self, name)) and getattr(self, name) >= 0, "finite and >= 0"
-            )
+            value = getattr(self, name)
+            require(name, is_real(value) and value >= 0, "finite and >= 0", value)
         bounded_int = {
             "physics_substeps": (1, MAX_PHYSICS_SUBSTEPS),
             "reference_horizon": (1, MAX_REFERENCE_HORIZON),
@@ -207,30 +191,36 @@ class EnvConfig:
         }
         for name, (low, high) in bounded_int.items():
             value = getattr(self, name)
-            check(name, is_int(value) and low <= value <= high, f"an int in [{low}, {high}]")
-        check("dt", MIN_DT <= self.dt <= MAX_DT, f"in [{MIN_DT}, {MAX_DT}] s")
-        check(
+            require(
+                name, is_int(value) and low <= value <= high, f"an int in [{low}, {high}]", value
+            )
+        require("dt", MIN_DT <= self.dt <= MAX_DT, f"in [{MIN_DT}, {MAX_DT}] s", self.dt)
+        require(
             "extra_time",
             self.extra_time <= MAX_STEPS * self.dt,
             f"<= MAX_STEPS * dt = {MAX_STEPS * self.dt:g} s (episodes are capped at {MAX_STEPS} "
             "steps)",
+            self.extra_time,
         )
-        check(
+        require(
             "barrier_outer",
             is_real(self.barrier_outer) and self.barrier_outer > self.barrier_inner,
             f"> barrier_inner ({self.barrier_inner})",
+            self.barrier_outer,
         )
         # Both are cut at local_radius: observations and the reward's barrier only see the
         # cells env.py finds within local_radius (``nearest_cells_into``), so anything larger
         # would be silently ignored.
         for name in ("obs_radius", "barrier_outer"):
-            check(
+            require(
                 name,
                 getattr(self, name) <= self.local_radius,
                 f"<= local_radius ({self.local_radius}): only cells within local_radius are "
                 "looked up (raise local_radius too)",
+                getattr(self, name),
             )
-        check("half_angle_deg", self.half_angle_deg is None or self.half_angle_deg <= 90, "<= 90")
+        angle = self.half_angle_deg
+        require("half_angle_deg", angle is None or angle <= 90, "<= 90", angle)
         # Tunnelling: pymunk finds contacts once per substep, so a disc that moves its radius
         # or more in one substep can step past a thin wall (the contact solver may then push
         # it out on the far side) or through another robot (two robots closing head-on
@@ -256,9 +246,5 @@ class EnvConfig:
     @classmethod
     def from_overrides(cls, overrides: dict[str, Any]) -> EnvConfig:
         """Builds a config from keyword overrides, rejecting unknown keys."""
-        unknown = sorted(set(overrides) - set(cls.field_names()))
-        if unknown:
-            raise ValueError(
-                f"unknown env option(s) {unknown}; valid options: {', '.join(cls.field_names())}"
-            )
+        check_keys("env option", cls.field_names(), overrides)
         return cls(**overrides)

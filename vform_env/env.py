@@ -1,9 +1,9 @@
 """V-formation of omnidirectional robots among grid obstacles — a PettingZoo parallel env.
 
-| Import             | ``import vform_env; env = vform_env.parallel_env()``              |
+| Import             | ``from vform_env import vform_v0; env = vform_v0.parallel_env()`` |
 |--------------------|--------------------------------------------------------------------|
 | Actions            | Continuous                                                         |
-| Parallel API       | Yes (``vform_env.env()`` is the AEC form)                          |
+| Parallel API       | Yes (``vform_v0.env()`` is the AEC form, ``raw_env()`` unwrapped)  |
 | Agents             | ``robot_0 ... robot_{N-1}`` (N = 5 by default, leader ``robot_2``) |
 | Action shape       | ``(3,)``                                                           |
 | Action values      | ``Box([-v_max, -v_max, -w_max], [v_max, v_max, w_max])``          |
@@ -74,11 +74,13 @@ Termination and truncation
 --------------------------
 Every agent terminates when the formation reaches the goal: the reference has ended, the
 leader is within ``goal_tolerance`` of the goal and every follower within ``slot_tolerance``
-of its target. Every agent is truncated after ``max_steps`` control steps.
+of its target, all on the true state (:func:`vform_model.rules.formation_at_goal`, the rule
+the metrics score runs by too). Every agent is truncated after ``max_steps`` control steps.
 
 Arguments
 ---------
-``parallel_env(scenario="paper", render_mode=None, **overrides)``: ``scenario`` is a
+``vform_v0.parallel_env(scenario="paper", render_mode=None, **overrides)`` (and ``env``,
+``raw_env``, which take the same arguments): ``scenario`` is a
 registry name (:func:`vform_env.scenarios.names`) or a :class:`vform_env.scenario.Scenario`;
 ``render_mode`` is ``None``, ``"rgb_array"`` or ``"human"`` (a pygame window); ``overrides``
 are :class:`vform_env.config.EnvConfig` fields (``num_robots``, ``max_steps``, ``noise``,
@@ -102,6 +104,15 @@ first renders.
 rebuild the env from its constructor arguments only, so the result has the same
 configuration but is un-reset; call ``reset()`` on it (the same seed replays the same
 episode). This is what vectorised envs that ship envs to worker processes rely on.
+
+Version history
+---------------
+* v0: the first version (spaces, observations, infos, rewards and termination as above,
+  pymunk physics); then, still v0 as valid inputs give the same results: actions checked
+  before anything moves (bad ones raise ``ValueError`` naming the agent, huge finite ones
+  are clipped and counted), ``copy.deepcopy`` branching an episode, and config limits
+  (``MAX_*`` / ``MIN_DT``, the tunnelling bound, ``obs_radius`` and ``barrier_outer`` at
+  most ``local_radius``: :mod:`vform_env.config`).
 """
 
 from __future__ import annotations
@@ -116,6 +127,7 @@ from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
 from vform_env.actions import action_matrix
+from vform_env.agents import AgentTopology, check_start_poses
 from vform_env.config import EnvConfig
 from vform_env.observation import fill_observations, nearby_robots
 from vform_env.render import Renderer
@@ -124,11 +136,12 @@ from vform_env.scenario import Scenario
 from vform_env.scenarios import get_scenario
 from vform_env.world import World
 from vform_model.formation import Formation, FormationSpec
+from vform_model.rules import formation_at_goal
 
 __all__ = ["VFormationEnv"]
 
 # Built at construction and never written after (frozen dataclasses, read-only arrays, and
-# the static infos that are only ever merged into fresh dicts): a deep copy shares them.
+# the topology's static infos, only ever merged into fresh dicts): a deep copy shares them.
 _SHARED_ATTRIBUTES = (
     "config",
     "formation_spec",
@@ -136,17 +149,10 @@ _SHARED_ATTRIBUTES = (
     "formation",
     "grid",
     "reference",
+    "topology",
     "_reference_table",
     "_reference_velocity_table",
-    "_static_infos",
 )
-
-
-def _read_only(array: np.ndarray) -> np.ndarray:
-    """A read-only copy: infos hand the same constant arrays out every step."""
-    out = np.array(array, dtype=float)
-    out.setflags(write=False)
-    return out
 
 
 class VFormationEnv(ParallelEnv, EzPickle):
@@ -201,8 +207,9 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self.agent_name_mapping = {name: i for i, name in enumerate(self.possible_agents)}
         self._agent_set = frozenset(self.possible_agents)
         self.start_poses = self.formation.slot_poses(self.reference.sample(0.0))
-        self._check_start()
-        self._build_topology()
+        check_start_poses(self.grid, self.start_poses, config.robot_radius)
+        self.topology = AgentTopology.from_formation(self.formation, self.possible_agents)
+        self.max_neighbours = self.topology.max_neighbours
 
         bound = np.array([config.v_max, config.v_max, config.w_max], dtype=np.float32)
         self._action_space = spaces.Box(-bound, bound, dtype=np.float32)
@@ -216,11 +223,10 @@ class VFormationEnv(ParallelEnv, EzPickle):
             [config.sigma_pos, config.sigma_pos, np.deg2rad(config.sigma_theta_deg)]
         )
         self._weights = np.array([getattr(config, name) for name in TERM_NAMES])
-        self._cells_per_robot = max(config.local_obstacles, config.obs_obstacles)
         self._obs_buffer = np.zeros((n, self.obs_size), dtype=np.float32)
         self._terms_buffer = np.zeros((n, len(TERM_NAMES)))
         self._nearby_index = np.zeros((n, n - 1), dtype=np.int64)
-        self._cells_buffer = np.zeros((n, self._cells_per_robot, 2))
+        self._cells_buffer = np.zeros((n, max(config.local_obstacles, config.obs_obstacles), 2))
         self._cells_count = np.zeros(n, dtype=np.int64)
         self._nearby_count = np.zeros(n, dtype=np.int64)
         # The env only ever asks for the reference at multiples of dt: tabulate it once, up
@@ -236,56 +242,6 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self.agents: list[str] = []
         self.world: World | None = None
         self._renderer = None
-
-    # -- construction helpers -----------------------------------------------------------
-    def _check_start(self) -> None:
-        grid, radius = self.grid, self.config.robot_radius
-        inside = grid.contains(self.start_poses[:, :2])
-        clearance = grid.clearance(self.start_poses[:, :2], radius)
-        for i, pose in enumerate(self.start_poses):
-            where = f"({pose[0]:.2f}, {pose[1]:.2f})"
-            if not inside[i]:
-                raise ValueError(f"robot_{i}: start position {where} is outside the map")
-            if clearance[i] <= 0:
-                raise ValueError(f"robot_{i}: start position {where} is inside an obstacle")
-        gaps = self.start_poses[:, None, :2] - self.start_poses[None, :, :2]
-        distance = np.hypot(gaps[..., 0], gaps[..., 1]) + np.eye(len(gaps)) * 1e9
-        if distance.min() <= 2 * radius:
-            i, j = np.unravel_index(np.argmin(distance), distance.shape)
-            raise ValueError(f"robot_{i} and robot_{j} overlap at the start (spacing too small)")
-
-    def _build_topology(self) -> None:
-        f = self.formation
-        n = f.num_robots
-        followers = np.flatnonzero(f.parent >= 0)
-        self._edges = np.column_stack((followers, f.parent[followers])).astype(np.int64)
-        self._edge_distance = np.array([f.reference_distance(i, j) for i, j in self._edges])
-        neighbours = [f.neighbours(i, "undirected") for i in range(n)]
-        self.max_neighbours = max(len(nb) for nb in neighbours)
-        self._neighbours = neighbours
-        self._neighbour_names = [tuple(self.possible_agents[j] for j in nb) for nb in neighbours]
-        slot_owner = np.full((n, self.max_neighbours), -1, dtype=np.int64)
-        for i, nb in enumerate(neighbours):
-            slot_owner[i, : len(nb)] = nb
-        self._slot_owner = slot_owner
-        self._slot_source = np.maximum(slot_owner, 0)
-        self._neighbour_counts = [len(nb) for nb in neighbours]
-        self._followers = followers
-        max_layer = max(1, int(f.layer.max()))
-        self._role = np.column_stack(
-            (np.arange(n) == f.leader, f.branch, f.layer / max_layer)
-        ).astype(np.float32)
-        self._parent_names = [None if p < 0 else self.possible_agents[p] for p in f.parent]
-        self._static_infos = [
-            {
-                "neighbours": self._neighbour_names[i],
-                "layer": int(f.layer[i]),
-                "parent": self._parent_names[i],
-                "offset": _read_only(f.relative_offset(i)),
-                "formation_offset": _read_only(f.offsets[i]),
-            }
-            for i in range(n)
-        ]
 
     # -- PettingZoo API -----------------------------------------------------------------
     def observation_space(self, agent: str) -> spaces.Box:
@@ -316,7 +272,7 @@ class VFormationEnv(ParallelEnv, EzPickle):
         )
         self.steps = 0
         self.time = 0.0
-        self._true = self.start_poses.copy()
+        self._true_poses = self.start_poses.copy()
         self._commands = np.zeros((n, 3))
         self.collisions_total = np.zeros(n, dtype=np.int64)
         self.clipped_total = np.zeros(n, dtype=np.int64)
@@ -331,8 +287,8 @@ class VFormationEnv(ParallelEnv, EzPickle):
         clipped = np.minimum(np.maximum(commands, self._action_low), self._action_high)
         was_clipped = (clipped != commands).any(axis=1)
         self.clipped_total += was_clipped
-        contacts = self.world.step(clipped, self._true[:, 2])
-        self._true = self.world.poses
+        contacts = self.world.step(clipped, self._true_poses[:, 2])
+        self._true_poses = self.world.poses
         self._commands = clipped
         self.steps += 1
         self.time = self.steps * self.config.dt
@@ -340,7 +296,7 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self.collisions_total += new
         observations, infos, terms = self._observe(new, was_clipped)
         reward = -(terms @ self._weights)
-        done = self._formation_at_goal()
+        done = self._at_goal()
         truncated = self.steps >= self.max_steps
         agents = self.agents
         rewards = dict(zip(agents, reward.tolist(), strict=True))
@@ -352,63 +308,97 @@ class VFormationEnv(ParallelEnv, EzPickle):
             self.render()
         return observations, rewards, terminations, truncations, infos
 
-    # -- observation, infos, reward terms -----------------------------------------------
+    # -- observations, reward terms, infos -----------------------------------------------
     def _measure(self) -> np.ndarray:
         if not self.noise:
-            return self._true.copy()
-        return self._true + self._rng.standard_normal(self._true.shape) * self._sigma
+            return self._true_poses.copy()
+        return self._true_poses + self._rng.standard_normal(self._true_poses.shape) * self._sigma
 
     def _observe(
         self, new_collisions: np.ndarray, was_clipped: np.ndarray
     ) -> tuple[dict, dict, np.ndarray]:
-        cfg, f = self.config, self.formation
-        true, measured = self._true, self._measure()
-        self._measured = measured
+        """Senses the state just reached (by a reset or a step): the targets, then from them
+        the observations, the reward terms and the infos."""
+        cfg = self.config
+        measured = self._measured = self._measure()
         k = min(self.steps, len(self._reference_table) - cfg.reference_horizon - 1)
         reference = self._reference_table[k : k + cfg.reference_horizon + 1]
         reference_velocity = self._reference_velocity_table[k : k + cfg.reference_horizon + 1]
-        self._targets = f.virtual_leader_targets(true, reference[0])
-        measured_targets = f.virtual_leader_targets(measured, reference[0])
+        self._targets = self.formation.virtual_leader_targets(self._true_poses, reference[0])
         cells, counts = self._cells_buffer, self._cells_count
         self.grid.nearest_cells_into(measured[:, :2], cfg.local_radius, cells, counts)
         cells = cells.copy()  # infos hand out views of it: each step gets its own
-        obs = self._obs_buffer
+        observations = self._observations(measured, reference[0], reference_velocity[0], cells)
+        terms = self._reward_terms(cells, new_collisions)
+        infos = self._infos(
+            measured, reference, reference_velocity, cells, terms, new_collisions, was_clipped
+        )
+        return observations, infos, terms
+
+    def _observations(
+        self,
+        measured: np.ndarray,
+        reference_pose: np.ndarray,
+        reference_velocity: np.ndarray,
+        cells: np.ndarray,
+    ) -> dict[str, np.ndarray]:
+        """Every agent's observation vector, from what it measures (targets included)."""
+        cfg, f, topology = self.config, self.formation, self.topology
         fill_observations(
             measured,
-            measured_targets,
+            f.virtual_leader_targets(measured, reference_pose),
             self._commands,
             f.leader,
             f.parent,
-            reference[0],
-            reference_velocity[0],
-            self._slot_owner,
+            reference_pose,
+            reference_velocity,
+            topology.slot_owner,
             cells,
-            counts,
+            self._cells_count,
             cfg.obs_obstacles,
             cfg.obs_radius,
-            self._role,
-            obs,
+            topology.role,
+            self._obs_buffer,
         )
-        # Cells are chosen around the measured position (what the robot knows) but the
-        # reward measures distances from the true one.
-        terms = self._terms_buffer
+        return dict(zip(self.possible_agents, self._obs_buffer.copy(), strict=True))
+
+    def _reward_terms(self, cells: np.ndarray, new_collisions: np.ndarray) -> np.ndarray:
+        """``(N, len(TERM_NAMES))`` the reward's terms, evaluated on the true state.
+
+        The cells are the ones found around the measured position (what the robot knows),
+        but their distances are measured from the true one.
+        """
+        cfg, topology = self.config, self.topology
         stage_terms(
-            true,
+            self._true_poses,
             self._targets,
-            self._edges,
-            self._edge_distance,
+            topology.edges,
+            topology.edge_distance,
             cells,
-            counts,
+            self._cells_count,
             self._commands,
             new_collisions,
             cfg.barrier_inner,
             cfg.barrier_outer,
-            terms,
+            self._terms_buffer,
         )
-        observations = dict(zip(self.possible_agents, obs.copy(), strict=True))
+        return self._terms_buffer
+
+    def _infos(
+        self,
+        measured: np.ndarray,
+        reference: np.ndarray,
+        reference_velocity: np.ndarray,
+        cells: np.ndarray,
+        terms: np.ndarray,
+        new_collisions: np.ndarray,
+        was_clipped: np.ndarray,
+    ) -> dict[str, dict]:
+        """Every agent's infos (the module docstring lists them)."""
+        cfg, topology = self.config, self.topology
         term_rows = terms.tolist()
-        local = np.minimum(counts, cfg.local_obstacles).tolist()
-        neighbour_poses = measured[self._slot_source]
+        local = np.minimum(self._cells_count, cfg.local_obstacles).tolist()
+        neighbour_poses = measured[topology.slot_source]
         collisions, totals = new_collisions.tolist(), self.collisions_total.tolist()
         clipped, clip_totals = was_clipped.tolist(), self.clipped_total.tolist()
         dynamic = {
@@ -423,10 +413,10 @@ class VFormationEnv(ParallelEnv, EzPickle):
         for i, (agent, count) in enumerate(zip(names, sensed.tolist(), strict=True)):
             near = order[i, :count]
             infos[agent] = {
-                **self._static_infos[i],
+                **topology.static_infos[i],
                 **dynamic,
                 "pose": measured[i],
-                "neighbour_poses": neighbour_poses[i, : self._neighbour_counts[i]],
+                "neighbour_poses": neighbour_poses[i, : topology.neighbour_counts[i]],
                 "obstacles": cells[i, : local[i]],
                 "nearby": tuple([names[j] for j in near.tolist()]),
                 "nearby_poses": measured[near],
@@ -436,24 +426,29 @@ class VFormationEnv(ParallelEnv, EzPickle):
                 "action_clipped": clipped[i],
                 "clipped_actions": clip_totals[i],
             }
-        return observations, infos, terms
+        return infos
 
-    def _formation_at_goal(self) -> bool:
-        cfg = self.config
-        if self.time < self.reference.duration:
-            return False
-        lead = self.formation.leader
-        goal = self.reference.poses[-1, :2]
-        if math.hypot(*(self._true[lead, :2] - goal)) > cfg.goal_tolerance:
-            return False
-        error = self._true[self._followers, :2] - self._targets[self._followers, :2]
-        return bool(np.all(np.hypot(error[:, 0], error[:, 1]) <= cfg.slot_tolerance))
+    def _at_goal(self) -> bool:
+        """The termination rule (:func:`vform_model.rules.formation_at_goal`) now."""
+        cfg, reference = self.config, self.reference
+        return bool(
+            formation_at_goal(
+                self._true_poses,
+                self._targets,
+                self.time,
+                self.formation.leader,
+                reference.poses[-1, :2],
+                reference.duration,
+                cfg.goal_tolerance,
+                cfg.slot_tolerance,
+            )
+        )
 
     # -- true state for metrics -------------------------------------------------------------
     @property
     def true_poses(self) -> np.ndarray:
         """``(N, 3)`` true poses now (a copy)."""
-        return self._true.copy()
+        return self._true_poses.copy()
 
     @property
     def measured_poses(self) -> np.ndarray:
@@ -472,7 +467,7 @@ class VFormationEnv(ParallelEnv, EzPickle):
 
     def state(self) -> np.ndarray:
         """Global state: true poses then targets, flattened, float32."""
-        return np.concatenate((self._true.ravel(), self._targets.ravel())).astype(np.float32)
+        return np.concatenate((self._true_poses.ravel(), self._targets.ravel())).astype(np.float32)
 
     # -- rendering ------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:
@@ -480,7 +475,7 @@ class VFormationEnv(ParallelEnv, EzPickle):
             return None
         if self._renderer is None:
             self._renderer = Renderer(self.grid, self.reference.poses[:, :2])
-        frame = self._renderer.frame(self._true, self._targets, self.config.robot_radius)
+        frame = self._renderer.frame(self._true_poses, self._targets, self.config.robot_radius)
         if self.render_mode == "human":
             self._renderer.show(frame, self.metadata["render_fps"])
             return None

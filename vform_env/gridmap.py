@@ -31,11 +31,11 @@ from vform_env.mapfiles import (
     ROS_MODES,
     MapFormatError,
     check_file,
-    is_real,
     read_npy,
     read_pixels,
     ros_meta,
 )
+from vform_model.validation import is_real, require, shown
 
 __all__ = ["MAX_MAP_CELLS", "MAX_YAML_BYTES", "ROS_MODES", "GridMap", "MapFormatError"]
 
@@ -125,11 +125,13 @@ class GridMap:
             grid = grid.astype(bool)
         grid = np.array(grid, dtype=bool, copy=True)
         grid.setflags(write=False)
-        if not is_real(self.resolution) or self.resolution <= 0:
-            raise ValueError(f"resolution must be a positive number, got {self.resolution!r}")
+        resolution = self.resolution
+        require(
+            "resolution", is_real(resolution) and resolution > 0, "a positive number", resolution
+        )
         origin = tuple(self.origin) if np.ndim(self.origin) == 1 else ()
-        if len(origin) != 2 or not all(is_real(v) for v in origin):
-            raise ValueError(f"origin must be two finite numbers, got {self.origin!r}")
+        two_numbers = len(origin) == 2 and all(is_real(v) for v in origin)
+        require("origin", two_numbers, "two finite numbers", self.origin)
         origin = (float(origin[0]), float(origin[1]))
         far = (
             origin[0] + grid.shape[1] * self.resolution,
@@ -333,7 +335,7 @@ class GridMap:
         path = check_file(path)
         if not is_real(occupied_below) or not 0 <= occupied_below <= 1:
             raise MapFormatError(
-                f"{path}: occupied_below must be in [0, 1], got {occupied_below!r}"
+                f"{path}: occupied_below must be in [0, 1], got {shown(occupied_below)}"
             )
         total, _, _ = read_pixels(path, ros=False)
         # A lookup table keeps the test exactly ``v / 255 < occupied_below`` without a float

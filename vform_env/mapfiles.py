@@ -20,6 +20,8 @@ import yaml
 from numpy.lib import format as npy_format
 from PIL import Image
 
+from vform_model.validation import is_real, shown
+
 __all__ = [
     "MAX_MAP_CELLS",
     "MAX_YAML_BYTES",
@@ -27,7 +29,6 @@ __all__ = [
     "MapFormatError",
     "check_cells",
     "check_file",
-    "is_real",
     "read_npy",
     "read_pixels",
     "ros_meta",
@@ -68,16 +69,6 @@ _ROS_RULES = (  # (field, check, requirement), in the order they are checked
 
 class MapFormatError(ValueError):
     """A map file is missing, unreadable, or not an occupancy grid."""
-
-
-def is_real(value: Any) -> bool:
-    """A finite int or float (``bool`` excluded: ``resolution: true`` is a typo, not 1)."""
-    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.number):
-        return False
-    try:
-        return math.isfinite(value)
-    except (OverflowError, TypeError):  # an int beyond float range; a complex number
-        return False
 
 
 def one_line(text: object, limit: int = 200) -> str:
@@ -206,8 +197,7 @@ def ros_meta(path: Path) -> dict[str, Any]:
     meta = {**_ROS_DEFAULTS, **meta}
     for key, ok, requirement in _ROS_RULES:
         if not ok(meta[key]):
-            got = one_line(repr(meta[key]), 60)
-            raise MapFormatError(f"{path}: {key} must be {requirement}, got {got}")
+            raise MapFormatError(f"{path}: {key} must be {requirement}, got {shown(meta[key])}")
     if meta["origin"][2] != 0:
         raise MapFormatError(
             f"{path}: rotated maps (origin yaw {meta['origin'][2]}) are not supported"

@@ -1,8 +1,9 @@
-"""The observation vector and the targets, computed in one compiled pass per step.
+"""The observation vector, filled in one compiled pass per step, and the nearby-robot search.
 
-The layout is documented in :mod:`vform_env.env`; this module only fills it. It is compiled
-with numba because a step of the env must cost microseconds, and at this size numpy's
-per-call overhead, not arithmetic, would dominate.
+The layout is documented in :mod:`vform_env.env`; this module only fills it, from targets
+the env computes with :meth:`vform_model.formation.Formation.virtual_leader_targets`. It is
+compiled with numba because a step of the env must cost microseconds, and at this size
+numpy's per-call overhead, not arithmetic, would dominate.
 """
 
 from __future__ import annotations
@@ -10,12 +11,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from vform_model.geometry import wrap_to_pi
+
 __all__ = ["fill_observations", "nearby_robots"]
-
-
-@numba.njit(cache=True, inline="always")
-def _wrap(angle: float) -> float:
-    return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
 
 @numba.njit(cache=True)
@@ -65,7 +63,7 @@ def fill_observations(
         dx, dy = targets[i, 0] - x, targets[i, 1] - y
         out[i, 3] = c * dx + s * dy
         out[i, 4] = -s * dx + c * dy
-        out[i, 5] = _wrap(targets[i, 2] - theta)
+        out[i, 5] = wrap_to_pi(targets[i, 2] - theta)
         # The target's motion in the world frame, then in this robot's body frame.
         p = parent[i]
         if p < 0:
@@ -89,7 +87,7 @@ def fill_observations(
             base = 9 + 4 * k
             out[i, base] = c * dx + s * dy
             out[i, base + 1] = -s * dx + c * dy
-            out[i, base + 2] = _wrap(measured[j, 2] - theta)
+            out[i, base + 2] = wrap_to_pi(measured[j, 2] - theta)
             out[i, base + 3] = 1.0
         start = 9 + 4 * m
         for k in range(min(obs_obstacles, cell_count[i])):

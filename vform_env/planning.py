@@ -9,7 +9,9 @@ Pure module: numpy, scipy and numba only. The pipeline is
    smoothness + obstacle functional) without losing the clearance the A* path had,
 4. :func:`plan_reference` hands the smooth path to
    :func:`vform_env.trajectory.time_parameterize`, which limits speed by curvature, yaw rate
-   and the outermost follower's speed.
+   and the outermost follower's speed. The scenarios stop at :func:`plan_path`: a
+   :class:`~vform_env.scenario.Scenario` keeps the smooth path and times it for the
+   formation actually flown (:meth:`~vform_env.scenario.Scenario.reference`).
 
 Distances follow :func:`inflate` everywhere: the clearance of a point is its Euclidean
 distance to the nearest *centre* of an occupied cell, in map units.

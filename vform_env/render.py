@@ -1,6 +1,7 @@
 """Drawing the env: a small numpy rasteriser (``rgb_array``) and a pygame window (``human``).
 
-Videos of recorded runs are :mod:`vform_eval.video`'s.
+:mod:`vform_eval.video` draws the videos of recorded runs with this :class:`Renderer` and
+encodes GIFs with its fixed :data:`PALETTE`.
 
 pygame is imported only for ``render_mode="human"`` (``pip install vform[render]``).
 """
@@ -13,14 +14,21 @@ from vform_env.gridmap import GridMap
 
 __all__ = ["PALETTE", "Renderer"]
 
-_FREE = np.array([245, 245, 245], dtype=np.uint8)
-_OCCUPIED = np.array([30, 30, 30], dtype=np.uint8)
-_REFERENCE = np.array([70, 130, 230], dtype=np.uint8)
-_TARGET = np.array([120, 200, 120], dtype=np.uint8)
-_ROBOT = np.array([220, 60, 50], dtype=np.uint8)
-_HEADING = np.array([255, 255, 255], dtype=np.uint8)
+_FREE_COLOUR = np.array([245, 245, 245], dtype=np.uint8)
+_OCCUPIED_COLOUR = np.array([30, 30, 30], dtype=np.uint8)
+_REFERENCE_COLOUR = np.array([70, 130, 230], dtype=np.uint8)
+_TARGET_COLOUR = np.array([120, 200, 120], dtype=np.uint8)
+_ROBOT_COLOUR = np.array([220, 60, 50], dtype=np.uint8)
+_HEADING_COLOUR = np.array([255, 255, 255], dtype=np.uint8)
 # Every colour a frame holds: a GIF of these frames needs no per-frame palette.
-PALETTE = (_FREE, _OCCUPIED, _REFERENCE, _TARGET, _ROBOT, _HEADING)
+PALETTE = (
+    _FREE_COLOUR,
+    _OCCUPIED_COLOUR,
+    _REFERENCE_COLOUR,
+    _TARGET_COLOUR,
+    _ROBOT_COLOUR,
+    _HEADING_COLOUR,
+)
 
 
 class Renderer:
@@ -36,11 +44,11 @@ class Renderer:
         self.grid = grid
         rows, cols = grid.shape
         self.scale = max(1, int(max_pixels // max(rows, cols)))  # pixels per cell
-        image = np.where(grid.occupancy[..., None], _OCCUPIED, _FREE)
+        image = np.where(grid.occupancy[..., None], _OCCUPIED_COLOUR, _FREE_COLOUR)
         image = np.repeat(np.repeat(image, self.scale, axis=0), self.scale, axis=1)
         self._background = image[::-1].copy()  # row 0 of the map is at the bottom
         for px, py in self._to_pixels(reference_path):
-            self._dot(self._background, px, py, 1, _REFERENCE)
+            self._dot(self._background, px, py, 1, _REFERENCE_COLOUR)
         self._window = None
         self._clock = None
 
@@ -72,13 +80,13 @@ class Renderer:
         image = self._background.copy()
         radius = max(2.0, robot_radius * self.pixels_per_unit)
         for px, py in self._to_pixels(targets[:, :2]):
-            self._dot(image, px, py, max(1.5, radius / 3), _TARGET)
+            self._dot(image, px, py, max(1.5, radius / 3), _TARGET_COLOUR)
         pixels = self._to_pixels(poses[:, :2])
         for (px, py), theta in zip(pixels, poses[:, 2], strict=True):
-            self._dot(image, px, py, radius, _ROBOT)
+            self._dot(image, px, py, radius, _ROBOT_COLOUR)
             tip_x = px + 0.7 * radius * np.cos(theta)
             tip_y = py - 0.7 * radius * np.sin(theta)
-            self._dot(image, tip_x, tip_y, max(1.0, radius / 4), _HEADING)
+            self._dot(image, tip_x, tip_y, max(1.0, radius / 4), _HEADING_COLOUR)
         return image
 
     def show(self, frame: np.ndarray, fps: int) -> None:

@@ -21,15 +21,12 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from vform_model.geometry import wrap_to_pi
+
 __all__ = ["TERM_NAMES", "barrier", "stage_terms"]
 
 TERM_NAMES = ("formation", "consensus", "obstacle", "effort", "collision")
 RHO_FLOOR = 1e-3
-
-
-@numba.njit(cache=True, inline="always")
-def _wrap(angle: float) -> float:
-    return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
 
 @numba.njit(cache=True)
@@ -73,7 +70,7 @@ def stage_terms(
     out[:] = 0.0
     for i in range(poses.shape[0]):
         ex, ey = poses[i, 0] - targets[i, 0], poses[i, 1] - targets[i, 1]
-        out[i, 0] = ex * ex + ey * ey + _wrap(poses[i, 2] - targets[i, 2]) ** 2
+        out[i, 0] = ex * ex + ey * ey + wrap_to_pi(poses[i, 2] - targets[i, 2]) ** 2
         for k in range(cell_count[i]):
             d = np.hypot(cells[i, k, 0] - poses[i, 0], cells[i, k, 1] - poses[i, 1])
             out[i, 2] += barrier(d, barrier_inner, barrier_outer)
@@ -82,6 +79,6 @@ def stage_terms(
     for e in range(edges.shape[0]):
         a, b = edges[e, 0], edges[e, 1]
         gap = np.hypot(poses[a, 0] - poses[b, 0], poses[a, 1] - poses[b, 1])
-        cost = (gap - edge_distance[e]) ** 2 + _wrap(poses[a, 2] - poses[b, 2]) ** 2
+        cost = (gap - edge_distance[e]) ** 2 + wrap_to_pi(poses[a, 2] - poses[b, 2]) ** 2
         out[a, 1] += cost
         out[b, 1] += cost

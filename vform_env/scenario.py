@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,6 +17,7 @@ import numpy as np
 from vform_env.gridmap import GridMap
 from vform_env.trajectory import ReferenceTrajectory, resample_polyline, time_parameterize
 from vform_model.formation import FormationSpec
+from vform_model.validation import is_real, require
 
 __all__ = ["Scenario"]
 
@@ -71,13 +71,9 @@ class Scenario:
         if not np.all(np.isfinite(path)):
             raise ValueError(f"scenario {self.name!r}: path contains NaN or inf")
         speed = self.nominal_speed
-        number = isinstance(speed, int | float | np.integer | np.floating)
-        try:
-            ok = number and not isinstance(speed, bool | np.bool_) and 0 < float(speed) < math.inf
-        except OverflowError:  # an int beyond float range
-            ok = False
-        if not ok:
-            raise ValueError(f"scenario {self.name!r}: nominal_speed must be > 0, got {speed!r}")
+        require(
+            f"scenario {self.name!r}: nominal_speed", is_real(speed) and speed > 0, "> 0", speed
+        )
         outside = np.flatnonzero(~self.grid.contains(path))
         if len(outside):
             k = outside[0]

@@ -36,6 +36,7 @@ from vform_env.planning import NoPathError, plan_path
 from vform_env.scenario import Scenario
 from vform_env.trajectory import resample_polyline
 from vform_model.formation import FormationSpec
+from vform_model.validation import check_keys, is_int, require
 
 __all__ = [
     "PAPER_CLEARANCE",
@@ -82,11 +83,7 @@ def from_grid(
         MapFormatError: ``grid`` is a map file that cannot be loaded (the message names it).
         NoPathError: No path at this clearance.
     """
-    unknown = sorted(set(kwargs) - set(_FROM_GRID_FIELDS))
-    if unknown:
-        raise ValueError(
-            f"from_grid: unknown Scenario field(s) {unknown}; use {', '.join(_FROM_GRID_FIELDS)}"
-        )
+    check_keys("Scenario field", _FROM_GRID_FIELDS, kwargs)
     if isinstance(grid, str | Path):
         grid = GridMap.load(grid)
     elif not isinstance(grid, GridMap):
@@ -272,8 +269,7 @@ def get_scenario(
         raise ValueError(f"unknown scenario {name!r}; registered: {', '.join(names())}")
     seed = 0 if seed is None else seed
     # Seeds seed numpy generators, which need non-negative ints; 1.5 or "3" is a mistake.
-    if isinstance(seed, bool | np.bool_) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ValueError(f"scenario {name!r}: seed must be an int >= 0, got {seed!r}")
+    require(f"scenario {name!r}: seed", is_int(seed) and seed >= 0, "an int >= 0", seed)
     if formation is not None and not isinstance(formation, FormationSpec):
         raise ValueError(
             f"scenario {name!r}: formation must be a FormationSpec, got {type(formation).__name__}"

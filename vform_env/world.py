@@ -44,8 +44,8 @@ from vform_env.gridmap import GridMap
 
 __all__ = ["StepContacts", "World", "merge_cells"]
 
-_ROBOT = 1
-_OBSTACLE = 2
+_ROBOT_COLLISION_TYPE = 1
+_OBSTACLE_COLLISION_TYPE = 2
 _VELOCITY_FIELDS = pymunk.batch.BodyFields.VELOCITY | pymunk.batch.BodyFields.ANGULAR_VELOCITY
 _POSE_FIELDS = pymunk.batch.BodyFields.POSITION | pymunk.batch.BodyFields.ANGLE
 
@@ -174,7 +174,7 @@ class World:
             box = pymunk.Poly(static, corners)
             box.friction = 0.0
             box.elasticity = 0.0
-            box.collision_type = _OBSTACLE
+            box.collision_type = _OBSTACLE_COLLISION_TYPE
             shapes.append(box)
         self.space.add(*shapes)
         self.bodies: list[pymunk.Body] = []
@@ -187,7 +187,7 @@ class World:
             shape = pymunk.Circle(body, self.robot_radius)
             shape.friction = 0.0
             shape.elasticity = 0.0
-            shape.collision_type = _ROBOT
+            shape.collision_type = _ROBOT_COLLISION_TYPE
             shape.robot_index = index
             self.space.add(body, shape)
             self.bodies.append(body)
@@ -200,9 +200,17 @@ class World:
         self._substep = 0
         self._last_separate = -self.space.collision_persistence - 1
         self.space.on_collision(
-            _ROBOT, _OBSTACLE, begin=self._on_obstacle, separate=self._on_separate
+            _ROBOT_COLLISION_TYPE,
+            _OBSTACLE_COLLISION_TYPE,
+            begin=self._on_obstacle,
+            separate=self._on_separate,
         )
-        self.space.on_collision(_ROBOT, _ROBOT, begin=self._on_robot, separate=self._on_separate)
+        self.space.on_collision(
+            _ROBOT_COLLISION_TYPE,
+            _ROBOT_COLLISION_TYPE,
+            begin=self._on_robot,
+            separate=self._on_separate,
+        )
         self._buffer = pymunk.batch.Buffer()
         self._rows = self._batch_rows()
         # One record per body the batch API iterates (the static body included). The write
@@ -238,7 +246,7 @@ class World:
 
     def _on_obstacle(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
         for shape in arbiter.shapes:
-            if shape.collision_type == _ROBOT:
+            if shape.collision_type == _ROBOT_COLLISION_TYPE:
                 self._obstacle_hits[shape.robot_index] += 1
                 self._open_contacts[shape.robot_index] += 1
 
@@ -250,7 +258,7 @@ class World:
     def _on_separate(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
         self._last_separate = self._substep
         for shape in arbiter.shapes:
-            if shape.collision_type == _ROBOT:
+            if shape.collision_type == _ROBOT_COLLISION_TYPE:
                 self._open_contacts[shape.robot_index] -= 1
 
     @property

@@ -2,7 +2,7 @@
 
 For each entry of a suite (:mod:`vform_env.suites`) and each ``k < episodes``, every policy
 drives one episode with reset seed ``entry.seed + k`` (the random policy is seeded the same
-way), recorded by :func:`vform_eval.record.record_episode` and scored by
+way), recorded by :func:`vform_eval.rollout.record_episode` and scored by
 :meth:`vform_eval.record.EpisodeRecord.metrics`. :func:`compare` returns, and writes to ``out``:
 
 * ``comparison.json`` — one row per (policy, entry, episode), aggregates per policy and

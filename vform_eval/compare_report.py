@@ -1,4 +1,8 @@
-"""``comparison.md``: a comparison's tables, from the content of ``comparison.json``."""
+"""``comparison.md``: a comparison's tables, from the content of ``comparison.json``.
+
+Also the policies' short display names of tables and plots (:func:`display_names`, from
+:attr:`vform_eval.policies.PolicySpec.short_name`).
+"""
 
 from __future__ import annotations
 

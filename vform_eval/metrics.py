@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from vform_model.geometry import wrap_to_pi
+from vform_model.rules import formation_at_goal
 
 __all__ = [
     "finite_or_none",
@@ -47,13 +48,11 @@ def goal_reached_step(
     goal_tolerance: float,
     slot_tolerance: float,
 ) -> int | None:
-    """First index at which the formation is at the goal (the env's termination rule)."""
-    followers = np.setdiff1d(np.arange(poses.shape[1]), [leader])
-    at_goal = np.hypot(*(poses[:, leader, :2] - goal).T) <= goal_tolerance
-    in_slot = np.all(
-        position_error(poses[:, followers], targets[:, followers]) <= slot_tolerance, axis=1
+    """First index at which the formation is at the goal, by the env's termination rule
+    (:func:`vform_model.rules.formation_at_goal`, applied to every saved step)."""
+    done = formation_at_goal(
+        poses, targets, t, leader, goal, reference_duration, goal_tolerance, slot_tolerance
     )
-    done = at_goal & in_slot & (t >= reference_duration - 1e-9)
     hits = np.flatnonzero(done)
     return int(hits[0]) if len(hits) else None
 

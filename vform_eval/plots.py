@@ -148,8 +148,9 @@ def plot_trajectories(
 
 
 def _draw_v(ax, poses: np.ndarray, leader: int, robot_radius: float) -> None:
-    order = np.argsort(np.arange(len(poses)))
-    ax.plot(poses[order, 0], poses[order, 1], "-", color="grey", lw=0.6, alpha=0.8)
+    # Index order traces the V: the left branch, the leader at the apex, the right branch
+    # (vform_model.formation numbers the robots so).
+    ax.plot(poses[:, 0], poses[:, 1], "-", color="grey", lw=0.6, alpha=0.8)
     for i, (x, y, theta) in enumerate(poses):
         ax.add_patch(Circle((x, y), robot_radius, color=_ROBOT_COLOURS(i % 10), zorder=4))
         ax.plot(

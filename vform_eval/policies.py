@@ -1,11 +1,14 @@
 """Policies by name, as the command line spells them: ``dmpc``, ``pf``, ``random``,
 ``ppo:PATH``, ``sac:PATH``.
 
-Every policy is driven through one protocol (:class:`vform_eval.rollout.Policy`:
-``reset()`` and ``act(observations, infos) -> actions``). A spec string is parsed once, by
-:meth:`PolicySpec.parse`; :class:`PolicyFactory` builds the policies of a run or a
-comparison from parsed specs, loading each saved model once and checking it against every
-env it will drive.
+This module owns the policy names (:data:`POLICY_NAMES`, :data:`TRAINED_KINDS`), the one
+parser of spec strings (:meth:`PolicySpec.parse`: nothing else in vform splits a spec),
+the DMPC's config as a run or a comparison asks for it (:func:`dmpc_config`) and the
+building of policies (:class:`PolicyFactory`, :func:`make_policy`). Every policy is driven
+through one protocol (:class:`vform_eval.rollout.Policy`: ``reset()`` and
+``act(observations, infos) -> actions``). :class:`PolicyFactory` builds the policies of a
+run or a comparison from parsed specs, loading each saved model once and checking it
+against every env it will drive.
 
 The DMPC is this package's own dependency; the RL baselines and the classical controllers
 are named in :data:`BASELINE_FACTORIES` as ``"module:attribute"`` and imported when a spec
@@ -31,22 +34,26 @@ __all__ = [
     "TRAINED_KINDS",
     "PolicyFactory",
     "PolicySpec",
+    "dmpc_config",
     "make_policy",
 ]
 
 TRAINED_KINDS = ("ppo", "sac")
-"""Kinds that take a saved model as ``KIND:PATH``."""
+"""Kinds that take a saved model as ``KIND:PATH`` (``baselines.sb3.ALGORITHMS``' keys)."""
+_PLAIN_KINDS = ("dmpc", "pf", "random")
 BASELINE_FACTORIES = MappingProxyType(
     {
         "pf": "baselines.classic:PotentialFieldPolicy",  # called as (env)
         "random": "baselines.classic:RandomPolicy",  # called as (env, seed)
-        # Saved models: (spec, envs, allow_mismatch) -> a policy for envs[0] with `.model`,
-        # checked against every env; then SB3Policy.bind(model, env, kind, spec) per env.
+        # Saved models: (kind, path, envs, allow_mismatch, name) -> a policy for envs[0]
+        # with `.model`, checked against every env; then SB3Policy.bind(model, env, kind,
+        # name) per env.
         "trained": "baselines.provenance:load_trained",
         "bind": "baselines.sb3:SB3Policy",
     }
 )
-POLICY_NAMES = ("dmpc", "pf", "random", *(f"{kind}:PATH" for kind in TRAINED_KINDS))
+POLICY_NAMES = (*_PLAIN_KINDS, *(f"{kind}:PATH" for kind in TRAINED_KINDS))
+"""Every policy spec, as help texts and error messages list them."""
 
 
 def _resolve(name: str) -> Any:
@@ -73,7 +80,7 @@ class PolicySpec:
         """Raises a one-line ``ValueError`` for an unknown kind, a path where none belongs
         or a trained kind without one (the message lists the valid names)."""
         kind, sep, path = str(text).strip().partition(":")
-        if kind not in ("dmpc", "pf", "random", *TRAINED_KINDS):
+        if kind not in (*_PLAIN_KINDS, *TRAINED_KINDS):
             raise ValueError(f"unknown policy {text!r}; choose from {', '.join(POLICY_NAMES)}")
         if kind in TRAINED_KINDS and not path:
             raise ValueError(f"policy {text!r}: give the saved model as {kind}:PATH")
@@ -97,6 +104,22 @@ class PolicySpec:
         where = Path(self.path)
         label = where.parent.name if where.name == "model.zip" else where.stem
         return f"{self.kind}:{label}" if label else self.text
+
+
+def dmpc_config(solver: str = "sqp", dmpc: Mapping[str, Any] | None = None) -> DMPCConfig:
+    """The DMPC's config: the :class:`controllers.DMPCConfig` fields ``dmpc`` over the
+    defaults, with the backend ``solver``.
+
+    Raises:
+        ValueError: An unknown field or a bad value (one line naming it), or a ``solver``
+            entry in ``dmpc`` that differs from ``solver``.
+    """
+    dmpc = dict(dmpc or {})
+    if "solver" in dmpc and dmpc["solver"] != solver:
+        raise ValueError(
+            f"the solver is given twice: {solver!r} and dmpc solver={dmpc['solver']!r}"
+        )
+    return DMPCConfig.from_dict({**dmpc, "solver": solver})
 
 
 class PolicyFactory:
@@ -125,17 +148,12 @@ class PolicyFactory:
         allow_mismatch: bool = False,
     ) -> None:
         self.specs = [s if isinstance(s, PolicySpec) else PolicySpec.parse(s) for s in specs]
-        dmpc = dict(dmpc or {})
-        if "solver" in dmpc and dmpc["solver"] != solver:
-            raise ValueError(
-                f"the solver is given twice: {solver!r} and dmpc solver={dmpc['solver']!r}"
-            )
-        self.dmpc_config = DMPCConfig.from_dict({**dmpc, "solver": solver})
+        self.dmpc_config = dmpc_config(solver, dmpc)
         self._models: dict[str, Any] = {}
         for spec in self.specs:
             if spec.trained:
                 self._models[spec.text] = _resolve("trained")(
-                    spec.text, list(envs), allow_mismatch
+                    spec.kind, spec.path, list(envs), allow_mismatch, spec.text
                 ).model
 
     def make(self, spec: str | PolicySpec, env, seed: int = 0):
@@ -151,7 +169,7 @@ class PolicyFactory:
 
 
 def make_policy(
-    spec: str,
+    spec: str | PolicySpec,
     env,
     solver: str = "sqp",
     seed: int = 0,

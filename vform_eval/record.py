@@ -1,8 +1,11 @@
 """One episode as plain arrays, and its score: :class:`EpisodeRecord`.
 
-A record is what ``run.npz`` stores, checked when it is built (:class:`RunFormatError`), and
-:meth:`EpisodeRecord.metrics` scores it: every number of ``metrics.json`` is a function of
-the record alone, so ``vform report`` recomputes it from the file.
+This module owns the episode's data and the ``run.npz`` format. A record is what
+``run.npz`` stores, checked when it is built (:class:`RunFormatError`), and
+:meth:`EpisodeRecord.metrics` scores it with the formulas of :mod:`vform_eval.metrics`:
+every number of ``metrics.json`` is a function of the record alone, so ``vform report``
+recomputes it from the file. Records are made by :func:`vform_eval.rollout.record_episode`
+and read back by :func:`vform_eval.run_folder.load_run`.
 """
 
 from __future__ import annotations

@@ -1,10 +1,13 @@
 """Roll out any policy on the env and record what happened: the one scoring path for all.
 
-A *policy* is anything with ``reset()`` and ``act(observations, infos) -> actions``
-(:class:`Policy`): the :class:`controllers.policy.DMPCPolicy`, the classical controllers,
-SB3 models through :class:`baselines.sb3.SB3Policy`. :func:`record_episode` drives one
-episode and returns an :class:`vform_eval.record.EpisodeRecord` of plain arrays, which
-scores itself (:meth:`~vform_eval.record.EpisodeRecord.metrics`).
+This module owns the policy protocol. A *policy* is anything with ``reset()`` and
+``act(observations, infos) -> actions`` (:class:`Policy`): the
+:class:`controllers.policy.DMPCPolicy`, the classical controllers of
+:mod:`baselines.classic`, SB3 models through :class:`baselines.sb3.SB3Policy`. That is the
+whole protocol: nothing calls a policy's ``predict`` (SB3's own, with SB3's signature, is
+the wrapped model's). :func:`record_episode` drives one episode and returns an
+:class:`vform_eval.record.EpisodeRecord` of plain arrays, which scores itself
+(:meth:`~vform_eval.record.EpisodeRecord.metrics`).
 """
 
 from __future__ import annotations
@@ -22,7 +25,10 @@ __all__ = ["Policy", "record_episode"]
 
 
 class Policy(Protocol):
-    """What :func:`record_episode` drives."""
+    """What :func:`record_episode` drives: ``reset()`` before the episode, then
+    ``act(observations, infos)`` every control step, returning an action per agent
+    present. A policy may also expose ``last_report`` (the last step's solve times,
+    iterations and cycle time) and ``stats.fallbacks``, which the record keeps."""
 
     def reset(self) -> None: ...
 

@@ -1,5 +1,8 @@
 """Output folders that never cost a user a file: checked before the work, replaced by a swap.
 
+This module owns what a *run folder* is and the rules for replacing one; the path-level
+checks every layer shares (writability, protected folders) are :mod:`vform_io.paths`'.
+
 A *vform run folder* is one whose ``meta.json`` carries :data:`MARKER_KEY` (written by
 :func:`vform_eval.run_folder.save_run` since format 1), or, for folders written before the
 marker existed, a ``meta.json`` with the keys every vform version wrote (``scenario``,

@@ -1,5 +1,9 @@
 """Statistics of a comparison: one row of metrics per episode, and means with 95 %
 confidence intervals over rows (Student-t on the mean; Wilson for the goal-reached rate).
+
+This module owns the list of compared metrics (:data:`METRICS`: key, label, which way is
+better) that :mod:`vform_eval.compare`, its tables and its bar plots all read; each row's
+numbers come from :meth:`vform_eval.record.EpisodeRecord.metrics`.
 """
 
 from __future__ import annotations

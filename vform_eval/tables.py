@@ -1,4 +1,9 @@
-"""The paper's Table 2 and Table 3 as markdown, beside the paper's own numbers."""
+"""The paper's Table 2 and Table 3 as markdown, beside the paper's own numbers.
+
+This module owns the paper's published values (:data:`PAPER_TABLE2`, :data:`PAPER_TABLE3`)
+and their layout; the numbers of a run come from its ``metrics.json``
+(:meth:`vform_eval.record.EpisodeRecord.metrics`).
+"""
 
 from __future__ import annotations
 

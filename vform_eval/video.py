@@ -1,6 +1,7 @@
-"""Videos of recorded runs, streamed: each frame is rendered when the encoder asks for it and
-handed on at once (to ffmpeg's stdin for an mp4; as one GIF frame of the renderer's fixed
-palette otherwise), so a long run never sits in memory as a video.
+"""Videos of recorded runs (``vform run --video``), streamed: each frame is rendered when
+the encoder asks for it and handed on at once (to ffmpeg's stdin for an mp4; as one GIF
+frame of the renderer's fixed palette otherwise), so a long run never sits in memory as a
+video.
 """
 
 from __future__ import annotations

@@ -28,6 +28,9 @@ from typing import Literal
 import numba
 import numpy as np
 
+from vform_model.geometry import offset_point
+from vform_model.validation import is_int, is_real, require
+
 __all__ = ["MAX_ROBOTS", "Formation", "FormationSpec"]
 
 # The env keeps (N, N) pairwise arrays (200 MB of float64 at this size) and the DMPC one
@@ -57,13 +60,20 @@ def _virtual_leader_targets(
             continue
         rx = offsets[i, 0] - offsets[p, 0]
         ry = offsets[i, 1] - offsets[p, 1]
-        c, s = np.cos(poses[p, 2]), np.sin(poses[p, 2])
-        out[i, 0] = poses[p, 0] + c * rx - s * ry
-        out[i, 1] = poses[p, 1] + s * rx + c * ry
+        out[i, 0], out[i, 1] = offset_point(poses[p, 0], poses[p, 1], poses[p, 2], rx, ry)
         out[i, 2] = poses[p, 2]
     out[leader, 0] = leader_target[0]
     out[leader, 1] = leader_target[1]
     out[leader, 2] = leader_target[2]
+
+
+@numba.njit(cache=True)
+def _slot_poses(leader_pose: np.ndarray, offsets: np.ndarray, out: np.ndarray) -> None:
+    """Writes every robot's slot, ``offsets[i]`` composed with ``leader_pose``, into ``out``."""
+    x, y, theta = leader_pose[0], leader_pose[1], leader_pose[2]
+    for i in range(offsets.shape[0]):
+        out[i, 0], out[i, 1] = offset_point(x, y, theta, offsets[i, 0], offsets[i, 1])
+        out[i, 2] = theta
 
 
 @dataclass(frozen=True)
@@ -85,18 +95,18 @@ class FormationSpec:
     leader_index: int | None = None
 
     def __post_init__(self) -> None:
-        if isinstance(self.num_robots, bool) or not isinstance(self.num_robots, int | np.integer):
-            raise ValueError(f"num_robots must be an integer, got {self.num_robots!r}")
-        if not 2 <= self.num_robots <= MAX_ROBOTS:
-            raise ValueError(f"num_robots must be in [2, {MAX_ROBOTS}], got {self.num_robots}")
-        if not np.isfinite(self.spacing) or self.spacing <= 0:
-            raise ValueError(f"spacing must be a positive finite number, got {self.spacing!r}")
-        if not 0.0 < self.half_angle_deg <= 90.0:
-            raise ValueError(f"half_angle_deg must be in (0, 90], got {self.half_angle_deg!r}")
-        if self.leader_index is not None and not 0 <= self.leader_index < self.num_robots:
-            raise ValueError(
-                f"leader_index must be in [0, {self.num_robots - 1}], got {self.leader_index}"
-            )
+        n = self.num_robots
+        require("num_robots", is_int(n), "an integer", n)
+        require("num_robots", 2 <= n <= MAX_ROBOTS, f"in [2, {MAX_ROBOTS}]", n)
+        spacing, angle, leader = self.spacing, self.half_angle_deg, self.leader_index
+        require("spacing", is_real(spacing) and spacing > 0, "a positive finite number", spacing)
+        require("half_angle_deg", is_real(angle) and 0.0 < angle <= 90.0, "in (0, 90]", angle)
+        require(
+            "leader_index",
+            leader is None or (is_int(leader) and 0 <= leader < n),
+            f"None or an int in [0, {n - 1}]",
+            leader,
+        )
 
     @property
     def leader(self) -> int:
@@ -201,12 +211,8 @@ class Formation:
 
     def slot_poses(self, leader_pose: np.ndarray) -> np.ndarray:
         """``(N, 3)`` desired world poses of every robot for a given leader pose."""
-        x, y, theta = leader_pose
-        c, s = np.cos(theta), np.sin(theta)
         out = np.empty((self.num_robots, 3))
-        out[:, 0] = x + c * self.offsets[:, 0] - s * self.offsets[:, 1]
-        out[:, 1] = y + s * self.offsets[:, 0] + c * self.offsets[:, 1]
-        out[:, 2] = theta
+        _slot_poses(np.asarray(leader_pose, dtype=float), self.offsets, out)
         return out
 
     def virtual_leader_targets(self, poses: np.ndarray, leader_target: np.ndarray) -> np.ndarray:

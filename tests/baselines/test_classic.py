@@ -43,3 +43,10 @@ def test_pf_tracks_the_open_scenario_and_random_is_reproducible():
     again = policy.act({}, {agent: {} for agent in env.possible_agents})
     assert all(np.array_equal(first[a], again[a]) for a in first)
     assert all(env.action_space(a).contains(first[a]) for a in first)
+
+
+def test_classical_policies_speak_only_the_rollout_protocol():
+    env = vform_env.parallel_env("open")
+    for policy in (PotentialFieldPolicy(env), RandomPolicy(env)):
+        assert callable(policy.reset) and callable(policy.act)
+        assert not hasattr(policy, "predict")  # no look-alike of SB3's predict

@@ -56,7 +56,8 @@ def test_ppo_smoke_run_saves_a_model_that_reloads_to_identical_actions(tmp_path)
     actions = policy.act(observations, infos)
     assert list(actions) == env.possible_agents
     np.testing.assert_array_equal(np.stack(list(actions.values())), expected)
-    assert policy.predict(observations, infos)[0].keys() == actions.keys()
+    # One protocol, act(); SB3's own predict, with SB3's signature, stays on the model.
+    assert not hasattr(policy, "predict")
     # A folder works as the path too; the actions stay inside the box.
     again = SB3Policy.load("ppo", tmp_path, env).act(observations, infos)
     for agent, action in again.items():

@@ -9,8 +9,10 @@ import pytest
 import torch
 
 from baselines.hyperparameters import check_hyperparameters
+from baselines.sb3 import ALGORITHMS
 from baselines.train import train
-from vform_cli.main import main
+from vform_cli.main import build_parser, main
+from vform_eval.policies import TRAINED_KINDS
 
 # The smallest sizes of tests/baselines/test_sb3_training.py: one rollout of 32 steps x 5
 # robots per 160 transitions.
@@ -198,3 +200,13 @@ def test_bad_thread_counts_are_refused(tmp_path, threads):
     with pytest.raises(ValueError, match="torch_threads"):
         _tiny(tmp_path / "run", torch_threads=threads)
     assert not (tmp_path / "run").exists()
+
+
+def test_the_trained_policy_kinds_are_the_algorithms_vform_train_knows():
+    # vform_eval names them without importing SB3 (so `vform run --policy dmpc` loads no
+    # torch): the two lists must stay one.
+    assert tuple(ALGORITHMS) == TRAINED_KINDS
+    parser = build_parser()
+    for kind in TRAINED_KINDS:
+        argv = ["train", "--algo", kind, "--scenario", "open", "--timesteps", "1", "--out", "x"]
+        assert parser.parse_args(argv).algo == kind

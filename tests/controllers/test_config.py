@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from controllers import DMPCConfig
-from controllers.config import PARAM_NAMES
+from controllers.config import PARAM_NAMES, SOLVERS
+from controllers.sqp import METHODS
+from vform_model.validation import shown
 
 
 def test_defaults_are_table_1():
@@ -57,6 +59,12 @@ def test_unknown_key_raises_naming_it_and_listing_valid_keys(build):
     assert "safety_radius" in str(info.value)
 
 
+def test_the_config_offers_exactly_the_generic_solvers_backends():
+    assert SOLVERS is METHODS
+    for solver in SOLVERS:
+        assert DMPCConfig(solver=solver).solver == solver
+
+
 def test_replace_and_round_trip():
     cfg = DMPCConfig().replace(horizon=8, solver="slsqp")
     assert (cfg.horizon, cfg.solver) == (8, "slsqp")
@@ -64,34 +72,42 @@ def test_replace_and_round_trip():
 
 
 @pytest.mark.parametrize(
-    ("field", "value"),
+    ("field", "value", "named"),
     [
-        ("safety_radius", 2.5),
-        ("safety_radius", 2.0),
-        ("horizon", 0),
-        ("horizon", 2.5),
-        ("horizon", True),
-        ("max_iterations", 0),
-        ("formation_weight", -1.0),
-        ("consensus_heading_weight", -0.1),
-        ("effort_weight", -1e-3),
-        ("barrier_weight", float("nan")),
-        ("terminal_weight", (1.0, 2.0)),
-        ("terminal_weight", (1.0, -2.0, 3.0)),
-        ("dt", 0.0),
-        ("v_max", -1.0),
-        ("rho_clip", 0.0),
-        ("rho_clip", 0.6),
-        ("barrier_smoothing_rho", 1e-12),
-        ("solver", "fmincon"),
-        ("hessian", "sr1"),
-        ("second_layer_formation", "literal"),
-        ("consensus_neighbours", "out"),
+        ("safety_radius", 2.5, "safety_radius must be greater than obstacle_radius=2.5"),
+        ("safety_radius", 2.0, "safety_radius must be greater than obstacle_radius=2.5"),
+        ("separation_safety_radius", 0.8, "separation_safety_radius must be greater than"),
+        ("horizon", 0, "horizon must be an integer >= 1"),
+        ("horizon", 2.5, "horizon must be an integer"),
+        ("horizon", True, "horizon must be an integer"),
+        ("max_iterations", 0, "max_iterations must be an integer >= 1"),
+        ("max_obstacles", -1, "max_obstacles must be an integer >= 0"),
+        ("formation_weight", -1.0, "formation_weight must be a finite number >= 0"),
+        ("consensus_heading_weight", -0.1, "consensus_heading_weight must be"),
+        ("effort_weight", -1e-3, "effort_weight must be"),
+        ("barrier_weight", float("nan"), "barrier_weight must be a finite number"),
+        ("collision_cost", 10**400, "collision_cost must be a finite number"),
+        ("terminal_weight", (1.0, 2.0), "terminal_weight must be 3 numbers"),
+        ("terminal_weight", (1.0, -2.0, 3.0), "terminal_weight[1] must be"),
+        ("dt", 0.0, "dt must be a finite number > 0"),
+        ("v_max", -1.0, "v_max must be a finite number > 0"),
+        ("rho_clip", 0.0, "rho_clip must be"),
+        ("rho_clip", 0.6, "rho_clip must be in (0, 0.5)"),
+        ("barrier_smoothing_rho", 1e-12, "barrier_smoothing_rho must be in (rho_clip=1e-09, 1)"),
+        ("solver", "fmincon", "solver must be one of ('sqp', 'slsqp', 'slsqp-fd')"),
+        ("hessian", "sr1", "hessian must be one of"),
+        ("second_layer_formation", "literal", "second_layer_formation must be one of"),
+        ("consensus_neighbours", "out", "consensus_neighbours must be one of"),
     ],
 )
-def test_invalid_values_raise_naming_the_field(field, value):
-    with pytest.raises(ValueError, match=field.split("[")[0]):
+def test_invalid_values_raise_naming_the_field_and_the_value(field, value, named):
+    with pytest.raises(ValueError) as info:
         DMPCConfig().replace(**{field: value})
+    message = str(info.value)
+    assert message.startswith(named), message
+    bad = -2.0 if field == "terminal_weight" and len(value) == 3 else value
+    assert message.endswith(f", got {shown(bad)}"), message
+    assert "\n" not in message
 
 
 def test_bounds_are_the_input_box():

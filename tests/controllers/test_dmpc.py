@@ -8,7 +8,7 @@ import pytest
 import vform_env
 from controllers.config import DMPCConfig
 from controllers.cost import TERM_NAMES, cost_and_grad
-from controllers.dmpc import DMPCTeam, MessageBus, shift_states
+from controllers.dmpc import DMPCTeam, MessageBus, shift_horizon
 from controllers.local import solve_local
 from controllers.policy import DMPCPolicy
 from controllers.sqp import STATUS_NAMES, SolveResult, minimize_box
@@ -33,13 +33,28 @@ def test_bus_delivers_only_along_the_topology_and_aligns_old_messages():
     states = np.arange(18, dtype=float).reshape(6, 3)
     bus.publish(2, step=3, states=states)
     assert bus.receive(1, 2, step=3) is states
-    assert np.array_equal(bus.receive(3, 2, step=4), shift_states(states))
+    assert np.array_equal(bus.receive(3, 2, step=4), shift_horizon(states))
     assert bus.receive(0, 1, step=3) is None  # robot_1 has not published yet
     with pytest.raises(ValueError, match="does not receive from"):
         bus.receive(0, 2, step=3)  # robot_0 hears only robot_1
     with pytest.raises(ValueError, match="does not receive from"):
         bus.receive(2, 1, step=3)  # the leader hears nobody in "in" mode
     assert MessageBus(formation, "undirected").receive(2, 1, step=0) is None
+
+
+@pytest.mark.parametrize("rows", [5, 6])  # a plan (H, 3) and a prediction (H + 1, 3)
+def test_shift_horizon_drops_the_first_row_and_repeats_the_last(rows):
+    sequence = np.arange(3.0 * rows).reshape(rows, 3)
+    shifted = shift_horizon(sequence)
+    np.testing.assert_array_equal(shifted[:-1], sequence[1:])
+    np.testing.assert_array_equal(shifted[-1], sequence[-1])
+    assert shifted.shape == sequence.shape and sequence[0, 0] == 0.0  # input untouched
+
+
+@pytest.mark.parametrize("bad", [np.zeros(3), np.zeros((0, 3)), np.zeros((2, 3, 1))])
+def test_shift_horizon_refuses_what_is_not_a_sequence_of_rows(bad):
+    with pytest.raises(ValueError, match=r"sequence must have shape \(n, m\) with n >= 1"):
+        shift_horizon(bad)
 
 
 def test_team_updates_layer_by_layer_from_the_leader():

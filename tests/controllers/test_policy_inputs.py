@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import vform_env
-from controllers.dmpc import MessageBus, shift_states
+from controllers.dmpc import MessageBus, shift_horizon
 from controllers.local import solve_local
 from controllers.policy import DMPCPolicy
 from vform_model.formation import FormationSpec
@@ -173,5 +173,5 @@ def test_a_prediction_from_long_ago_is_shifted_at_most_a_horizon():
     bus.publish(2, step=0, states=states)
     held = bus.receive(1, 2, step=10**9)  # a billion shifts, were they not capped
     np.testing.assert_array_equal(held, np.tile(states[-1], (6, 1)))
-    once = shift_states(states)
+    once = shift_horizon(states)
     np.testing.assert_array_equal(bus.receive(1, 2, step=1), once)

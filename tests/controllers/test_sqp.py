@@ -11,6 +11,7 @@ from scipy.optimize import Bounds, lsq_linear, minimize
 from controllers import DMPCConfig
 from controllers.boxqp import box_qp, damped_bfgs_update
 from controllers.cost import TERM_NAMES, cost_and_grad, rollout
+from controllers.dmpc import shift_horizon
 from controllers.local import solve_local
 from controllers.problem import LocalProblem, select_obstacles
 from controllers.sqp import (
@@ -20,7 +21,6 @@ from controllers.sqp import (
     STATUS_NAMES,
     SolveResult,
     minimize_box,
-    shift_warm_start,
     sqp_continue,
     sqp_start,
     sqp_summary,
@@ -253,7 +253,7 @@ def tracking_problems(seed, steps=12):
     for step in range(steps):
         anchor = ref(dt * (step + np.arange(H + 1)))
         p_lead = LocalProblem(CFG, lead, anchor, obstacles=select_obstacles(cells, lead, CFG))
-        w_lead = shift_warm_start(V_lead)
+        w_lead = shift_horizon(V_lead)
         V_lead = solve_local(p_lead, exact, w_lead).x
         pred = rollout(lead, V_lead, dt)
         p_foll = LocalProblem(
@@ -266,7 +266,7 @@ def tracking_problems(seed, steps=12):
             np.array([2.0]),
             select_obstacles(cells, foll, CFG),
         )
-        w_foll = shift_warm_start(V_foll)
+        w_foll = shift_horizon(V_foll)
         V_foll = solve_local(p_foll, exact, w_foll).x
         out += [(p_lead, w_lead), (p_foll, w_foll)]
         lead, foll = rollout(lead, V_lead[:1], dt)[1], rollout(foll, V_foll[:1], dt)[1]
@@ -419,13 +419,3 @@ def test_max_iterations_is_honoured(method):
     )
     result = minimize_box(rosen, np.array([-1.2, 1.0]), -2.0, 2.0, method=method, max_iterations=2)
     assert result.iterations <= 2 and result.status in ("max_iterations", "line_search_failed")
-
-
-def test_shift_warm_start():
-    V = np.arange(15.0).reshape(5, 3)
-    shifted = shift_warm_start(V)
-    np.testing.assert_array_equal(shifted[:4], V[1:])
-    np.testing.assert_array_equal(shifted[4], V[4])
-    assert shifted.shape == V.shape and V[0, 0] == 0.0  # input untouched
-    with pytest.raises(ValueError):
-        shift_warm_start(np.zeros(3))

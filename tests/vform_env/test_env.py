@@ -3,10 +3,14 @@ import pickle
 import numpy as np
 import pytest
 from pettingzoo.test import api_test, parallel_api_test
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 import vform_env
+from vform_env import VFormationEnv, vform_v0
 from vform_env.scenario import Scenario
 from vform_model.geometry import world_to_body, wrap_to_pi
+from vform_model.rules import formation_at_goal
 
 
 def short_scenario(**kwargs) -> Scenario:
@@ -41,11 +45,24 @@ def tracking_policy(infos: dict) -> dict:
 
 
 def test_parallel_api():
-    parallel_api_test(vform_env.parallel_env("cluttered", max_steps=60), num_cycles=60)
+    parallel_api_test(vform_v0.parallel_env("cluttered", max_steps=60), num_cycles=60)
 
 
 def test_aec_api():
-    api_test(vform_env.env("cluttered", max_steps=40), num_cycles=40)
+    api_test(vform_v0.env("cluttered", max_steps=40), num_cycles=40)
+
+
+def test_versioned_module_is_what_the_package_exports():
+    # The unversioned names are the current version's constructors, as in PettingZoo.
+    assert vform_env.parallel_env is vform_v0.parallel_env
+    assert vform_env.env is vform_v0.env and vform_env.raw_env is vform_v0.raw_env
+    raw = vform_v0.raw_env("cluttered", noise=False)
+    assert type(raw) is parallel_to_aec_wrapper  # the AEC form, no wrapper around it
+    assert isinstance(raw.env, VFormationEnv) and raw.unwrapped is raw.env
+    assert raw.env.config.noise is False
+    wrapped = vform_v0.env("cluttered")
+    assert type(wrapped) is OrderEnforcingWrapper and type(wrapped.env) is parallel_to_aec_wrapper
+    assert raw.metadata["name"] == "vform_v0"
 
 
 def test_default_env_builds_and_spaces_are_shared():
@@ -161,13 +178,29 @@ def test_driving_into_a_wall_counts_a_collision_and_penalises_it():
 def test_tracking_policy_reaches_the_goal_and_terminates():
     env = vform_env.parallel_env(short_scenario())
     _, infos = env.reset(seed=0)
+    history = [(env.true_poses, env.targets, env.time)]
     terminated = False
     for _ in range(env.max_steps):
         _, _, terminations, truncations, infos = env.step(tracking_policy(infos))
+        history.append((env.true_poses, env.targets, env.time))
         if any(terminations.values()):
             terminated = all(terminations.values()) and not any(truncations.values())
             break
     assert terminated
+    # It ended at the first step at which the rule holds, the rule the metrics score by.
+    poses, targets, times = (np.array(column) for column in zip(*history, strict=True))
+    cfg, reference = env.config, env.reference
+    at_goal = formation_at_goal(
+        poses,
+        targets,
+        times,
+        env.formation.leader,
+        reference.poses[-1, :2],
+        reference.duration,
+        cfg.goal_tolerance,
+        cfg.slot_tolerance,
+    )
+    assert at_goal[-1] and not at_goal[:-1].any()
     assert env.agents == []
     assert np.hypot(*(env.true_poses[2, :2] - [16.0, 12.0])) < 0.5
     with pytest.raises(RuntimeError, match="reset"):

@@ -39,6 +39,16 @@ def test_goal_is_reached_only_after_the_reference_with_everyone_in_slot():
     assert goal_reached_step(poses, targets, t, 0, np.array([10.0, 0.0]), 5.0, 0.5, 0.5) is None
 
 
+def test_goal_is_scored_by_the_env_rule_without_time_slack():
+    # Everyone in place from the start: the first step at which the reference has ended.
+    t = np.arange(4) * 1.0
+    poses = np.zeros((4, 2, 3))
+    goal = np.zeros(2)
+    assert goal_reached_step(poses, poses, t, 0, goal, 2.0, 0.5, 0.5) == 2
+    # The env does not terminate a hair before the reference ends, so neither does the score.
+    assert goal_reached_step(poses, poses, t, 0, goal, 2.0 + 5e-10, 0.5, 0.5) == 3
+
+
 def _record(grid: GridMap, poses: np.ndarray, collisions: np.ndarray) -> EpisodeRecord:
     steps, n = collisions.shape
     return EpisodeRecord(

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from vform_model.formation import FormationSpec
+from vform_model.geometry import offset_point
 
 
 def test_paper_v_of_five():
@@ -64,6 +65,9 @@ def test_custom_leader_index():
         ({"half_angle_deg": 120.0}, "half_angle"),
         ({"leader_index": 5}, "leader_index"),
         ({"num_robots": 2.5}, "integer"),
+        ({"spacing": True}, "spacing must be a positive finite number, got True"),
+        ({"half_angle_deg": "45"}, "half_angle_deg must be in"),
+        ({"leader_index": 1.0}, r"leader_index must be None or an int in \[0, 4\], got 1.0"),
     ],
 )
 def test_invalid_specs_raise(kwargs, message):
@@ -89,3 +93,20 @@ def test_follower_target_follows_its_parent_not_the_reference():
         targets[0, :2], poses[1, :2] + [c * rel[0] - s * rel[1], s * rel[0] + c * rel[1]]
     )
     assert targets[0, 2] == pytest.approx(poses[1, 2])
+
+
+def test_slots_and_targets_are_offsets_composed_with_a_pose():
+    # Both are the one composition, offset_point: the same numbers to the bit.
+    f = FormationSpec(6, spacing=1.3, half_angle_deg=35.0).build()
+    leader_pose = np.array([4.0, -2.5, 2.2])
+    slots = f.slot_poses(leader_pose)
+    for i in range(f.num_robots):
+        expected = offset_point(*leader_pose, *f.offsets[i])
+        assert tuple(slots[i, :2]) == expected and slots[i, 2] == leader_pose[2]
+    poses = np.random.default_rng(0).uniform(-5.0, 5.0, (f.num_robots, 3))
+    targets = f.virtual_leader_targets(poses, leader_pose)
+    for i in np.flatnonzero(f.parent >= 0):
+        parent = poses[f.parent[i]]
+        assert tuple(targets[i, :2]) == offset_point(*parent, *f.relative_offset(i))
+        assert targets[i, 2] == parent[2]
+    assert np.array_equal(targets[f.leader], leader_pose)

@@ -1,0 +1,193 @@
+"""The training envs of ``vform train``: scenarios or a suite as the agent-slot ``VecEnv``.
+
+:func:`resolve_tasks` turns a scenario or suite name into frozen suite entries;
+:class:`EnvFactory` builds one sub-env over them (picklable, for worker processes), a
+:class:`TaskCycle` when there are several, each sub-env starting at its own entry;
+:func:`make_training_env` puts ``n_envs`` of them behind :mod:`baselines.sb3`'s adapter,
+monitored and with rewards scaled; :func:`training_options` resolves the env options the
+training records in ``train.json`` (what :func:`baselines.provenance.load_trained` checks an
+evaluation env against).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+from pettingzoo import ParallelEnv
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+import vform_env
+from baselines.provenance import env_options
+from baselines.sb3 import make_vec_env
+from vform_env import scenarios, suites
+from vform_env.suites import SuiteEntry
+
+__all__ = [
+    "DEFAULT_MAX_STEPS",
+    "EnvFactory",
+    "TaskCycle",
+    "make_training_env",
+    "resolve_tasks",
+    "training_options",
+]
+
+# 50 s: a whole scenario runs 1900-3100 steps, shorter episodes give more starts per budget.
+DEFAULT_MAX_STEPS = 500
+
+
+class TaskCycle(ParallelEnv):
+    """Several parallel envs with the same agents and spaces, one episode each in turn.
+
+    ``reset(seed=s)`` starts the next env's episode with seed ``s`` and seeds a stream from
+    which every later ``reset(seed=None)`` draws its env's seed, so a seeded cycle replays.
+
+    Args:
+        envs: The envs to cycle over.
+        start: Index of the first env.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {
+        "name": "vform_task_cycle",
+        "render_modes": [],
+        "is_parallelizable": True,
+    }
+
+    def __init__(self, envs: Sequence[ParallelEnv], start: int = 0) -> None:
+        if not envs:
+            raise ValueError("TaskCycle needs at least one env")
+        first = envs[0]
+        for env in envs[1:]:
+            if list(env.possible_agents) != list(first.possible_agents):
+                raise ValueError("every env of a TaskCycle must have the same agents")
+        self.envs = list(envs)
+        self.possible_agents = list(first.possible_agents)
+        self.render_mode = None
+        self._next = start % len(self.envs)
+        self.current = self.envs[self._next]
+        self._seeds: np.random.Generator | None = None
+
+    @property
+    def agents(self) -> list[str]:
+        return self.current.agents
+
+    def observation_space(self, agent: str):
+        return self.current.observation_space(agent)
+
+    def action_space(self, agent: str):
+        return self.current.action_space(agent)
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        self.current = self.envs[self._next]
+        self._next = (self._next + 1) % len(self.envs)
+        if seed is not None:
+            self._seeds = np.random.default_rng(seed)
+        elif self._seeds is not None:
+            seed = int(self._seeds.integers(2**31 - 1))
+        return self.current.reset(seed=seed, options=options)
+
+    def step(self, actions: dict):
+        return self.current.step(actions)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+@dataclass(frozen=True)
+class EnvFactory:
+    """Builds one training sub-env (picklable, so it can be built in a worker process).
+
+    Attributes:
+        tasks: The scenarios, as suite entries (the hash is checked at build time).
+        overrides: :class:`vform_env.EnvConfig` overrides for every task.
+        max_steps: Episode cap (``None``: each task's own length).
+        start: Index of the sub-env's first task.
+    """
+
+    tasks: tuple[SuiteEntry, ...]
+    overrides: dict = field(default_factory=dict)
+    max_steps: int | None = DEFAULT_MAX_STEPS
+    start: int = 0
+
+    def __call__(self) -> ParallelEnv:
+        envs = []
+        for task in self.tasks:
+            caps = [m for m in (task.max_steps, self.max_steps) if m is not None]
+            overrides = {**self.overrides, "max_steps": min(caps) if caps else None}
+            envs.append(vform_env.parallel_env(suites.build(task), **overrides))
+        return envs[0] if len(envs) == 1 else TaskCycle(envs, self.start)
+
+
+def resolve_tasks(scenario_or_suite: str, seed: int) -> tuple[str, str, tuple[SuiteEntry, ...]]:
+    """``("scenario" | "suite", name, entries)`` for a scenario name, a suite name or
+    ``suite:NAME``. A single scenario is built with ``seed`` (like ``vform run``)."""
+    kind, _, rest = scenario_or_suite.partition(":")
+    if rest and kind == "suite":
+        return "suite", rest, tuple(suites.suite(rest))
+    if rest and kind == "scenario":
+        scenario_or_suite = rest
+    elif rest:
+        raise ValueError(f"expected a scenario, a suite or suite:NAME, got {scenario_or_suite!r}")
+    if scenario_or_suite in scenarios.names():
+        scenario = scenarios.get_scenario(scenario_or_suite, seed)
+        entry = SuiteEntry(scenario_or_suite, seed, scenario.content_hash(), None)
+        return "scenario", scenario_or_suite, (entry,)
+    if scenario_or_suite in suites.suite_names():
+        return "suite", scenario_or_suite, tuple(suites.suite(scenario_or_suite))
+    raise ValueError(
+        f"unknown scenario or suite {scenario_or_suite!r}; scenarios: "
+        f"{', '.join(scenarios.names())}; suites: {', '.join(suites.suite_names())}"
+    )
+
+
+def make_training_env(
+    tasks: Sequence[SuiteEntry],
+    n_envs: int,
+    overrides: dict | None = None,
+    max_steps: int | None = DEFAULT_MAX_STEPS,
+    processes: bool | None = None,
+    gamma: float = 0.99,
+) -> VecNormalize:
+    """The agent-slot ``VecEnv`` of ``n_envs`` sub-envs over ``tasks``, monitored (episode
+    returns in the raw reward) and with rewards scaled by their running return deviation.
+
+    Only rewards are normalised, never observations, so a trained model needs no saved
+    statistics to act: ``SB3Policy`` feeds it raw observations.
+    """
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    fns = [
+        EnvFactory(tuple(tasks), dict(overrides or {}), max_steps, start=k) for k in range(n_envs)
+    ]
+    monitored = VecMonitor(make_vec_env(fns, processes))
+    return VecNormalize(monitored, norm_obs=False, norm_reward=True, gamma=gamma)
+
+
+def training_options(
+    tasks: Sequence[SuiteEntry], overrides: dict, max_steps: int | None
+) -> dict[str, Any]:
+    """The resolved env options of the training tasks (:func:`~baselines.provenance.
+    env_options`), a list of the values where tasks differ. Building each task's env here
+    also fails on a scenario the overrides cannot be flown on before any worker starts."""
+    per_task = []
+    for task in tasks:
+        env = EnvFactory((task,), overrides, max_steps)()
+        per_task.append(env_options(env))
+        env.close()
+    robots = sorted({options["num_robots"] for options in per_task})
+    if len(robots) > 1:
+        raise ValueError(
+            f"the training scenarios fly V's of {robots} robots: one shared policy needs the "
+            "same number in every one (set num_robots)"
+        )
+    merged = {}
+    for name in per_task[0]:
+        values = []
+        for options in per_task:
+            if options[name] not in values:
+                values.append(options[name])
+        merged[name] = values[0] if len(values) == 1 else values
+    return merged
