@@ -26,6 +26,7 @@ from baselines.sb3 import SB3Policy
 from vform_env.config import EnvConfig
 
 __all__ = [
+    "RENAMED_OPTIONS",
     "UNCOMPARED_OPTIONS",
     "EnvMismatchError",
     "ProvenanceWarning",
@@ -38,7 +39,7 @@ __all__ = [
 ]
 
 # EnvConfig fields a feed-forward policy is indifferent to: they shape episode length,
-# termination, the reward, or only infos (which SB3Policy never reads). local_radius is
+# termination, the reward, or only infos (which SB3Policy never reads). obstacle_filter_radius is
 # compared: the obstacle cells of an observation are drawn from that search.
 UNCOMPARED_OPTIONS = frozenset(
     {
@@ -51,13 +52,23 @@ UNCOMPARED_OPTIONS = frozenset(
         "obstacle",
         "effort",
         "collision",
-        "barrier_inner",
-        "barrier_outer",
-        "local_obstacles",
+        "obstacle_radius",
+        "safety_radius",
+        "max_obstacles",
         "reference_horizon",
         "sensing_radius",
     }
 )
+
+
+# EnvConfig fields renamed since models were first saved (v0 of the env took the controller's
+# names for the quantities both have): a train.json written before reads under the new names.
+RENAMED_OPTIONS = {
+    "local_radius": "obstacle_filter_radius",
+    "local_obstacles": "max_obstacles",
+    "barrier_inner": "obstacle_radius",
+    "barrier_outer": "safety_radius",
+}
 
 
 class EnvMismatchError(ValueError):
@@ -151,6 +162,7 @@ def check_env_options(spec: str, model: str | Path, env, allow_mismatch: bool = 
         recorded = {} if summary is None else summary.get("env_overrides") or {}
         if not isinstance(recorded, dict):
             raise ValueError(f"{summary_path}: env_overrides is not an object")
+    recorded = {RENAMED_OPTIONS.get(name, name): value for name, value in recorded.items()}
     differences = [
         f"{name}: {recorded[name]!r} trained vs {now[name]!r} now"
         for name in EnvConfig.field_names()

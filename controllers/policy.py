@@ -21,7 +21,20 @@ from controllers.infos import read_infos
 from controllers.local import solve_local, warm_up
 from controllers.stats import PolicyStats
 
-__all__ = ["DMPCPolicy", "PolicyStats"]
+__all__ = ["SHARED_WITH_ENV", "DMPCPolicy", "PolicyStats"]
+
+# The quantities the controller and the env both have, under the same name in DMPCConfig and
+# vform_env.EnvConfig, and how the controller's value must relate to the env's: the same
+# control period; bounds inside the env's action box; obstacle cells looked up no farther and
+# no more of them than the env hands out in infos. (r_obs and r_safe are shared names too,
+# but the controller may keep a wider berth than the reward's barrier measures.)
+SHARED_WITH_ENV = {
+    "dt": "==",
+    "v_max": "<=",
+    "w_max": "<=",
+    "obstacle_filter_radius": "<=",
+    "max_obstacles": "<=",
+}
 
 
 class DMPCPolicy:
@@ -59,27 +72,18 @@ class DMPCPolicy:
         base = getattr(env, "unwrapped", env)
         cfg = DMPCConfig() if config is None else config
         env_cfg = base.config
-        if abs(cfg.dt - env_cfg.dt) > 1e-12:
-            raise ValueError(f"DMPCConfig.dt={cfg.dt} differs from the env's dt={env_cfg.dt}")
-        if cfg.v_max > env_cfg.v_max + 1e-12 or cfg.w_max > env_cfg.w_max + 1e-12:
-            raise ValueError(
-                f"DMPC bounds (v_max={cfg.v_max}, w_max={cfg.w_max}) exceed the env's action "
-                f"space (v_max={env_cfg.v_max}, w_max={env_cfg.w_max})"
-            )
+        for name, relation in SHARED_WITH_ENV.items():
+            ours, theirs = getattr(cfg, name), getattr(env_cfg, name)
+            fits = abs(ours - theirs) <= 1e-12 if relation == "==" else ours <= theirs + 1e-12
+            if not fits:
+                raise ValueError(
+                    f"DMPCConfig.{name}={ours} must be {relation} the env's {name}={theirs}: "
+                    f"pass the same {name} to both (--set and --dmpc)"
+                )
         if env_cfg.reference_horizon < cfg.horizon:
             raise ValueError(
                 f"the env's reference_horizon={env_cfg.reference_horizon} is shorter than the "
                 f"DMPC horizon={cfg.horizon}; pass reference_horizon={cfg.horizon} to the env"
-            )
-        if cfg.obstacle_filter_radius > env_cfg.local_radius + 1e-12:
-            raise ValueError(
-                f"DMPCConfig.obstacle_filter_radius={cfg.obstacle_filter_radius} exceeds the "
-                f"env's local_radius={env_cfg.local_radius}: pass local_radius to the env"
-            )
-        if cfg.max_obstacles > env_cfg.local_obstacles:
-            raise ValueError(
-                f"DMPCConfig.max_obstacles={cfg.max_obstacles} exceeds the env's "
-                f"local_obstacles={env_cfg.local_obstacles}: pass local_obstacles to the env"
             )
         if warm:
             warm_up(cfg)

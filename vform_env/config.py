@@ -79,10 +79,11 @@ class EnvConfig:
         obs_obstacles: Nearest obstacle cells in each observation (padded and masked;
             ``0 .. MAX_OBSTACLE_SLOTS`` = 10^4).
         obs_radius: Obstacle cells farther than this are left out of observations; at most
-            ``local_radius``, the radius cells are looked up in [map units].
-        local_obstacles: Nearest obstacle cells in ``infos[agent]["obstacles"]`` (the
+            ``obstacle_filter_radius``, the radius cells are looked up in [map units].
+        max_obstacles: Nearest obstacle cells in ``infos[agent]["obstacles"]`` (the
             controller's ``K_near``; ``0 .. MAX_OBSTACLE_SLOTS``).
-        local_radius: Search radius for ``infos[agent]["obstacles"]`` (``r_filter``) [map units].
+        obstacle_filter_radius: Search radius for ``infos[agent]["obstacles"]`` (``r_filter``;
+            the controller's field of the same name) [map units].
         reference_horizon: Steps of the leader's reference in ``infos[agent]["reference"]``
             (``1 .. MAX_REFERENCE_HORIZON`` = 1000).
         sensing_radius: Other robots within this distance of a robot's measured position are
@@ -96,10 +97,10 @@ class EnvConfig:
         obstacle: Reward weight of the obstacle term (capped log barrier).
         effort: Reward weight of the control-effort term (``|v|^2``).
         collision: Reward weight of the collision term (new contacts this step).
-        barrier_inner: Distance to an obstacle cell centre where the reward's barrier caps
+        obstacle_radius: Distance to an obstacle cell centre where the reward's barrier caps
             (``r_obs``) [map units].
-        barrier_outer: Distance beyond which the reward's barrier is zero (``r_safe``); at
-            most ``local_radius``, since the barrier only sees the cells found within it
+        safety_radius: Distance beyond which the reward's barrier is zero (``r_safe``); at
+            most ``obstacle_filter_radius``, since the barrier only sees the cells found within it
             [map units].
     """
 
@@ -119,8 +120,8 @@ class EnvConfig:
     w_max: float = math.pi / 4
     obs_obstacles: int = 8
     obs_radius: float = 6.0
-    local_obstacles: int = 60
-    local_radius: float = 6.0
+    max_obstacles: int = 60
+    obstacle_filter_radius: float = 6.0
     reference_horizon: int = 5
     sensing_radius: float = 3.0
     goal_tolerance: float = 0.5
@@ -130,8 +131,8 @@ class EnvConfig:
     obstacle: float = 0.1
     effort: float = 0.01
     collision: float = 10.0
-    barrier_inner: float = 2.5
-    barrier_outer: float = 4.0
+    obstacle_radius: float = 2.5
+    safety_radius: float = 4.0
 
     def __post_init__(self) -> None:
         # leader_index's upper bound is num_robots - 1, checked by FormationSpec.
@@ -162,10 +163,10 @@ class EnvConfig:
             "v_max",
             "w_max",
             "obs_radius",
-            "local_radius",
+            "obstacle_filter_radius",
             "goal_tolerance",
             "slot_tolerance",
-            "barrier_inner",
+            "obstacle_radius",
         )
         for name in positive:
             value = getattr(self, name)
@@ -187,7 +188,7 @@ class EnvConfig:
             "physics_substeps": (1, MAX_PHYSICS_SUBSTEPS),
             "reference_horizon": (1, MAX_REFERENCE_HORIZON),
             "obs_obstacles": (0, MAX_OBSTACLE_SLOTS),
-            "local_obstacles": (0, MAX_OBSTACLE_SLOTS),
+            "max_obstacles": (0, MAX_OBSTACLE_SLOTS),
         }
         for name, (low, high) in bounded_int.items():
             value = getattr(self, name)
@@ -203,20 +204,20 @@ class EnvConfig:
             self.extra_time,
         )
         require(
-            "barrier_outer",
-            is_real(self.barrier_outer) and self.barrier_outer > self.barrier_inner,
-            f"> barrier_inner ({self.barrier_inner})",
-            self.barrier_outer,
+            "safety_radius",
+            is_real(self.safety_radius) and self.safety_radius > self.obstacle_radius,
+            f"> obstacle_radius ({self.obstacle_radius})",
+            self.safety_radius,
         )
-        # Both are cut at local_radius: observations and the reward's barrier only see the
-        # cells env.py finds within local_radius (``nearest_cells_into``), so anything larger
+        # Both are cut at obstacle_filter_radius: observations and the reward's barrier only
+        # see the cells env.py finds within it (``nearest_cells_into``), so anything larger
         # would be silently ignored.
-        for name in ("obs_radius", "barrier_outer"):
+        for name in ("obs_radius", "safety_radius"):
             require(
                 name,
-                getattr(self, name) <= self.local_radius,
-                f"<= local_radius ({self.local_radius}): only cells within local_radius are "
-                "looked up (raise local_radius too)",
+                getattr(self, name) <= self.obstacle_filter_radius,
+                f"<= obstacle_filter_radius ({self.obstacle_filter_radius}): only cells within "
+                "it are looked up (raise obstacle_filter_radius too)",
                 getattr(self, name),
             )
         angle = self.half_angle_deg

@@ -42,7 +42,7 @@ Infos
 ``infos[agent]`` carries structured data so that no controller slices observations:
 ``pose`` (measured, ``(3,)``), ``neighbours`` (names, parent first), ``neighbour_poses``
 (measured, ``(M_i, 3)``), ``obstacles`` (``(m, 2)`` world centres of the nearest
-``local_obstacles`` occupied cells within ``local_radius`` of the measured position),
+``max_obstacles`` occupied cells within ``obstacle_filter_radius`` of the measured position),
 ``nearby`` (names of the other robots within ``sensing_radius``, nearest first) and
 ``nearby_poses`` (their measured poses, ``(k, 3)``),
 ``layer``, ``parent`` (name or ``None``), ``offset`` (target offset in the parent's frame,
@@ -111,8 +111,12 @@ Version history
   pymunk physics); then, still v0 as valid inputs give the same results: actions checked
   before anything moves (bad ones raise ``ValueError`` naming the agent, huge finite ones
   are clipped and counted), ``copy.deepcopy`` branching an episode, and config limits
-  (``MAX_*`` / ``MIN_DT``, the tunnelling bound, ``obs_radius`` and ``barrier_outer`` at
-  most ``local_radius``: :mod:`vform_env.config`).
+  (``MAX_*`` / ``MIN_DT``, the tunnelling bound, ``obs_radius`` and ``safety_radius`` at
+  most ``obstacle_filter_radius``: :mod:`vform_env.config`). Four options took the
+  controller's names for the quantities both have: ``local_radius`` is
+  ``obstacle_filter_radius``, ``local_obstacles`` is ``max_obstacles``, ``barrier_inner``
+  is ``obstacle_radius`` and ``barrier_outer`` is ``safety_radius`` (a saved model's
+  ``train.json`` with the old names is read under the new ones).
 """
 
 from __future__ import annotations
@@ -226,7 +230,7 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self._obs_buffer = np.zeros((n, self.obs_size), dtype=np.float32)
         self._terms_buffer = np.zeros((n, len(TERM_NAMES)))
         self._nearby_index = np.zeros((n, n - 1), dtype=np.int64)
-        self._cells_buffer = np.zeros((n, max(config.local_obstacles, config.obs_obstacles), 2))
+        self._cells_buffer = np.zeros((n, max(config.max_obstacles, config.obs_obstacles), 2))
         self._cells_count = np.zeros(n, dtype=np.int64)
         self._nearby_count = np.zeros(n, dtype=np.int64)
         # The env only ever asks for the reference at multiples of dt: tabulate it once, up
@@ -326,7 +330,7 @@ class VFormationEnv(ParallelEnv, EzPickle):
         reference_velocity = self._reference_velocity_table[k : k + cfg.reference_horizon + 1]
         self._targets = self.formation.virtual_leader_targets(self._true_poses, reference[0])
         cells, counts = self._cells_buffer, self._cells_count
-        self.grid.nearest_cells_into(measured[:, :2], cfg.local_radius, cells, counts)
+        self.grid.nearest_cells_into(measured[:, :2], cfg.obstacle_filter_radius, cells, counts)
         cells = cells.copy()  # infos hand out views of it: each step gets its own
         observations = self._observations(measured, reference[0], reference_velocity[0], cells)
         terms = self._reward_terms(cells, new_collisions)
@@ -378,8 +382,8 @@ class VFormationEnv(ParallelEnv, EzPickle):
             self._cells_count,
             self._commands,
             new_collisions,
-            cfg.barrier_inner,
-            cfg.barrier_outer,
+            cfg.obstacle_radius,
+            cfg.safety_radius,
             self._terms_buffer,
         )
         return self._terms_buffer
@@ -397,7 +401,7 @@ class VFormationEnv(ParallelEnv, EzPickle):
         """Every agent's infos (the module docstring lists them)."""
         cfg, topology = self.config, self.topology
         term_rows = terms.tolist()
-        local = np.minimum(self._cells_count, cfg.local_obstacles).tolist()
+        local = np.minimum(self._cells_count, cfg.max_obstacles).tolist()
         neighbour_poses = measured[topology.slot_source]
         collisions, totals = new_collisions.tolist(), self.collisions_total.tolist()
         clipped, clip_totals = was_clipped.tolist(), self.clipped_total.tolist()

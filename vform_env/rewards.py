@@ -48,8 +48,8 @@ def stage_terms(
     cell_count: np.ndarray,
     commands: np.ndarray,
     new_collisions: np.ndarray,
-    barrier_inner: float,
-    barrier_outer: float,
+    obstacle_radius: float,
+    safety_radius: float,
     out: np.ndarray,
 ) -> None:
     """Writes the terms into ``out`` ``(N, 5)``, columns in :data:`TERM_NAMES` order.
@@ -63,8 +63,8 @@ def stage_terms(
         cell_count: ``(N,)`` valid entries of ``cells``.
         commands: ``(N, 3)`` applied body-frame commands.
         new_collisions: ``(N,)`` contacts that began this step.
-        barrier_inner: Where the barrier caps [map units].
-        barrier_outer: Where the barrier vanishes [map units].
+        obstacle_radius: Where the barrier caps [map units].
+        safety_radius: Where the barrier vanishes [map units].
         out: ``(N, 5)`` output.
     """
     out[:] = 0.0
@@ -73,7 +73,7 @@ def stage_terms(
         out[i, 0] = ex * ex + ey * ey + wrap_to_pi(poses[i, 2] - targets[i, 2]) ** 2
         for k in range(cell_count[i]):
             d = np.hypot(cells[i, k, 0] - poses[i, 0], cells[i, k, 1] - poses[i, 1])
-            out[i, 2] += barrier(d, barrier_inner, barrier_outer)
+            out[i, 2] += barrier(d, obstacle_radius, safety_radius)
         out[i, 3] = commands[i, 0] ** 2 + commands[i, 1] ** 2 + commands[i, 2] ** 2
         out[i, 4] = new_collisions[i]
     for e in range(edges.shape[0]):

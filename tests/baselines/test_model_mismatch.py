@@ -148,6 +148,16 @@ def test_an_old_train_json_still_refuses_what_it_knows(trained, tmp_path):
         make_policy(spec, _env(obs_radius=5.0, v_max=0.5))
 
 
+def test_a_train_json_with_renamed_options_is_read_under_the_new_names(trained, tmp_path):
+    summary = json.loads((trained / "train.json").read_text())
+    options = summary["env_options"]
+    options["local_radius"] = options.pop("obstacle_filter_radius")  # as written before v0.1
+    spec = _copy(trained, tmp_path, summary)
+    assert isinstance(make_policy(spec, _env(obs_radius=5.0)), SB3Policy)
+    with pytest.raises(EnvMismatchError, match=r"obstacle_filter_radius: 6\.0 trained vs 7\.0"):
+        make_policy(spec, _env(obs_radius=5.0, obstacle_filter_radius=7.0))
+
+
 def test_an_option_that_varied_over_a_suite_accepts_any_of_its_values(trained, tmp_path):
     summary = json.loads((trained / "train.json").read_text())
     summary["env_options"]["spacing"] = [2.0, 2.5]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -10,10 +12,11 @@ from controllers.config import DMPCConfig
 from controllers.cost import TERM_NAMES, cost_and_grad
 from controllers.dmpc import DMPCTeam, MessageBus, shift_horizon
 from controllers.local import solve_local
-from controllers.policy import DMPCPolicy
+from controllers.policy import SHARED_WITH_ENV, DMPCPolicy
 from controllers.sqp import STATUS_NAMES, SolveResult, minimize_box
+from vform_env.config import EnvConfig
 from vform_eval.rollout import record_episode
-from vform_eval.run_folder import role_names
+from vform_eval.tables import role_names
 from vform_model.formation import FormationSpec
 
 # The paper's Table 2 average position errors, by role.
@@ -151,7 +154,7 @@ def test_policy_checks_that_it_fits_the_env():
         DMPCPolicy.from_env(env, DMPCConfig(dt=0.05), warm=False)
     with pytest.raises(ValueError, match="reference_horizon"):
         DMPCPolicy.from_env(env, DMPCConfig(horizon=8), warm=False)
-    with pytest.raises(ValueError, match="exceed the env"):
+    with pytest.raises(ValueError, match="v_max=2.0 must be <= the env"):
         DMPCPolicy.from_env(env, DMPCConfig(v_max=2.0), warm=False)
     longer = vform_env.parallel_env("open", reference_horizon=8)
     assert DMPCPolicy.from_env(longer, DMPCConfig(horizon=8), warm=False).team.config.horizon == 8
@@ -239,9 +242,27 @@ def test_team_rejects_a_separation_zone_wider_than_the_formation():
     assert DMPCTeam(formation, DMPCConfig(separation_weight=0.0)).config.separation_weight == 0
 
 
-def test_policy_rejects_sensing_the_env_does_not_provide():
+@pytest.mark.parametrize(
+    ("dmpc", "name"),
+    [
+        ({"obstacle_filter_radius": 8.0}, "obstacle_filter_radius"),
+        ({"max_obstacles": 80}, "max_obstacles"),
+        ({"dt": 0.05}, "dt"),
+        ({"v_max": 1.5}, "v_max"),
+    ],
+)
+def test_policy_rejects_sensing_or_bounds_the_env_does_not_provide(dmpc, name):
     env = vform_env.parallel_env("open")
-    with pytest.raises(ValueError, match="local_radius"):
-        DMPCPolicy.from_env(env, DMPCConfig(obstacle_filter_radius=8.0), warm=False)
-    with pytest.raises(ValueError, match="local_obstacles"):
-        DMPCPolicy.from_env(env, DMPCConfig(max_obstacles=80), warm=False)
+    with pytest.raises(ValueError, match=f"DMPCConfig.{name}=.* the env's {name}="):
+        DMPCPolicy.from_env(env, DMPCConfig(**dmpc), warm=False)
+
+
+def test_shared_quantities_have_one_name_in_both_configs():
+    # The same quantity under the same name: a value set for the env (--set) is the value
+    # the controller is checked against (--dmpc), with no table of aliases between them.
+    env_fields = set(EnvConfig.field_names())
+    dmpc_fields = {f.name for f in dataclasses.fields(DMPCConfig)}
+    assert set(SHARED_WITH_ENV) <= env_fields & dmpc_fields
+    assert {"obstacle_radius", "safety_radius"} <= env_fields & dmpc_fields
+    env = vform_env.parallel_env("open", obstacle_filter_radius=8.0, max_obstacles=80)
+    DMPCPolicy.from_env(env, DMPCConfig(obstacle_filter_radius=8.0, max_obstacles=80), warm=False)

@@ -36,11 +36,11 @@ from vform_env.world import World
         ({"extra_time": 1e300}, ("extra_time",)),
         ({"reference_horizon": MAX_REFERENCE_HORIZON + 1}, ("reference_horizon",)),
         ({"obs_obstacles": MAX_OBSTACLE_SLOTS + 1}, ("obs_obstacles",)),
-        ({"local_obstacles": 10**9}, ("local_obstacles",)),
+        ({"max_obstacles": 10**9}, ("max_obstacles",)),
         ({"num_robots": MAX_ROBOTS + 1}, ("num_robots",)),
-        ({"obs_radius": 8.0}, ("obs_radius", "local_radius")),
-        ({"local_radius": 3.0}, ("obs_radius", "local_radius")),
-        ({"barrier_outer": 7.0}, ("barrier_outer", "local_radius")),
+        ({"obs_radius": 8.0}, ("obs_radius", "obstacle_filter_radius")),
+        ({"obstacle_filter_radius": 3.0}, ("obs_radius", "obstacle_filter_radius")),
+        ({"safety_radius": 7.0}, ("safety_radius", "obstacle_filter_radius")),
         ({"v_max": 10**400}, ("v_max",)),
         ({"extra_time": 10**400}, ("extra_time",)),
         ({"sensing_radius": float("inf")}, ("sensing_radius",)),
@@ -64,11 +64,11 @@ def test_limits_themselves_are_accepted():
         max_steps=MAX_STEPS,
         reference_horizon=MAX_REFERENCE_HORIZON,
         obs_obstacles=MAX_OBSTACLE_SLOTS,
-        local_obstacles=MAX_OBSTACLE_SLOTS,
+        max_obstacles=MAX_OBSTACLE_SLOTS,
         num_robots=MAX_ROBOTS,
     )
     # Equal radii are fine: nothing is cut.
-    EnvConfig(obs_radius=5.0, local_radius=5.0, barrier_outer=5.0)
+    EnvConfig(obs_radius=5.0, obstacle_filter_radius=5.0, safety_radius=5.0)
 
 
 @settings(max_examples=60, deadline=None)
@@ -116,5 +116,7 @@ def test_the_bound_is_what_keeps_robots_out_of_walls():
 def test_env_refuses_radii_it_would_silently_cut():
     with pytest.raises(ValueError, match="obs_radius"):
         vform_env.parallel_env("cluttered", obs_radius=9.0)
-    env = vform_env.parallel_env("cluttered", obs_radius=4.0, local_radius=4.0, barrier_outer=3.0)
-    assert env.config.local_radius == 4.0
+    env = vform_env.parallel_env(
+        "cluttered", obs_radius=4.0, obstacle_filter_radius=4.0, safety_radius=3.0
+    )
+    assert env.config.obstacle_filter_radius == 4.0

@@ -261,7 +261,7 @@ def test_bad_actions_raise_naming_the_agent_and_change_nothing(change, message):
         ({"num_robots": 1}, "num_robots"),
         ({"noise": "on"}, "noise"),
         ({"max_steps": 0}, "max_steps"),
-        ({"barrier_outer": 1.0}, "barrier_outer"),
+        ({"safety_radius": 1.0}, "safety_radius"),
     ],
 )
 def test_invalid_configuration_fails_at_construction(overrides, message):
@@ -343,7 +343,7 @@ def test_human_render_opens_a_pygame_window(monkeypatch):
 
 
 def test_zero_obstacle_slots_are_allowed():
-    env = vform_env.parallel_env("paper", obs_obstacles=0, local_obstacles=0)
+    env = vform_env.parallel_env("paper", obs_obstacles=0, max_obstacles=0)
     observations, infos = env.reset(seed=0)
     assert observations["robot_0"].shape == (9 + 4 * env.max_neighbours + 3,)
     assert infos["robot_0"]["obstacles"].shape == (0, 2)
