@@ -154,7 +154,7 @@ def test_policy_checks_that_it_fits_the_env():
         DMPCPolicy.from_env(env, DMPCConfig(dt=0.05), warm=False)
     with pytest.raises(ValueError, match="reference_horizon"):
         DMPCPolicy.from_env(env, DMPCConfig(horizon=8), warm=False)
-    with pytest.raises(ValueError, match="v_max=2.0 must be <= the env"):
+    with pytest.raises(ValueError, match=r"v_max=2\.0 must be <= the env"):
         DMPCPolicy.from_env(env, DMPCConfig(v_max=2.0), warm=False)
     longer = vform_env.parallel_env("open", reference_horizon=8)
     assert DMPCPolicy.from_env(longer, DMPCConfig(horizon=8), warm=False).team.config.horizon == 8
