@@ -72,6 +72,10 @@ def test_ctrl_c_during_the_episode(tmp_path):
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
+        # A test runner started in the background (as CI may be) inherits SIGINT ignored, and
+        # so would the child, which then rightly keeps ignoring it: give it the default that a
+        # terminal gives `vform`, so that Python installs its KeyboardInterrupt handler.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     seen = b""
     while b"step" not in seen:  # the progress bar: the episode is running
