@@ -1,7 +1,9 @@
 """Classical baselines: a leader-follower feedback controller with potential-field obstacle
 repulsion, and a random policy. Both read only ``infos`` (or the action space), like the DMPC.
 
-Both are :class:`vform_eval.rollout.Policy` objects, driven by ``reset()`` and
+They read the env's info layout (:mod:`vform_env.env`): ``parent`` is an index (``-1`` for
+the leader), neighbour slot 0 is the parent, obstacle cells come padded with a mask. Both are
+:class:`vform_eval.rollout.Policy` objects, driven by ``reset()`` and
 ``act(observations, infos) -> actions``; the evaluation names them ``pf`` and ``random``
 (:mod:`vform_eval.policies`).
 """
@@ -94,7 +96,7 @@ class PotentialFieldPolicy:
         actions = {}
         for agent, info in infos.items():
             pose = poses[agent]
-            if info["parent"] is None:
+            if info["parent"] < 0:  # the leader
                 target = np.asarray(info["reference"][0], dtype=float)
                 velocity = np.asarray(info["reference_velocity"][0], dtype=float)
                 world_velocity = np.array(
@@ -102,12 +104,13 @@ class PotentialFieldPolicy:
                 )
                 target_rate = velocity[2]
             else:
-                parent = np.asarray(info["neighbour_poses"][0], dtype=float)
+                parent = np.asarray(info["neighbour_poses"][0], dtype=float)  # parent first
                 ox, oy = info["offset"]
                 target = np.array([*offset_point(*parent, ox, oy), parent[2]])
                 world_velocity, target_rate = np.zeros(2), 0.0
             push = np.zeros(2)
             cells = np.asarray(info["obstacles"], dtype=float).reshape(-1, 2)
+            cells = cells[np.asarray(info["obstacle_mask"], dtype=bool)]
             if len(cells):
                 gap = pose[:2] - cells
                 d = np.maximum(np.hypot(gap[:, 0], gap[:, 1]), 1e-6)

@@ -5,7 +5,9 @@
 action and reward are those of its robot in the parallel env (:mod:`vform_env.env`);
 its teammates are driven by :class:`controllers.policy.DMPCPolicy`, which still plans for
 the learner's robot from its measured pose but whose command for it is replaced by the
-learner's. Termination and truncation are the parallel env's (all robots end together).
+learner's. Termination and truncation are the parallel env's (all robots end together);
+the info dict is its robot's, in the parallel env's fixed layout (numbers only, fixed shapes:
+what ``gymnasium.vector`` stacks).
 
 The default learner is the first second-layer follower (``robot_0`` of 5): a leaf of the
 topology, so no teammate tracks it and a poor learner cannot drag the V apart.
@@ -97,8 +99,8 @@ class FollowerEnv(gymnasium.Env):
             float(rewards[agent]),
             bool(terminations[agent]),
             bool(truncations[agent]),
-            # The parallel env reuses its static info entries (offsets, names) every step;
-            # gymnasium's contract is fresh data per call.
+            # The DMPC teammates read these infos at the next step: the learner gets its own
+            # copy, which it may keep or modify without steering them.
             copy.deepcopy(infos[agent]),
         )
 

@@ -38,11 +38,14 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper
 
+from vform_env.infos import REWARD_KEYS
+
 __all__ = ["DEFAULT_INFO_KEYS", "AgentVecEnv", "SB3Policy", "SubprocAgentVecEnv", "make_vec_env"]
 
-# Only these env info entries cross to SB3: the full infos (obstacle cells, reference
-# segments) would be pickled through the pipes on every step for nothing.
-DEFAULT_INFO_KEYS = ("reward_terms", "collisions")
+# Only these env info entries cross to SB3 (the reward's terms, flat ``reward_<term>``
+# scalars, and the step's new contacts): the full infos (obstacle cells, reference segments)
+# would be pickled through the pipes on every step for nothing.
+DEFAULT_INFO_KEYS = (*REWARD_KEYS, "collisions")
 
 ALGORITHMS = {"ppo": PPO, "sac": SAC}
 

@@ -405,6 +405,7 @@ def _write_summary(
     path = plan.out_dir / "train.json"
     summary = {
         "algo": plan.algo,
+        "backend": "sb3",
         "source": plan.source,
         "scenario": plan.name if plan.source == "scenario" else None,
         "suite": plan.name if plan.source == "suite" else None,

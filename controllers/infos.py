@@ -2,10 +2,17 @@
 
 The policy runs every control period for every robot, so the checks are arranged to cost
 almost nothing when the input is good: the poses are stacked and checked as one array,
-each robot's obstacle cells get a shape test and one reduction, and only when something is
-wrong does a slower pass find the robot and the value to name in the error. Measured on the
-paper scenario: about 20 us per cycle for five robots (14 us more than reading without
-checks), against a ~400 us cycle.
+each robot's obstacle cells get a shape test, the mask's selection and one reduction, its
+nearby robots a selection and three comparisons, and only when something is wrong does a
+slower pass find the robot and the value to name in the error. Measured on the paper
+scenario: about 19 us per cycle for five robots (11 us with the v0 layout's unpadded lists
+of names and cells; the masks' selections are most of the difference), against a ~400 us
+cycle.
+
+The infos are the env's fixed layout (:mod:`vform_env.env`): obstacle cells padded to
+``(O, 2)`` with an ``obstacle_mask``, nearby robots as indices (``env.possible_agents``
+order) with a ``nearby_mask``. Only the rows a mask marks are read: padding may hold
+anything.
 """
 
 from __future__ import annotations
@@ -18,7 +25,8 @@ import numpy as np
 __all__ = ["PolicyInputs", "read_infos"]
 
 PolicyInputs = tuple[np.ndarray, list[np.ndarray], np.ndarray, list[list[int]]]
-_F64 = np.dtype(np.float64)
+_F64, _I64, _BOOL = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
+_ABSENT = object()  # an entry not given (``None`` given is an error, not an absence)
 
 
 def _all_finite(arr: np.ndarray) -> bool:
@@ -105,21 +113,47 @@ def _read_poses(rows: list, agents: Sequence[str]) -> np.ndarray:
     return poses
 
 
-def _read_obstacles(agent: str, value) -> np.ndarray:
+def _as_mask(agent: str, key: str, value, length: int, of: str) -> np.ndarray:
+    """A ``(length,)`` bool mask from booleans or 0 / 1 numbers, else an error naming it."""
+    mask = value if isinstance(value, np.ndarray) else _as_float(agent, key, value)
+    if mask.shape != (length,):
+        given = "" if isinstance(value, np.ndarray) else f" ({type(value).__name__})"
+        raise ValueError(
+            f"DMPCPolicy: infos[{agent!r}][{key!r}] must have shape ({length},) (one flag per "
+            f"{of}), got {mask.shape}{given}"
+        )
+    if mask.dtype == np.bool_:
+        return mask
+    if mask.dtype.kind not in "iuf":
+        raise ValueError(
+            f"DMPCPolicy: infos[{agent!r}][{key!r}] must hold booleans or 0 / 1, got dtype "
+            f"{mask.dtype}"
+        )
+    bad = np.flatnonzero((mask != 0) & (mask != 1))
+    if len(bad):
+        raise ValueError(
+            f"DMPCPolicy: infos[{agent!r}][{key!r}] must hold booleans or 0 / 1, got "
+            f"{mask[bad[0]]} at index {bad[0]}"
+        )
+    return mask != 0
+
+
+def _read_obstacles(agent: str, value, mask) -> np.ndarray:
     cells = _as_float(agent, "obstacles", value)
     if cells.ndim != 2 or cells.shape[1] != 2:
-        if cells.size == 0:  # "no cells" in any shape, e.g. []
-            return cells.reshape(0, 2)
         raise ValueError(
-            f"DMPCPolicy: infos[{agent!r}]['obstacles'] must have shape (m, 2) (cell centres), "
-            f"got {cells.shape}"
+            f"DMPCPolicy: infos[{agent!r}]['obstacles'] must have shape (O, 2) (cell centres, "
+            f"padded), got {cells.shape}"
         )
-    if cells.size and not _all_finite(cells):
+    flags = _as_mask(agent, "obstacle_mask", mask, len(cells), "row of 'obstacles'")
+    valid = cells[flags]
+    if valid.size and not _all_finite(valid):
+        shown = np.where(flags[:, None], cells, 0.0)  # name the row in the padded array
         raise ValueError(
-            f"DMPCPolicy: infos[{agent!r}]['obstacles'] holds a non-finite cell centre: "
-            f"{_first_bad(cells)}"
+            f"DMPCPolicy: infos[{agent!r}]['obstacles'] holds a non-finite cell centre under "
+            f"obstacle_mask: {_first_bad(shown)}"
         )
-    return cells
+    return valid
 
 
 def _read_reference(leader: str, value, horizon: int) -> np.ndarray:
@@ -137,28 +171,77 @@ def _read_reference(leader: str, value, horizon: int) -> np.ndarray:
     return reference
 
 
-def _read_nearby(agent: str, i: int, value, index: Mapping[str, int]) -> list[int]:
-    # The env gives a tuple of names: test that first, the ABC check costs ~1 us.
-    if type(value) is not tuple and (
-        isinstance(value, (str, bytes)) or not isinstance(value, Sequence | np.ndarray)
-    ):
-        raise ValueError(
-            f"DMPCPolicy: infos[{agent!r}]['nearby'] must be a sequence of agent names, "
-            f"got {type(value).__name__}"
-        )
+def _as_index(agent: str, value) -> np.ndarray:
+    """A ``(K,)`` int64 array of robot indices, else an error naming what it is."""
     try:
-        out = [index[name] for name in value]
-    except (KeyError, TypeError):  # TypeError: an unhashable entry
-        out = None
-    if out is None or i in out:
-        for name in value:  # slow path, only for bad input: name the culprit
-            if not isinstance(name, str) or name not in index:
-                raise ValueError(
-                    f"DMPCPolicy: infos[{agent!r}]['nearby'] names {name!r}, which is not one "
-                    f"of the team's agents {list(index)}"
-                )
-        raise ValueError(f"DMPCPolicy: infos[{agent!r}]['nearby'] lists the robot itself")
-    return out
+        index = value if isinstance(value, np.ndarray) else np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        index = None
+        problem = f"({exc})"
+    if index is not None and index.ndim == 1 and index.dtype.kind in "iu":
+        return index.astype(np.int64, copy=False)
+    if index is not None:
+        problem = f"{type(value).__name__} of dtype {index.dtype}, shape {index.shape}"
+    raise ValueError(
+        f"DMPCPolicy: infos[{agent!r}]['nearby_index'] must be a (K,) array of robot indices "
+        f"(integers, env.possible_agents order), got {problem}"
+    )
+
+
+def _read_nearby(agent: str, i: int, row: Mapping, n: int) -> list[int]:
+    """The robots ``row``'s range sensor reports: ``nearby_index`` where ``nearby_mask``."""
+    value = row.get("nearby_index", _ABSENT)
+    flags = row.get("nearby_mask", _ABSENT)
+    # The env's int64 index and bool mask: test that first.
+    if (
+        type(value) is np.ndarray
+        and type(flags) is np.ndarray
+        and value.dtype is _I64
+        and flags.dtype is _BOOL
+        and value.ndim == 1
+        and flags.shape == value.shape
+    ):
+        out = value[flags].tolist()
+        if not out or (min(out) >= 0 and max(out) < n and i not in out):
+            return out
+        return _check_nearby(agent, i, value, flags, n)
+    if value is _ABSENT:
+        if "nearby" in row or flags is not _ABSENT:
+            what = "'nearby' (names, the v0 layout)" if "nearby" in row else "'nearby_mask'"
+            raise ValueError(
+                f"DMPCPolicy: infos[{agent!r}] has {what} but no 'nearby_index': give the "
+                "robots' indices (env.possible_agents order) and a 'nearby_mask'"
+            )
+        return []
+    value = _as_index(agent, value)
+    flags = (
+        value >= 0
+        if flags is _ABSENT
+        else _as_mask(agent, "nearby_mask", flags, len(value), "slot of 'nearby_index'")
+    )
+    return _check_nearby(agent, i, value, flags, n)
+
+
+def _check_nearby(agent: str, i: int, value: np.ndarray, flags: np.ndarray, n: int) -> list[int]:
+    """``value[flags]`` as a list, once every robot index in it is checked."""
+    for k in np.flatnonzero(flags).tolist():
+        j = int(value[k])
+        if j < 0:
+            raise ValueError(
+                f"DMPCPolicy: infos[{agent!r}]['nearby_mask'] marks slot {k}, but "
+                f"nearby_index there is {j} (padding)"
+            )
+        if j >= n:
+            raise ValueError(
+                f"DMPCPolicy: infos[{agent!r}]['nearby_index'] holds {j} at slot {k}, which "
+                f"is not a robot index of the team (0 .. {n - 1})"
+            )
+        if j == i:
+            raise ValueError(
+                f"DMPCPolicy: infos[{agent!r}]['nearby_index'] lists the robot itself ({i}) "
+                f"at slot {k}"
+            )
+    return value[flags].tolist()
 
 
 def read_infos(
@@ -171,8 +254,9 @@ def read_infos(
     """Everything one DMPC cycle needs from ``infos``, checked.
 
     Args:
-        infos: The env's per-agent info dicts (``pose``, ``obstacles``, optional ``nearby``;
-            the leader's ``reference``).
+        infos: The env's per-agent info dicts (:mod:`vform_env.env`'s layout): ``pose``,
+            ``obstacles`` with ``obstacle_mask``, optionally ``nearby_index`` with
+            ``nearby_mask`` (robot indices, in ``agents`` order); the leader's ``reference``.
         agents: The team's agent names, robot ``i`` first to last.
         index: ``agents[i] -> i``.
         leader: Index of the leader, whose ``reference`` is read.
@@ -180,36 +264,47 @@ def read_infos(
 
     Returns:
         ``(poses, obstacles, reference, nearby)``: ``(N, 3)`` measured poses, per robot an
-        ``(m_i, 2)`` array of obstacle-cell centres, the ``(H + 1, 3)`` reference and per
-        robot the indices of the robots its sensor sees.
+        ``(m_i, 2)`` array of the obstacle-cell centres its mask marks (in their order), the
+        ``(H + 1, 3)`` reference and per robot the indices of the robots its sensor sees.
 
     Raises:
         ValueError: Naming the agent and the entry, before anything is solved: a missing or
             unknown agent, a pose that is not ``(3,)`` or not finite, obstacle cells that are
-            not ``(m, 2)`` or not finite, a ``nearby`` name outside the team (or the robot
-            itself), a reference too short or not finite.
+            not ``(O, 2)`` or, where masked in, not finite, a mask of the wrong shape or not
+            0 / 1, a ``nearby_index`` that is not integers, outside the team or the robot
+            itself where masked in (or masked in on padding), a reference too short or not
+            finite.
     """
     rows = _agent_infos(infos, agents, index)
     poses = _read_poses(rows, agents)
     obstacles = []
     for agent, row in zip(agents, rows, strict=True):
-        cells = _entry(row, agent, "obstacles")
-        # Inline fast path for what the env gives (float64 (m, 2), usually m = 0); anything
-        # else is converted, or refused naming what is wrong, by _read_obstacles.
-        if not (
+        cells, mask = _entry(row, agent, "obstacles"), _entry(row, agent, "obstacle_mask")
+        # Inline fast path for what the env gives (float64 (O, 2) and a bool (O,) mask);
+        # anything else is converted, or refused naming what is wrong, by _read_obstacles.
+        if (
             type(cells) is np.ndarray
             and cells.dtype is _F64
             and cells.ndim == 2
             and cells.shape[1] == 2
-            and (cells.size == 0 or math.isfinite(cells.sum()))
+            and type(mask) is np.ndarray
+            and mask.dtype == np.bool_
+            and mask.shape == cells.shape[:1]
         ):
-            cells = _read_obstacles(agent, cells)
+            valid = cells[mask]
+            # One reduction; the exact test (and the error) only when the sum is not finite.
+            if valid.size and not math.isfinite(valid.sum()):
+                valid = _read_obstacles(agent, cells, mask)
+            cells = valid
+        else:
+            cells = _read_obstacles(agent, cells, mask)
         obstacles.append(cells)
     reference = _read_reference(
         agents[leader], _entry(rows[leader], agents[leader], "reference"), horizon
     )
+    n = len(agents)
     nearby = [
-        _read_nearby(agent, i, row.get("nearby", ()), index)
+        _read_nearby(agent, i, row, n)
         for i, (agent, row) in enumerate(zip(agents, rows, strict=True))
     ]
     return poses, obstacles, reference, nearby

@@ -3,11 +3,12 @@
 It follows vform's one policy protocol, ``reset()`` and ``act(observations, infos) ->
 actions`` (:class:`vform_eval.rollout.Policy`), which is what the evaluation drives.
 
-The policy reads only ``infos`` (measured poses, local obstacle cells, the leader's
-reference): everything a robot would know on real hardware, nothing sliced from observation
-vectors. Malformed ``infos`` are refused with a ``ValueError`` naming the agent before any
-solve (:func:`controllers.infos.read_infos`). Each cycle's per-robot solve times, iterations
-and statuses are in ``last_report``; ``stats`` keeps running statistics of them in constant
+The policy reads only ``infos`` in the env's layout (measured poses, the local obstacle
+cells its mask marks, the nearby robots by index, the leader's reference): everything a
+robot would know on real hardware, nothing sliced from observation vectors. Malformed
+``infos`` are refused with a ``ValueError`` naming the agent before any solve
+(:func:`controllers.infos.read_infos`). Each cycle's per-robot solve times, iterations and
+statuses are in ``last_report``; ``stats`` keeps running statistics of them in constant
 memory (:class:`controllers.stats.PolicyStats`), however long the controller runs.
 """
 
@@ -100,8 +101,9 @@ class DMPCPolicy:
 
         Raises:
             ValueError: Naming the agent and the entry when ``infos`` lack an agent, name one
-                the policy was not built for, or hold a pose, obstacle cells, ``nearby``
-                names or a reference that are malformed or not finite (nothing is solved).
+                the policy was not built for, or hold a pose, obstacle cells or their mask,
+                nearby robot indices or their mask, or a reference that are malformed or not
+                finite (nothing is solved).
         """
         poses, obstacles, reference, nearby = read_infos(
             infos, self.agents, self.index, self.team.formation.leader, self.team.config.horizon

@@ -99,7 +99,8 @@ def test_vform_run_with_the_dmpc_loads_no_rl_baseline(tmp_path):
         "from vform_cli.main import main\n"
         f"argv = ['run', '--scenario', 'paper', '--steps', '3', '--quiet', '--out', {str(out)!r}]\n"
         "assert main(argv) == 0\n"
-        "loaded = [m for m in ('baselines', 'torch', 'stable_baselines3') if m in sys.modules]\n"
+        "heavy = ('baselines', 'torch', 'stable_baselines3', 'ray')\n"
+        "loaded = [m for m in heavy if m in sys.modules]\n"
         "assert not loaded, loaded\n"
     )
     assert (out / "run.npz").is_file()

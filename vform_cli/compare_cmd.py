@@ -4,6 +4,8 @@ vform compare --suite smoke --policies dmpc,pf,random --out /tmp/cmp
 vform compare --suite smoke --policies dmpc,pf --dmpc separation_weight=0 --out /tmp/cmp_literal
 vform compare --suite standard --policies dmpc,ppo:/tmp/ppo/model.zip,pf,random \
     --episodes 3 --max-steps 600 --out /tmp/cmp_standard
+vform compare --suite standard --policies dmpc,rllib:/tmp/ppo_rllib --backend ray \
+    --episodes 5 --out /tmp/cmp_ray
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 from vform_cli.args import add_dmpc, add_env_overrides, add_solver, count, dmpc_options
 from vform_cli.errors import UsageError
 from vform_env import suites
-from vform_eval.compare import compare
+from vform_eval.compare import BACKENDS, compare
 from vform_eval.policies import POLICY_NAMES, PolicySpec
 
 
@@ -49,6 +51,19 @@ def add_parser(commands) -> None:
         help="let a saved model drive entries built with other env options than its "
         "train.json records (refused by default, with the list of differences)",
     )
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="inproc",
+        help="run the episodes one by one here (inproc, default) or as Ray tasks (ray, the "
+        "rllib extra); the rows are the same",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="with --backend ray: join a running Ray cluster ('auto' or HOST:PORT); "
+        "default: start Ray here",
+    )
     parser.add_argument("--no-plots", action="store_true", help="tables only")
     parser.add_argument("--overwrite", action="store_true", help="replace a comparison")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -59,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not policies:
         raise UsageError("--policies is empty")
+    if args.address is not None and args.backend != "ray":
+        raise UsageError("--address names a Ray cluster: it needs --backend ray")
     kinds = {PolicySpec.parse(p).kind for p in policies}
     solver, dmpc = dmpc_options(args, uses_dmpc="dmpc" in kinds)
     result = _compare(args, policies, solver, dmpc)
@@ -88,4 +105,6 @@ def _compare(args: argparse.Namespace, policies: list[str], solver: str, dmpc: d
         progress=not args.quiet,
         overwrite=args.overwrite,
         allow_mismatch=args.allow_mismatch,
+        backend=args.backend,
+        address=args.address,
     )

@@ -1,9 +1,14 @@
-"""``vform train``: train PPO or SAC, one policy shared by every robot.
+"""``vform train``: train PPO or SAC (SB3) or PPO, APPO or SAC (RLlib), one policy shared
+by every robot.
 
 vform train --algo ppo --scenario open --timesteps 200000 --seed 0 --out /tmp/ppo_open
 vform train --algo sac --suite smoke --timesteps 50000 --out /tmp/sac --envs 1
 vform train --algo ppo --scenario open --timesteps 400000 --out /tmp/ppo_open \
     --resume /tmp/ppo_open/checkpoints/ppo_200000_steps.zip
+vform train --backend rllib --algo appo --scenario open --timesteps 200000 --env-runners 2 \
+    --out /tmp/appo_open
+vform train --backend rllib --algo ppo --suite standard --timesteps 1e6 --env-runners 16 \
+    --address auto --out /tmp/ppo_cluster
 """
 
 from __future__ import annotations
@@ -19,24 +24,50 @@ from vform_cli.errors import UsageError
 from vform_eval.policies import TRAINED_KINDS
 
 VEC_CHOICES = ("auto", "subproc", "inproc")
+BACKENDS = ("sb3", "rllib")
+# baselines.rllib_hyperparameters.ALGORITHMS' keys; named here so that `vform --help` does
+# not import Ray.
+RLLIB_ALGOS = ("ppo", "appo", "sac")
+# Flags of one backend only: given with the other, they are an error, not ignored.
+_SB3_ONLY = {"resume": "--resume", "vec": "--vec"}
+_RLLIB_ONLY = {"env_runners": "--env-runners", "address": "--address", "num_cpus": "--num-cpus"}
 
 
 def add_parser(commands) -> None:
     parser = commands.add_parser(
         "train",
-        help="train a PPO/SAC baseline (one shared policy for all robots)",
-        description="Train PPO or SAC with parameter sharing; writes DIR/model.zip, "
-        "DIR/train.json, TensorBoard logs in DIR/tb and checkpoints in DIR/checkpoints. "
-        "Timesteps count robot transitions (an env step of N robots counts N).",
+        help="train a PPO/SAC (SB3) or PPO/APPO/SAC (RLlib) baseline (one shared policy)",
+        description="Train with parameter sharing; writes DIR/model.zip (SB3) or "
+        "DIR/checkpoint (RLlib), DIR/train.json, TensorBoard logs in DIR/tb and checkpoints "
+        "in DIR/checkpoints. Timesteps count robot transitions (an env step of N robots "
+        "counts N).",
     )
-    parser.add_argument("--algo", required=True, choices=TRAINED_KINDS)
+    parser.add_argument(
+        "--algo",
+        required=True,
+        choices=sorted({*TRAINED_KINDS, *RLLIB_ALGOS}),
+        help="ppo or sac (sb3); ppo, appo or sac (rllib)",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="sb3",
+        help="stable-baselines3 in this process (default), or RLlib's new API stack on Ray "
+        "(the rllib extra; --hp keys are then RLlib's names, e.g. lr, "
+        "train_batch_size_per_learner, fcnet_hiddens)",
+    )
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--scenario", help="train on one scenario (built with --seed)")
     source.add_argument("--suite", help="cycle training episodes over a suite's scenarios")
     parser.add_argument("--timesteps", type=count, required=True, help="total robot transitions")
     parser.add_argument("--seed", type=int, default=0, help="model, env and scenario seed")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
-    parser.add_argument("--envs", type=count, default=2, help="sub-envs (default 2)")
+    parser.add_argument(
+        "--envs",
+        type=count,
+        default=None,
+        help="sub-envs (sb3, default 2) or envs per env runner (rllib, default 1)",
+    )
     parser.add_argument(
         "--resume",
         type=Path,
@@ -78,23 +109,67 @@ def add_parser(commands) -> None:
     parser.add_argument(
         "--vec",
         choices=VEC_CHOICES,
-        default="auto",
-        help="sub-envs in worker processes (subproc), in this process (inproc), or "
-        "subproc only when there are more cores than sub-envs (auto)",
+        default=None,
+        help="sb3: sub-envs in worker processes (subproc), in this process (inproc), or "
+        "subproc only when there are more cores than sub-envs (auto, the default)",
+    )
+    parser.add_argument(
+        "--env-runners",
+        type=int,
+        default=None,
+        metavar="K",
+        help="rllib: remote EnvRunner actors sampling in parallel (default 0: the driver samples)",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="rllib: join a running Ray cluster ('auto' or HOST:PORT); default: start Ray "
+        "in this process",
+    )
+    parser.add_argument(
+        "--num-cpus",
+        type=count,
+        default=None,
+        metavar="N",
+        help="rllib: CPUs of the Ray started here (default: this machine's, at least one "
+        "per env runner plus the learner's)",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace DIR/model.zip")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    # SB3 and torch load only when a training actually starts: `vform --help` stays fast.
-    from baselines.train import train
+def _check_backend_flags(args: argparse.Namespace) -> None:
+    """The flags of the other backend, or an algorithm this backend lacks: one line each."""
+    algos = RLLIB_ALGOS if args.backend == "rllib" else TRAINED_KINDS
+    if args.algo not in algos:
+        raise UsageError(
+            f"--algo {args.algo} needs --backend rllib"
+            if args.algo in RLLIB_ALGOS
+            else f"--algo {args.algo} is not an {args.backend} algorithm"
+        )
+    other = _SB3_ONLY if args.backend == "rllib" else _RLLIB_ONLY
+    for dest, flag in other.items():
+        if getattr(args, dest) is not None:
+            backend = "sb3" if args.backend == "rllib" else "rllib"
+            raise UsageError(f"{flag} is a --backend {backend} option")
+    if args.env_runners is not None and args.env_runners < 0:
+        raise UsageError(f"--env-runners must be >= 0, got {args.env_runners}")
+    if args.address is not None and args.num_cpus is not None:
+        raise UsageError("--num-cpus sizes a Ray started here: it does not go with --address")
 
+
+def run(args: argparse.Namespace) -> int:
+    _check_backend_flags(args)
     overrides = unique_pairs("--set", args.overrides)
     hyperparameters = unique_pairs("--hp", args.hp)
     if "max_steps" in overrides:
         raise UsageError("give the episode cap as --max-steps, not --set max_steps=...")
+    if args.backend == "rllib":
+        return _run_rllib(args, overrides, hyperparameters)
+    # SB3 and torch load only when a training actually starts: `vform --help` stays fast.
+    from baselines.train import train
+
     if args.resume is not None and not args.resume.is_file():
         raise UsageError(f"checkpoint {args.resume} not found")
     result = train(
@@ -103,13 +178,13 @@ def run(args: argparse.Namespace) -> int:
         args.timesteps,
         args.seed,
         args.out,
-        n_envs=args.envs,
+        n_envs=2 if args.envs is None else args.envs,
         resume=args.resume,
         max_steps=args.max_steps,
         overrides=overrides,
         hyperparameters=hyperparameters,
         checkpoint_every=args.checkpoint_every,
-        processes={"auto": None, "subproc": True, "inproc": False}[args.vec],
+        processes={"auto": None, "subproc": True, "inproc": False}[args.vec or "auto"],
         torch_threads=args.torch_threads,
         progress=not args.quiet,
         overwrite=args.overwrite,
@@ -120,6 +195,48 @@ def run(args: argparse.Namespace) -> int:
         json.dumps(
             {
                 "model": str(result.model_path),
+                "num_timesteps": summary["num_timesteps"],
+                "wall_time_s": summary["wall_time_s"],
+            }
+        )
+    )
+    return 0
+
+
+def _run_rllib(args: argparse.Namespace, overrides: dict, hyperparameters: dict) -> int:
+    # Ray and RLlib load only for an RLlib training (the rllib extra); every argument is
+    # checked by train_rllib before Ray starts.
+    try:
+        from baselines.rllib import train_rllib
+    except ModuleNotFoundError as exc:
+        if exc.name is None or exc.name.split(".")[0] != "ray":
+            raise
+        raise UsageError("--backend rllib needs Ray: pip install 'vform[rllib]'") from None
+
+    result = train_rllib(
+        args.algo,
+        args.scenario if args.scenario is not None else f"suite:{args.suite}",
+        args.timesteps,
+        args.seed,
+        args.out,
+        n_envs=1 if args.envs is None else args.envs,
+        env_runners=0 if args.env_runners is None else args.env_runners,
+        address=args.address,
+        num_cpus=args.num_cpus,
+        max_steps=args.max_steps,
+        overrides=overrides,
+        hyperparameters=hyperparameters,
+        checkpoint_every=args.checkpoint_every,
+        torch_threads=args.torch_threads,
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+        command=shlex.join(["vform", *sys.argv[1:]]),
+    )
+    summary = result.summary
+    print(
+        json.dumps(
+            {
+                "checkpoint": str(result.checkpoint),
                 "num_timesteps": summary["num_timesteps"],
                 "wall_time_s": summary["wall_time_s"],
             }

@@ -2,21 +2,26 @@
 
 ``parallel_env(scenario=..., **overrides)`` is the parallel API, ``env(...)`` the AEC form
 (in PettingZoo's ``OrderEnforcingWrapper``) and ``raw_env(...)`` the AEC form without
-wrappers: those of :mod:`vform_env.vform_v0`, the current version, which
-``from vform_env import vform_v0`` names explicitly. See :mod:`vform_env.env` for spaces,
-observations, rewards, arguments and the version history.
+wrappers: those of :mod:`vform_env.vform_v1`, the current version, which
+``from vform_env import vform_v1`` names explicitly. Importing this package registers the
+env in PettingZoo's registry (:mod:`vform_env.registration`):
+``pettingzoo.make("parallel", "vform/VFormation-v1")``.
+See :mod:`vform_env.env` for spaces, observations, infos, rewards, arguments and the
+version history.
 """
 
 from __future__ import annotations
 
-from vform_env import vform_v0
+from vform_env import registration, vform_v1
 from vform_env.config import EnvConfig
 from vform_env.env import VFormationEnv
 from vform_env.gridmap import GridMap, MapFormatError
 from vform_env.scenario import Scenario
 from vform_env.trajectory import ReferenceTrajectory
-from vform_env.vform_v0 import env, parallel_env, raw_env
+from vform_env.vform_v1 import env, parallel_env, raw_env
 from vform_model.formation import Formation, FormationSpec
+
+registration.register()
 
 __all__ = [
     "EnvConfig",
@@ -30,5 +35,5 @@ __all__ = [
     "env",
     "parallel_env",
     "raw_env",
-    "vform_v0",
+    "vform_v1",
 ]

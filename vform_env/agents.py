@@ -1,15 +1,13 @@
 """What the env derives once about its agents, at construction: their topology in the form the
-compiled kernels read, their static infos and role features, and the check that their start
-poses fit the map.
+compiled kernels read, their role features, and the check that their start poses fit the map.
 
-Everything built here is immutable (a frozen dataclass of read-only arrays, tuples, and info
-dicts that the env only ever merges into fresh dicts), so copies of an env share it.
+Everything built here is immutable (a frozen dataclass of read-only arrays), so copies of an
+env share it. Agents are robot indices here; names are the env's business.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -20,7 +18,7 @@ __all__ = ["AgentTopology", "check_start_poses"]
 
 
 def _read_only(array: np.ndarray, dtype: type = float) -> np.ndarray:
-    """A read-only copy: infos hand the same constant arrays out every step."""
+    """A read-only copy: copies of an env share these tables."""
     out = np.array(array, dtype=dtype)
     out.setflags(write=False)
     return out
@@ -37,27 +35,18 @@ class AgentTopology:
             children) any robot has.
         slot_owner: ``(N, max_neighbours)`` each robot's neighbours, parent first, ``-1``
             for an empty slot.
-        slot_source: ``slot_owner`` with the empty slots pointing at robot 0, so that one
-            gather fetches every slot's pose (the empty ones are cut off after).
-        neighbour_counts: How many slots of each robot are filled.
         role: ``(N, 3)`` float32 role features ``[is_leader, branch, layer / max_layer]``.
-        static_infos: Per robot, the infos that never change: ``neighbours``, ``layer``,
-            ``parent``, ``offset``, ``formation_offset``.
     """
 
     edges: np.ndarray
     edge_distance: np.ndarray
     max_neighbours: int
     slot_owner: np.ndarray
-    slot_source: np.ndarray
-    neighbour_counts: tuple[int, ...]
     role: np.ndarray
-    static_infos: tuple[dict[str, Any], ...]
 
     @classmethod
-    def from_formation(cls, formation: Formation, names: list[str]) -> AgentTopology:
-        """The topology of ``formation`` for agents called ``names`` (robot ``i`` is
-        ``names[i]``), neighbours being parent and children."""
+    def from_formation(cls, formation: Formation) -> AgentTopology:
+        """The topology of ``formation``, neighbours being parent and children."""
         f, n = formation, formation.num_robots
         followers = np.flatnonzero(f.parent >= 0)
         edges = np.column_stack((followers, f.parent[followers]))
@@ -69,25 +58,12 @@ class AgentTopology:
             slot_owner[i, : len(nb)] = nb
         max_layer = max(1, int(f.layer.max()))
         role = np.column_stack((np.arange(n) == f.leader, f.branch, f.layer / max_layer))
-        static_infos = tuple(
-            {
-                "neighbours": tuple(names[j] for j in neighbours[i]),
-                "layer": int(f.layer[i]),
-                "parent": None if f.parent[i] < 0 else names[f.parent[i]],
-                "offset": _read_only(f.relative_offset(i)),
-                "formation_offset": _read_only(f.offsets[i]),
-            }
-            for i in range(n)
-        )
         return cls(
             edges=_read_only(edges, np.int64),
             edge_distance=_read_only(edge_distance),
             max_neighbours=max_neighbours,
             slot_owner=_read_only(slot_owner, np.int64),
-            slot_source=_read_only(np.maximum(slot_owner, 0), np.int64),
-            neighbour_counts=tuple(len(nb) for nb in neighbours),
             role=_read_only(role, np.float32),
-            static_infos=static_infos,
         )
 
 

@@ -22,6 +22,7 @@ from vform_model.validation import check_keys, is_int, is_real, require
 
 __all__ = [
     "MAX_DT",
+    "MAX_NEARBY",
     "MAX_OBSTACLE_SLOTS",
     "MAX_PHYSICS_SUBSTEPS",
     "MAX_REFERENCE_HORIZON",
@@ -29,6 +30,7 @@ __all__ = [
     "MAX_STEPS",
     "MIN_DT",
     "EnvConfig",
+    "with_max_cycles",
 ]
 
 # The reference is tabulated at every multiple of dt (3 floats x 2 tables per row), so a
@@ -39,10 +41,13 @@ MAX_PHYSICS_SUBSTEPS = 1000
 # An evaluated episode's record keeps every step (poses, commands, rewards, solve times of
 # every robot: about 2 kB a step for five robots), so 10^6 steps (28 h at dt = 0.1 s) is ~2 GB.
 MAX_STEPS = 1_000_000
-# Rows of the reference handed out every step, and tabulated twice past its end.
+# Rows of the reference handed out every step (each agent's own copy: 48 (H + 1) bytes per
+# robot and step, 240 MB a step at this and MAX_ROBOTS), and tabulated twice past its end.
 MAX_REFERENCE_HORIZON = 1000
 # Obstacle slots are buffers of (robots, slots, 2) per step and 3 floats each per observation.
 MAX_OBSTACLE_SLOTS = 10_000
+# Nearby slots are (robots, slots, 3) per step; no robot can see more than the others.
+MAX_NEARBY = MAX_ROBOTS - 1
 
 
 @dataclass(frozen=True)
@@ -80,6 +85,13 @@ class EnvConfig:
             ``0 .. MAX_OBSTACLE_SLOTS`` = 10^4).
         obs_radius: Obstacle cells farther than this are left out of observations; at most
             ``obstacle_filter_radius``, the radius cells are looked up in [map units].
+        obs_reach: Bound of the observations' position entries (the error to the target and
+            the neighbours' relative positions, each component): larger values are clipped
+            to it. Robots are not walled in, so positions have no physical bound; this one
+            is independent of the map so that envs on different maps share one observation
+            space (a suite's sub-envs must) and a normalised observation means the same on
+            every map. The default covers the built-in maps (at most 106 x 70) short of a
+            formation torn across their corners [map units].
         max_obstacles: Nearest obstacle cells in ``infos[agent]["obstacles"]`` (the
             controller's ``K_near``; ``0 .. MAX_OBSTACLE_SLOTS``).
         obstacle_filter_radius: Search radius for ``infos[agent]["obstacles"]`` (``r_filter``;
@@ -87,8 +99,13 @@ class EnvConfig:
         reference_horizon: Steps of the leader's reference in ``infos[agent]["reference"]``
             (``1 .. MAX_REFERENCE_HORIZON`` = 1000).
         sensing_radius: Other robots within this distance of a robot's measured position are
-            listed in ``infos[agent]["nearby"]`` (what an onboard range sensor would see,
-            independent of the communication topology) [map units].
+            listed in ``infos[agent]["nearby_index"]`` (what an onboard range sensor would
+            see, independent of the communication topology) [map units].
+        max_nearby: Most robots the range sensor reports: the nearest ``max_nearby`` of
+            those within ``sensing_radius`` (``0 .. MAX_NEARBY`` = 4999). The infos'
+            ``nearby_*`` entries have ``K = min(max_nearby, N - 1)`` slots, padded and
+            masked (a fixed shape any client can stack); the default 8 reports everyone in
+            range for up to 9 robots.
         goal_tolerance: The leader must be this close to the goal to terminate [map units].
         slot_tolerance: Every follower must be this close to its slot to terminate [map units].
         formation: Reward weight of the formation term (squared distance to the target).
@@ -120,10 +137,12 @@ class EnvConfig:
     w_max: float = math.pi / 4
     obs_obstacles: int = 8
     obs_radius: float = 6.0
+    obs_reach: float = 100.0
     max_obstacles: int = 60
     obstacle_filter_radius: float = 6.0
     reference_horizon: int = 5
     sensing_radius: float = 3.0
+    max_nearby: int = 8
     goal_tolerance: float = 0.5
     slot_tolerance: float = 0.5
     formation: float = 1.0
@@ -163,6 +182,7 @@ class EnvConfig:
             "v_max",
             "w_max",
             "obs_radius",
+            "obs_reach",
             "obstacle_filter_radius",
             "goal_tolerance",
             "slot_tolerance",
@@ -189,6 +209,7 @@ class EnvConfig:
             "reference_horizon": (1, MAX_REFERENCE_HORIZON),
             "obs_obstacles": (0, MAX_OBSTACLE_SLOTS),
             "max_obstacles": (0, MAX_OBSTACLE_SLOTS),
+            "max_nearby": (0, MAX_NEARBY),
         }
         for name, (low, high) in bounded_int.items():
             value = getattr(self, name)
@@ -249,3 +270,30 @@ class EnvConfig:
         """Builds a config from keyword overrides, rejecting unknown keys."""
         check_keys("env option", cls.field_names(), overrides)
         return cls(**overrides)
+
+
+def with_max_cycles(overrides: dict[str, Any], max_cycles: Any) -> dict[str, Any]:
+    """``overrides`` with PettingZoo's ``max_cycles`` given as ``max_steps``, its alias.
+
+    ``pettingzoo.make`` and ``pettingzoo.test.max_cycles_test`` pass the step cap as
+    ``max_cycles``; vform calls it ``max_steps``. Giving both is fine if they agree.
+
+    Raises:
+        ValueError: ``max_cycles`` is not ``None`` or an int in ``[1, MAX_STEPS]``, or it
+            differs from a ``max_steps`` also given.
+    """
+    if max_cycles is None:
+        return overrides
+    require(
+        "max_cycles",
+        is_int(max_cycles) and 1 <= max_cycles <= MAX_STEPS,
+        f"None or an int in [1, {MAX_STEPS}] (the step cap, PettingZoo's name for max_steps)",
+        max_cycles,
+    )
+    steps = overrides.get("max_steps")
+    if steps is not None and steps != max_cycles:
+        raise ValueError(
+            f"max_cycles={max_cycles!r} and max_steps={steps!r} disagree: they are one option "
+            "(max_cycles is PettingZoo's name for max_steps); give one of them"
+        )
+    return {**overrides, "max_steps": max_cycles}

@@ -1,14 +1,16 @@
 """V-formation of omnidirectional robots among grid obstacles — a PettingZoo parallel env.
 
-| Import             | ``from vform_env import vform_v0; env = vform_v0.parallel_env()`` |
-|--------------------|--------------------------------------------------------------------|
-| Actions            | Continuous                                                         |
-| Parallel API       | Yes (``vform_v0.env()`` is the AEC form, ``raw_env()`` unwrapped)  |
-| Agents             | ``robot_0 ... robot_{N-1}`` (N = 5 by default, leader ``robot_2``) |
-| Action shape       | ``(3,)``                                                           |
-| Action values      | ``Box([-v_max, -v_max, -w_max], [v_max, v_max, w_max])``          |
-| Observation shape  | ``(9 + 4 M + 3 K + 3,)`` = ``(44,)`` by default (M = 2, K = 8)      |
-| Observation values | ``(-inf, inf)``, float32                                           |
+| Import             | ``from vform_env import vform_v1; env = vform_v1.parallel_env()``      |
+|--------------------|-------------------------------------------------------------------------|
+| Registered as      | ``pettingzoo.make("parallel" or "aec", "vform/VFormation-v1", ...)``    |
+| Actions            | Continuous                                                              |
+| Parallel API       | Yes (``vform_v1.env()`` is the AEC form, ``raw_env()`` unwrapped)       |
+| Agents             | ``robot_0 ... robot_{N-1}`` (N = 5 by default, leader ``robot_2``)      |
+| Action shape       | ``(3,)``                                                                |
+| Action values      | ``Box([-v_max, -v_max, -w_max], [v_max, v_max, w_max])``               |
+| Observation shape  | ``(9 + 4 M + 3 K + 3,)`` = ``(44,)`` by default (M = 2, K = 8)           |
+| Observation values | finite, entry by entry (table below), float32                           |
+| State shape        | ``(6 N,)``: true poses then targets, finite bounds, float32              |
 
 A V of omnidirectional robots tracks a reference path on an occupancy-grid map (the paper's
 hierarchical virtual-leader task). The physical leader tracks the reference; every follower
@@ -22,35 +24,97 @@ Observations
 Every agent gets the same fixed-size float32 vector, built from *measured* poses (true pose
 plus Gaussian noise when ``noise`` is on). Body frame = the robot's measured pose.
 
-* ``[0:3]`` own last applied command ``[vx, vy, w]`` (body frame) [map units/s, rad/s];
-* ``[3:6]`` error to its target: target position minus own position in the body frame,
-  then the wrapped heading error ``theta_target - theta`` [map units, rad];
-* ``[6:9]`` the target's motion in the body frame: the leader gets its reference velocity,
-  a follower its parent's last command ``[vx, vy, w]``;
-* ``[9 : 9+4M]`` M neighbour slots (topology parent and children, parent first):
-  ``[dx, dy, dtheta, mask]``, relative pose in the body frame; zeros and mask 0 when empty;
-* ``[9+4M : 9+4M+3K]`` the K nearest obstacle-cell centres within ``obs_radius``, nearest
-  first: ``[dx, dy, mask]`` in the body frame; zeros and mask 0 as padding;
-* last 3: role ``[is_leader, branch (+1 left, -1 right, 0 leader), layer / max_layer]``.
+==========================  ==========================================  =====================
+entries                     meaning                                     bound
+==========================  ==========================================  =====================
+``[0:3]``                   own last applied command ``[vx, vy, w]``    the action box
+                            (body frame) [map units/s, rad/s]
+``[3:5]``                   target position minus own position, body    ``+-obs_reach``
+                            frame [map units]
+``[5]``                     wrapped heading error ``theta_target -      ``[-pi, pi]``
+                            theta`` [rad]
+``[6:8]``                   the target's motion, body frame: the        ``+-sqrt(2) v_max``
+                            leader's reference velocity, a follower's
+                            parent's last command [map units/s]
+``[8]``                     the target's turn rate [rad/s]              ``+-w_max``
+``[9 : 9+4M]``              M neighbour slots (parent, then children):
+                            ``[dx, dy]`` relative position, body frame  ``+-obs_reach``
+                            ``dtheta`` wrapped relative heading         ``[-pi, pi]``
+                            ``mask`` (zeros and mask 0 when empty)      ``[0, 1]``
+``[9+4M : 9+4M+3K]``        the K nearest obstacle-cell centres within
+                            ``obs_radius``, nearest first:
+                            ``[dx, dy]`` body frame                     ``+-obs_radius``
+                            ``mask`` (zeros and mask 0 as padding)      ``[0, 1]``
+last 3                      role: ``is_leader``, ``branch`` (+1 left,   ``[0, 1]``, ``[-1, 1]``,
+                            -1 right, 0 leader), ``layer / max_layer``  ``[0, 1]``
+==========================  ==========================================  =====================
+
+Commands, headings, obstacle cells, masks and roles are bounded by construction; the
+target's motion by the action box (a parent's command) or by the reference, which is timed
+to at most ``v_max`` and ``w_max``. Positions are not bounded (the map has no walls; outside
+it is free space): ``obs_reach`` (an option, 100 map units by default) caps them, the same
+on every map, so that envs on different maps share one observation space. A value beyond
+its bound (a robot far from its target, a noise draw of many sigmas) is clipped to it:
+every observation is inside ``observation_space``.
 
 A robot's *target* is what its errors are measured against: the reference pose at the
 current time for the leader; for a follower, its parent's pose composed with the follower's
 offset in the parent's frame, with the parent's heading.
 
+State
+-----
+``state()`` is ``(6 N,)`` float32: every robot's true pose ``[x, y, theta]``, then every
+robot's target (from the true state), positions clipped to the *arena* and headings wrapped
+to ``[-pi, pi)`` (the simulator's headings are unwrapped: they grow without bound as a robot
+turns). The arena (``env.arena``, ``(xmin, xmax, ymin, ymax)``) is the map's extent grown on
+every side by the formation's span (the largest slot distance from the leader) plus its
+spacing: where a formation flying its map can be. ``state_space`` is the Box of those
+bounds.
+
 Infos
 -----
-``infos[agent]`` carries structured data so that no controller slices observations:
-``pose`` (measured, ``(3,)``), ``neighbours`` (names, parent first), ``neighbour_poses``
-(measured, ``(M_i, 3)``), ``obstacles`` (``(m, 2)`` world centres of the nearest
-``max_obstacles`` occupied cells within ``obstacle_filter_radius`` of the measured position),
-``nearby`` (names of the other robots within ``sensing_radius``, nearest first) and
-``nearby_poses`` (their measured poses, ``(k, 3)``),
-``layer``, ``parent`` (name or ``None``), ``offset`` (target offset in the parent's frame,
-``(2,)``), ``formation_offset`` (slot in the leader's frame), ``reference`` (the leader's
-reference poses at ``t, t + dt, ..., t + H dt``, ``(H + 1, 3)``), ``reference_velocity``
-(``(H + 1, 3)`` body-frame ``[v, 0, w]``), ``time`` [s], ``reward_terms`` (dict, see below),
-``collisions`` (new contacts this step), ``collisions_total``, ``action_clipped`` (bool) and
-``clipped_actions`` (count so far).
+``infos[agent]`` carries structured data so that no controller slices observations. Every
+agent's infos have the same keys, shapes and dtypes, fixed for the env's lifetime, so any
+client can stack them over agents, envs or steps; other robots are named by their index
+(``env.possible_agents[j]``), lists are padded and masked. Every array is new at each step
+and writable (keep it, stack it, modify it: the env is not affected); scalars are numpy
+scalars. ``env.info_layout`` gives ``{key: (shape, dtype)}``. M = ``env.max_neighbours``,
+K = ``env.max_nearby`` = ``min(max_nearby, N - 1)``, O = ``max_obstacles``,
+H = ``reference_horizon``:
+
+======================  ==========  =======  ================================================
+key                     shape       dtype    meaning
+======================  ==========  =======  ================================================
+``agent_index``         ``()``      int64    this agent's index ``i``
+``pose``                ``(3,)``    float64  measured pose ``[x, y, theta]`` (theta unwrapped)
+``parent``              ``()``      int64    the virtual leader's index, ``-1`` for the leader
+``layer``               ``()``      int64    layer in the topology, 0 for the leader
+``offset``              ``(2,)``    float64  target offset in the parent's frame (leader: 0)
+``formation_offset``    ``(2,)``    float64  slot in the leader's frame
+``neighbour_index``     ``(M,)``    int64    topology neighbours, parent first, ``-1`` padding
+``neighbour_mask``      ``(M,)``    bool     ``True`` where ``neighbour_index`` holds one
+``neighbour_poses``     ``(M, 3)``  float64  their measured poses, zeros as padding
+``nearby_index``        ``(K,)``    int64    the K nearest other robots within
+                                             ``sensing_radius`` of the measured position,
+                                             nearest first (ties by index), ``-1`` padding
+``nearby_mask``         ``(K,)``    bool     ``True`` where ``nearby_index`` holds one
+``nearby_poses``        ``(K, 3)``  float64  their measured poses, zeros as padding
+``obstacles``           ``(O, 2)``  float64  world centres of the nearest occupied cells
+                                             within ``obstacle_filter_radius`` of the
+                                             measured position, nearest first, zeros padding
+``obstacle_mask``       ``(O,)``    bool     ``True`` where ``obstacles`` holds a cell
+``reference``           ``(H+1,3)`` float64  the leader's reference poses at ``t, t + dt,
+                                             ..., t + H dt``
+``reference_velocity``  ``(H+1,3)`` float64  its body-frame ``[v, 0, w]``
+``time``                ``()``      float64  env time [s]
+``reward_<term>``       ``()``      float64  one per reward term (``reward_formation``,
+                                             ``reward_consensus``, ``reward_obstacle``,
+                                             ``reward_effort``, ``reward_collision``)
+``collisions``          ``()``      int64    contacts begun this step
+``collisions_total``    ``()``      int64    contacts so far this episode
+``action_clipped``      ``()``      int64    1 if this step's action was clipped, else 0
+``clipped_actions``     ``()``      int64    actions clipped so far this episode
+======================  ==========  =======  ================================================
 
 Actions
 -------
@@ -67,7 +131,7 @@ Rewards
 ``reward_i = -(formation * f_i + consensus * c_i + obstacle * o_i + effort * e_i +
 collision * k_i)`` where the weights are config fields and the terms
 (:func:`vform_env.rewards.stage_terms`, evaluated on the true state) are listed per agent in
-``infos[agent]["reward_terms"]``: squared target error, consensus mismatch with topology
+``infos[agent]["reward_<term>"]``: squared target error, consensus mismatch with topology
 neighbours, capped log barrier to nearby obstacle cells, ``|v|^2``, new collisions.
 
 Termination and truncation
@@ -75,16 +139,20 @@ Termination and truncation
 Every agent terminates when the formation reaches the goal: the reference has ended, the
 leader is within ``goal_tolerance`` of the goal and every follower within ``slot_tolerance``
 of its target, all on the true state (:func:`vform_model.rules.formation_at_goal`, the rule
-the metrics score runs by too). Every agent is truncated after ``max_steps`` control steps.
+the metrics score runs by too). Every agent is truncated after ``max_steps`` control steps
+(``max_cycles``, PettingZoo's name for it, is accepted too).
 
 Arguments
 ---------
-``vform_v0.parallel_env(scenario="paper", render_mode=None, **overrides)`` (and ``env``,
-``raw_env``, which take the same arguments): ``scenario`` is a
-registry name (:func:`vform_env.scenarios.names`) or a :class:`vform_env.scenario.Scenario`;
-``render_mode`` is ``None``, ``"rgb_array"`` or ``"human"`` (a pygame window); ``overrides``
-are :class:`vform_env.config.EnvConfig` fields (``num_robots``, ``max_steps``, ``noise``,
-reward weights, ...). Unknown or invalid overrides raise ``ValueError`` at construction.
+``vform_v1.parallel_env(scenario="paper", render_mode=None, max_cycles=None, **overrides)``
+(and ``env``, ``raw_env``, which take the same arguments, as does ``pettingzoo.make``):
+``scenario`` is a registry name (:func:`vform_env.scenarios.names`) or a
+:class:`vform_env.scenario.Scenario`; ``render_mode`` is ``None``, ``"rgb_array"`` or
+``"human"`` (a pygame window); ``max_cycles`` is PettingZoo's name for ``max_steps`` (what
+``pettingzoo.make`` and ``pettingzoo.test.max_cycles_test`` pass; giving both with
+different values is an error); ``overrides`` are :class:`vform_env.config.EnvConfig`
+fields (``num_robots``, ``max_steps``, ``noise``, reward weights, ...). Unknown or invalid
+overrides raise ``ValueError`` at construction.
 
 The true state is available for metrics through :attr:`VFormationEnv.true_poses`,
 :attr:`VFormationEnv.targets` and :meth:`VFormationEnv.state`.
@@ -117,6 +185,17 @@ Version history
   ``obstacle_filter_radius``, ``local_obstacles`` is ``max_obstacles``, ``barrier_inner``
   is ``obstacle_radius`` and ``barrier_outer`` is ``safety_radius`` (a saved model's
   ``train.json`` with the old names is read under the new ones).
+* v1: infos any client can stack (the table above): indices instead of names (``nearby``,
+  ``neighbours`` and ``parent`` were names, the leader's parent ``None``), padded arrays
+  with masks instead of per-agent lengths (``neighbour_poses``, ``nearby_poses``,
+  ``obstacles``), flat ``reward_<term>`` scalars instead of the ``reward_terms`` dict, new
+  ``agent_index`` and the ``max_nearby`` option; finite observation bounds (the new option
+  ``obs_reach`` for positions; values out of reach clipped); ``state_space``, with
+  ``state()``'s headings wrapped and positions clipped to the arena; ``max_cycles``
+  accepted; registered in PettingZoo's registry as ``vform/VFormation-v1``. Dynamics,
+  rewards and termination are v0's: a policy reading the same quantities drives the same
+  trajectories (the DMPC's are bit-identical). v0 is not kept beside it: a second info
+  builder for a layout no stacking client can use.
 """
 
 from __future__ import annotations
@@ -132,20 +211,24 @@ from pettingzoo import ParallelEnv
 
 from vform_env.actions import action_matrix
 from vform_env.agents import AgentTopology, check_start_poses
-from vform_env.config import EnvConfig
-from vform_env.observation import fill_observations, nearby_robots
+from vform_env.config import EnvConfig, with_max_cycles
+from vform_env.infos import InfoBuilder
+from vform_env.observation import fill_observations
 from vform_env.render import Renderer
 from vform_env.rewards import TERM_NAMES, stage_terms
 from vform_env.scenario import Scenario
 from vform_env.scenarios import get_scenario
+from vform_env.spaces import build_spaces
 from vform_env.world import World
 from vform_model.formation import Formation, FormationSpec
+from vform_model.geometry import wrap_to_pi
 from vform_model.rules import formation_at_goal
 
 __all__ = ["VFormationEnv"]
 
 # Built at construction and never written after (frozen dataclasses, read-only arrays, and
-# the topology's static infos, only ever merged into fresh dicts): a deep copy shares them.
+# the info builder's read-only tables): a deep copy shares them. (Not the spaces: each has
+# its own sampling RNG.)
 _SHARED_ATTRIBUTES = (
     "config",
     "formation_spec",
@@ -154,6 +237,7 @@ _SHARED_ATTRIBUTES = (
     "grid",
     "reference",
     "topology",
+    "_info_builder",
     "_reference_table",
     "_reference_velocity_table",
 )
@@ -163,23 +247,27 @@ class VFormationEnv(ParallelEnv, EzPickle):
     """The parallel env; see the module docstring for its documentation."""
 
     metadata: ClassVar[dict[str, Any]] = {
-        "name": "vform_v0",
+        "name": "vform_v1",
         "render_modes": ["human", "rgb_array"],
         "render_fps": 10,
         "is_parallelizable": True,
     }
 
     def __init__(
-        self, scenario: str | Scenario = "paper", render_mode: str | None = None, **overrides: Any
+        self,
+        scenario: str | Scenario = "paper",
+        render_mode: str | None = None,
+        max_cycles: int | None = None,
+        **overrides: Any,
     ) -> None:
-        EzPickle.__init__(self, scenario, render_mode, **overrides)
+        EzPickle.__init__(self, scenario, render_mode, max_cycles, **overrides)
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(
                 f"render_mode must be None or one of {self.metadata['render_modes']}, "
                 f"got {render_mode!r}"
             )
         self.render_mode = render_mode
-        self.config = config = EnvConfig.from_overrides(overrides)
+        self.config = config = EnvConfig.from_overrides(with_max_cycles(overrides, max_cycles))
         if not isinstance(scenario, str | Scenario):
             raise ValueError(f"scenario must be a name or a Scenario, got {type(scenario)!r}")
         base = FormationSpec() if isinstance(scenario, str) else scenario.formation
@@ -212,15 +300,25 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self._agent_set = frozenset(self.possible_agents)
         self.start_poses = self.formation.slot_poses(self.reference.sample(0.0))
         check_start_poses(self.grid, self.start_poses, config.robot_radius)
-        self.topology = AgentTopology.from_formation(self.formation, self.possible_agents)
+        self.topology = AgentTopology.from_formation(self.formation)
         self.max_neighbours = self.topology.max_neighbours
+        self.max_nearby = min(config.max_nearby, n - 1)
 
-        bound = np.array([config.v_max, config.v_max, config.w_max], dtype=np.float32)
-        self._action_space = spaces.Box(-bound, bound, dtype=np.float32)
-        self._action_low = -bound.astype(float)
-        self._action_high = bound.astype(float)
-        self.obs_size = 9 + 4 * self.max_neighbours + 3 * config.obs_obstacles + 3
-        self._observation_space = spaces.Box(-np.inf, np.inf, (self.obs_size,), dtype=np.float32)
+        # The reference is only ever read at multiples of dt: tabulate it once, up to a
+        # horizon past its end, after which it stands still and the last rows repeat.
+        rows = math.ceil(self.reference.duration / config.dt) + 2 * config.reference_horizon + 2
+        table_times = config.dt * np.arange(rows)
+        self._reference_table = self.reference.sample(table_times)
+        self._reference_velocity_table = self.reference.velocity(table_times)
+        # Nobody may write through the rows of these that infos are copied from.
+        self._reference_table.setflags(write=False)
+        self._reference_velocity_table.setflags(write=False)
+        self._spaces = built = build_spaces(
+            config, self.formation, self.formation_spec.spacing, self.grid, self.max_neighbours
+        )
+        self._action_space, self._observation_space = built.action, built.observation
+        self.state_space, self.arena = built.state, built.arena
+        self.obs_size = built.observation.shape[0]
         self.observation_spaces = {a: self._observation_space for a in self.possible_agents}
         self.action_spaces = {a: self._action_space for a in self.possible_agents}
         self._sigma = np.array(
@@ -229,19 +327,15 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self._weights = np.array([getattr(config, name) for name in TERM_NAMES])
         self._obs_buffer = np.zeros((n, self.obs_size), dtype=np.float32)
         self._terms_buffer = np.zeros((n, len(TERM_NAMES)))
-        self._nearby_index = np.zeros((n, n - 1), dtype=np.int64)
         self._cells_buffer = np.zeros((n, max(config.max_obstacles, config.obs_obstacles), 2))
         self._cells_count = np.zeros(n, dtype=np.int64)
-        self._nearby_count = np.zeros(n, dtype=np.int64)
-        # The env only ever asks for the reference at multiples of dt: tabulate it once, up
-        # to a horizon past its end, after which it stands still and the last rows repeat.
-        rows = math.ceil(self.reference.duration / config.dt) + 2 * config.reference_horizon + 2
-        table_times = config.dt * np.arange(rows)
-        self._reference_table = self.reference.sample(table_times)
-        self._reference_velocity_table = self.reference.velocity(table_times)
-        # Infos hand out views of these: nobody may write through them.
-        self._reference_table.setflags(write=False)
-        self._reference_velocity_table.setflags(write=False)
+        self._info_builder = InfoBuilder(
+            self.topology,
+            self.formation,
+            self.max_nearby,
+            config.max_obstacles,
+            config.reference_horizon,
+        )
         self._rng = np.random.default_rng()
         self.agents: list[str] = []
         self.world: World | None = None
@@ -288,7 +382,9 @@ class VFormationEnv(ParallelEnv, EzPickle):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
         commands = action_matrix(actions, self.possible_agents, self._agent_set, self.agents)
-        clipped = np.minimum(np.maximum(commands, self._action_low), self._action_high)
+        clipped = np.minimum(
+            np.maximum(commands, self._spaces.action_low), self._spaces.action_high
+        )
         was_clipped = (clipped != commands).any(axis=1)
         self.clipped_total += was_clipped
         contacts = self.world.step(clipped, self._true_poses[:, 2])
@@ -330,12 +426,25 @@ class VFormationEnv(ParallelEnv, EzPickle):
         reference_velocity = self._reference_velocity_table[k : k + cfg.reference_horizon + 1]
         self._targets = self.formation.virtual_leader_targets(self._true_poses, reference[0])
         cells, counts = self._cells_buffer, self._cells_count
+        cells[:] = 0.0  # the padding infos hand out after each robot's cells
         self.grid.nearest_cells_into(measured[:, :2], cfg.obstacle_filter_radius, cells, counts)
-        cells = cells.copy()  # infos hand out views of it: each step gets its own
+        cells = cells.copy()  # infos hand out rows of it: each step gets its own
         observations = self._observations(measured, reference[0], reference_velocity[0], cells)
         terms = self._reward_terms(cells, new_collisions)
-        infos = self._infos(
-            measured, reference, reference_velocity, cells, terms, new_collisions, was_clipped
+        infos = self._info_builder.build(
+            self.possible_agents,
+            measured,
+            cfg.sensing_radius,
+            cells,
+            counts,
+            reference,
+            reference_velocity,
+            self.time,
+            terms,
+            new_collisions,
+            self.collisions_total,
+            was_clipped,
+            self.clipped_total,
         )
         return observations, infos, terms
 
@@ -362,6 +471,8 @@ class VFormationEnv(ParallelEnv, EzPickle):
             cfg.obs_obstacles,
             cfg.obs_radius,
             topology.role,
+            self._spaces.observation_low,
+            self._spaces.observation_high,
             self._obs_buffer,
         )
         return dict(zip(self.possible_agents, self._obs_buffer.copy(), strict=True))
@@ -387,50 +498,6 @@ class VFormationEnv(ParallelEnv, EzPickle):
             self._terms_buffer,
         )
         return self._terms_buffer
-
-    def _infos(
-        self,
-        measured: np.ndarray,
-        reference: np.ndarray,
-        reference_velocity: np.ndarray,
-        cells: np.ndarray,
-        terms: np.ndarray,
-        new_collisions: np.ndarray,
-        was_clipped: np.ndarray,
-    ) -> dict[str, dict]:
-        """Every agent's infos (the module docstring lists them)."""
-        cfg, topology = self.config, self.topology
-        term_rows = terms.tolist()
-        local = np.minimum(self._cells_count, cfg.max_obstacles).tolist()
-        neighbour_poses = measured[topology.slot_source]
-        collisions, totals = new_collisions.tolist(), self.collisions_total.tolist()
-        clipped, clip_totals = was_clipped.tolist(), self.clipped_total.tolist()
-        dynamic = {
-            "reference": reference,
-            "reference_velocity": reference_velocity,
-            "time": self.time,
-        }
-        order, sensed = self._nearby_index, self._nearby_count
-        nearby_robots(measured, cfg.sensing_radius, order, sensed)
-        names = self.possible_agents
-        infos = {}
-        for i, (agent, count) in enumerate(zip(names, sensed.tolist(), strict=True)):
-            near = order[i, :count]
-            infos[agent] = {
-                **topology.static_infos[i],
-                **dynamic,
-                "pose": measured[i],
-                "neighbour_poses": neighbour_poses[i, : topology.neighbour_counts[i]],
-                "obstacles": cells[i, : local[i]],
-                "nearby": tuple([names[j] for j in near.tolist()]),
-                "nearby_poses": measured[near],
-                "reward_terms": dict(zip(TERM_NAMES, term_rows[i], strict=True)),
-                "collisions": collisions[i],
-                "collisions_total": totals[i],
-                "action_clipped": clipped[i],
-                "clipped_actions": clip_totals[i],
-            }
-        return infos
 
     def _at_goal(self) -> bool:
         """The termination rule (:func:`vform_model.rules.formation_at_goal`) now."""
@@ -469,9 +536,20 @@ class VFormationEnv(ParallelEnv, EzPickle):
         """``(N, 3)`` the last applied (clipped) body-frame commands (a copy)."""
         return self._commands.copy()
 
+    @property
+    def info_layout(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """``{key: (shape, dtype)}`` of every agent's infos (the module docstring's table)."""
+        return dict(self._info_builder.layout)
+
     def state(self) -> np.ndarray:
-        """Global state: true poses then targets, flattened, float32."""
-        return np.concatenate((self._true_poses.ravel(), self._targets.ravel())).astype(np.float32)
+        """Global state ``(6 N,)`` float32: true poses, then targets, positions clipped to
+        the arena and headings wrapped (the module docstring's *State*)."""
+        poses = np.concatenate((self._true_poses, self._targets))
+        x0, x1, y0, y1 = self.arena
+        np.clip(poses[:, 0], x0, x1, out=poses[:, 0])
+        np.clip(poses[:, 1], y0, y1, out=poses[:, 1])
+        poses[:, 2] = wrap_to_pi(poses[:, 2])
+        return poses.ravel().astype(np.float32)
 
     # -- rendering ------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:

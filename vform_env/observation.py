@@ -1,9 +1,10 @@
-"""The observation vector, filled in one compiled pass per step, and the nearby-robot search.
+"""The observation vector, filled in one compiled pass per step.
 
-The layout is documented in :mod:`vform_env.env`; this module only fills it, from targets
-the env computes with :meth:`vform_model.formation.Formation.virtual_leader_targets`. It is
-compiled with numba because a step of the env must cost microseconds, and at this size
-numpy's per-call overhead, not arithmetic, would dominate.
+The layout and each entry's bound are documented in :mod:`vform_env.env` (the bounds are
+built by :mod:`vform_env.spaces`); this module only fills it, from targets the env computes
+with :meth:`vform_model.formation.Formation.virtual_leader_targets`. It is compiled with
+numba because a step of the env must cost microseconds, and at this size numpy's per-call
+overhead, not arithmetic, would dominate.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import numpy as np
 
 from vform_model.geometry import wrap_to_pi
 
-__all__ = ["fill_observations", "nearby_robots"]
+__all__ = ["fill_observations"]
 
 
 @numba.njit(cache=True)
@@ -31,9 +32,12 @@ def fill_observations(
     obs_obstacles: int,
     obs_radius: float,
     role: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
     out: np.ndarray,
 ) -> None:
-    """Fills ``out`` ``(N, D)`` with every robot's observation (layout: :mod:`vform_env.env`).
+    """Fills ``out`` ``(N, D)`` with every robot's observation (layout: :mod:`vform_env.env`),
+    each entry clipped to ``[low, high]``.
 
     Args:
         measured: ``(N, 3)`` measured poses.
@@ -49,6 +53,8 @@ def fill_observations(
         obs_obstacles: Obstacle slots in the observation.
         obs_radius: Cells farther than this are left out [map units].
         role: ``(N, 3)`` role features.
+        low: ``(D,)`` lower bounds (float32 values, as float64).
+        high: ``(D,)`` upper bounds (float32 values, as float64).
         out: ``(N, D)`` float32 output.
     """
     n = measured.shape[0]
@@ -102,34 +108,7 @@ def fill_observations(
         out[i, d - 3] = role[i, 0]
         out[i, d - 2] = role[i, 1]
         out[i, d - 1] = role[i, 2]
-
-
-@numba.njit(cache=True)
-def nearby_robots(poses: np.ndarray, radius: float, index: np.ndarray, count: np.ndarray) -> None:
-    """For each robot, the other robots within ``radius``, nearest first (ties by index).
-
-    Args:
-        poses: ``(N, 3)`` poses.
-        radius: Sensing radius [map units].
-        index: ``(N, N - 1)`` output; row ``i`` starts with the ``count[i]`` robots found.
-        count: ``(N,)`` output.
-    """
-    n = poses.shape[0]
-    distance = np.empty(max(n - 1, 1))
-    for i in range(n):
-        found = 0
-        for j in range(n):
-            if j == i:
-                continue
-            d = np.hypot(poses[j, 0] - poses[i, 0], poses[j, 1] - poses[i, 1])
-            if d > radius:
-                continue
-            slot = found
-            while slot > 0 and distance[slot - 1] > d:
-                distance[slot] = distance[slot - 1]
-                index[i, slot] = index[i, slot - 1]
-                slot -= 1
-            distance[slot] = d
-            index[i, slot] = j
-            found += 1
-        count[i] = found
+        # Only saturates what the bounds call out of reach (a robot far outside the map, a
+        # noise draw of many sigmas); bounds are float32 numbers, so the result is in them.
+        for q in range(d):
+            out[i, q] = min(max(out[i, q], low[q]), high[q])

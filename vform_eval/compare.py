@@ -16,11 +16,17 @@ Confidence intervals: Student-t on the mean over episodes (over entries and seed
 overall aggregate); Wilson for the goal-reached rate. ``time_to_goal_s`` is averaged over
 the episodes that reached the goal; ``min_clearance`` is ``null`` on a map without
 obstacles. A ``None`` cap keeps each entry's own episode length.
+
+Backends: ``"inproc"`` runs the episodes one after another in this process;
+``"ray"`` (:mod:`vform_eval.ray_backend`, the ``rllib`` extra) runs each as a Ray task
+that builds its own env and policy from the entry, the spec and the seed, and returns the
+same rows (timings apart), in the same order.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 from collections.abc import Sequence
 from dataclasses import asdict
@@ -39,14 +45,28 @@ from vform_eval.stats import METRICS, aggregate, episode_row
 from vform_io.paths import check_writable_folder
 from vform_model.formation import FormationSpec
 
-__all__ = ["compare"]
+__all__ = ["BACKENDS", "compare", "entry_env", "run_episode"]
+
+# The episode runners by name; "ray" is imported on use (Ray is the optional rllib extra),
+# as vform_eval.policies imports the baselines: `vform compare` alone never loads Ray.
+BACKENDS = ("inproc", "ray")
+_RAY_RUNNER = "vform_eval.ray_backend:run_episodes"
 
 
-def _entry_env(entry: SuiteEntry, max_steps: int | None, overrides: dict | None = None):
+def entry_env(entry: SuiteEntry, max_steps: int | None, overrides: dict | None = None):
+    """The env of a suite entry under the comparison's cap and env overrides."""
     caps = [m for m in (entry.max_steps, max_steps) if m is not None]
     return vform_env.parallel_env(
         suites.build(entry), **{**(overrides or {}), "max_steps": min(caps) if caps else None}
     )
+
+
+def run_episode(entry: SuiteEntry, env, factory: PolicyFactory, spec: PolicySpec, k: int):
+    """``(row, record)`` of episode ``k`` of ``spec`` on ``entry`` (reset seed
+    ``entry.seed + k``, the random policy seeded alike): what both backends run."""
+    seed = entry.seed + k
+    record = record_episode(env, factory.make(spec, env, seed), seed=seed)
+    return episode_row(record, spec.text, entry, k), record
 
 
 def _check_replaceable(path: Path, overwrite: bool) -> None:
@@ -79,6 +99,8 @@ def compare(
     progress: bool = False,
     overwrite: bool = False,
     allow_mismatch: bool = False,
+    backend: str = "inproc",
+    address: str | None = None,
 ) -> dict:
     """Runs every policy on every entry of ``suite`` and scores them alike.
 
@@ -100,6 +122,9 @@ def compare(
             compare`` wrote).
         allow_mismatch: Let saved models drive entries built with other env options than
             their ``train.json`` records (a warning lists the differences).
+        backend: ``"inproc"`` or ``"ray"`` (episodes as Ray tasks; same rows).
+        address: With ``"ray"``: a cluster to join (``"auto"`` or ``HOST:PORT``); ``None``
+            starts Ray here (or uses the one this process already started).
 
     Returns:
         The content of ``comparison.json``.
@@ -124,6 +149,10 @@ def compare(
         raise ValueError(f"policy listed twice in {policies}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise ValueError("address names a Ray cluster: it needs backend='ray'")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     name = suite if isinstance(suite, str) else "custom"
@@ -144,23 +173,51 @@ def compare(
             f"env override(s) {', '.join(reshaping)} change the formation a frozen suite entry "
             "was built for; compare on a suite of that formation instead"
         )
-    envs = [_entry_env(entry, max_steps, overrides) for entry in entries]
+    envs = [entry_env(entry, max_steps, overrides) for entry in entries]
+    # Built here for either backend: every spec and saved model is checked up front.
     factory = PolicyFactory(specs, envs, solver, dmpc, allow_mismatch)
-    rows, overlays = [], []
-    bar = tqdm(total=len(entries) * episodes * len(policies), disable=not progress, unit="ep")
-    for entry, env in zip(entries, envs, strict=True):
-        paths = {}
-        for k in range(episodes):
-            seed = entry.seed + k
-            for spec in specs:
-                bar.set_description(f"{spec.text} on {entry.label} #{k}")
-                record = record_episode(env, factory.make(spec, env, seed), seed=seed)
-                rows.append(episode_row(record, spec.text, entry, k))
-                if k == 0:
-                    paths[spec.text] = record
-                bar.update(1)
-        overlays.append((entry, env, paths))
-    bar.close()
+    jobs = [(i, spec, k) for i in range(len(entries)) for k in range(episodes) for spec in specs]
+    if backend == "ray":
+        module, _, attribute = _RAY_RUNNER.partition(":")
+        try:
+            runner = getattr(importlib.import_module(module), attribute)
+        except ModuleNotFoundError as exc:
+            if exc.name != "ray":
+                raise
+            raise ValueError("backend 'ray' needs Ray: pip install 'vform[rllib]'") from None
+        results = runner(
+            [(entries[i], spec.text, k) for i, spec, k in jobs],
+            max_steps=max_steps,
+            overrides=overrides,
+            solver=solver,
+            dmpc=dmpc,
+            allow_mismatch=allow_mismatch,
+            address=address,
+            progress=progress,
+        )
+    else:
+        results = []
+        bar = tqdm(total=len(jobs), disable=not progress, unit="ep")
+        for i, spec, k in jobs:
+            bar.set_description(f"{spec.text} on {entries[i].label} #{k}")
+            row, record = run_episode(entries[i], envs[i], factory, spec, k)
+            # Only episode 0 is drawn: a long comparison keeps no other record.
+            results.append((row, record if k == 0 else None))
+            bar.update(1)
+        bar.close()
+    rows = [row for row, _ in results]
+    overlays = [
+        (
+            entry,
+            env,
+            {
+                spec.text: record
+                for (j, spec, k), (_, record) in zip(jobs, results, strict=True)
+                if j == i and k == 0
+            },
+        )
+        for i, (entry, env) in enumerate(zip(entries, envs, strict=True))
+    ]
     result = {
         "suite": name,
         "entries": [asdict(entry) for entry in entries],
@@ -172,6 +229,7 @@ def compare(
         "solver": solver,
         "dmpc": factory.dmpc_config.to_dict(),
         "command": command,
+        "backend": backend,
         "metrics": {key: {"label": label, "better": better} for key, label, better in METRICS},
         "aggregates": {p: aggregate([r for r in rows if r["policy"] == p]) for p in policies},
         "per_entry": {

@@ -1,5 +1,5 @@
 """Policies by name, as the command line spells them: ``dmpc``, ``pf``, ``random``,
-``ppo:PATH``, ``sac:PATH``.
+``ppo:PATH``, ``sac:PATH`` (SB3 models), ``rllib:PATH`` (an RLlib run or checkpoint).
 
 This module owns the policy names (:data:`POLICY_NAMES`, :data:`TRAINED_KINDS`), the one
 parser of spec strings (:meth:`PolicySpec.parse`: nothing else in vform splits a spec),
@@ -13,7 +13,7 @@ against every env it will drive.
 The DMPC is this package's own dependency; the RL baselines and the classical controllers
 are named in :data:`BASELINE_FACTORIES` as ``"module:attribute"`` and imported when a spec
 asks for them, so ``vform run --policy dmpc`` loads neither ``baselines`` nor torch (the
-``rl`` extra). A new policy kind is one entry there.
+``rl`` extra) nor Ray (the ``rllib`` extra). A new policy kind is one entry there.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from controllers.policy import DMPCPolicy
 __all__ = [
     "BASELINE_FACTORIES",
     "POLICY_NAMES",
+    "SAVED_KINDS",
     "TRAINED_KINDS",
     "PolicyFactory",
     "PolicySpec",
@@ -39,7 +40,9 @@ __all__ = [
 ]
 
 TRAINED_KINDS = ("ppo", "sac")
-"""Kinds that take a saved model as ``KIND:PATH`` (``baselines.sb3.ALGORITHMS``' keys)."""
+"""SB3 kinds that take a saved model as ``KIND:PATH`` (``baselines.sb3.ALGORITHMS``' keys)."""
+SAVED_KINDS = (*TRAINED_KINDS, "rllib")
+"""Every kind that takes a saved model as ``KIND:PATH``."""
 _PLAIN_KINDS = ("dmpc", "pf", "random")
 BASELINE_FACTORIES = MappingProxyType(
     {
@@ -50,15 +53,31 @@ BASELINE_FACTORIES = MappingProxyType(
         # name) per env.
         "trained": "baselines.provenance:load_trained",
         "bind": "baselines.sb3:SB3Policy",
+        # The same two for an RLlib run or checkpoint (rllib:PATH): needs the rllib extra.
+        "rllib_trained": "baselines.rllib_policy:load_rllib",
+        "rllib_bind": "baselines.rllib_policy:RLlibPolicy",
     }
 )
-POLICY_NAMES = (*_PLAIN_KINDS, *(f"{kind}:PATH" for kind in TRAINED_KINDS))
+POLICY_NAMES = (*_PLAIN_KINDS, *(f"{kind}:PATH" for kind in SAVED_KINDS))
 """Every policy spec, as help texts and error messages list them."""
+
+
+# The optional extra each factory's module needs, for the error when it is not installed.
+_EXTRAS = {"rllib_trained": "rllib", "rllib_bind": "rllib"}
 
 
 def _resolve(name: str) -> Any:
     module, _, attribute = BASELINE_FACTORIES[name].partition(":")
-    return getattr(importlib.import_module(module), attribute)
+    try:
+        return getattr(importlib.import_module(module), attribute)
+    except ModuleNotFoundError as exc:
+        if exc.name is None or exc.name.split(".")[0] in ("baselines", "vform_eval"):
+            raise
+        extra = _EXTRAS.get(name, "rl")
+        raise ValueError(
+            f"{BASELINE_FACTORIES[name]} needs {exc.name}, which is not installed "
+            f"(pip install 'vform[{extra}]')"
+        ) from None
 
 
 @dataclass(frozen=True)
@@ -67,7 +86,7 @@ class PolicySpec:
 
     Attributes:
         text: The spec as given (``ppo:runs/ppo/model.zip``); the policy's name in tables.
-        kind: ``dmpc``, ``pf``, ``random``, ``ppo`` or ``sac``.
+        kind: ``dmpc``, ``pf``, ``random``, ``ppo``, ``sac`` or ``rllib``.
         path: The saved model of a trained kind, else ``None``.
     """
 
@@ -80,29 +99,36 @@ class PolicySpec:
         """Raises a one-line ``ValueError`` for an unknown kind, a path where none belongs
         or a trained kind without one (the message lists the valid names)."""
         kind, sep, path = str(text).strip().partition(":")
-        if kind not in (*_PLAIN_KINDS, *TRAINED_KINDS):
+        if kind not in (*_PLAIN_KINDS, *SAVED_KINDS):
             raise ValueError(f"unknown policy {text!r}; choose from {', '.join(POLICY_NAMES)}")
-        if kind in TRAINED_KINDS and not path:
+        if kind in SAVED_KINDS and not path:
             raise ValueError(f"policy {text!r}: give the saved model as {kind}:PATH")
-        if kind not in TRAINED_KINDS and sep:
+        if kind not in SAVED_KINDS and sep:
             raise ValueError(
                 f"policy {text!r}: {kind} takes no path (only "
-                f"{' / '.join(f'{k}:PATH' for k in TRAINED_KINDS)} do)"
+                f"{' / '.join(f'{k}:PATH' for k in SAVED_KINDS)} do)"
             )
         return cls(str(text).strip(), kind, path or None)
 
     @property
     def trained(self) -> bool:
-        """A saved model (``ppo:PATH`` / ``sac:PATH``)."""
-        return self.kind in TRAINED_KINDS
+        """A saved model (``ppo:PATH`` / ``sac:PATH`` / ``rllib:PATH``)."""
+        return self.kind in SAVED_KINDS
+
+    @property
+    def factories(self) -> tuple[str, str]:
+        """A saved kind's loader and binder in :data:`BASELINE_FACTORIES`."""
+        return ("rllib_trained", "rllib_bind") if self.kind == "rllib" else ("trained", "bind")
 
     @property
     def short_name(self) -> str:
-        """``ppo:runs/ppo_open/model.zip`` -> ``ppo:ppo_open``; the text itself otherwise."""
+        """``ppo:runs/ppo_open/model.zip`` -> ``ppo:ppo_open`` (``rllib:runs/a/checkpoint`` ->
+        ``rllib:a``); the text itself otherwise."""
         if self.path is None:
             return self.text
         where = Path(self.path)
-        label = where.parent.name if where.name == "model.zip" else where.stem
+        # A run folder's model: named by the folder (rllib's checkpoint is a folder too).
+        label = where.parent.name if where.name in ("model.zip", "checkpoint") else where.stem
         return f"{self.kind}:{label}" if label else self.text
 
 
@@ -152,7 +178,7 @@ class PolicyFactory:
         self._models: dict[str, Any] = {}
         for spec in self.specs:
             if spec.trained:
-                self._models[spec.text] = _resolve("trained")(
+                self._models[spec.text] = _resolve(spec.factories[0])(
                     spec.kind, spec.path, list(envs), allow_mismatch, spec.text
                 ).model
 
@@ -165,7 +191,7 @@ class PolicyFactory:
             return _resolve("pf")(env)
         if spec.kind == "random":
             return _resolve("random")(env, seed)
-        return _resolve("bind").bind(self._models[spec.text], env, spec.kind, spec.text)
+        return _resolve(spec.factories[1]).bind(self._models[spec.text], env, spec.kind, spec.text)
 
 
 def make_policy(

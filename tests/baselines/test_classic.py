@@ -7,15 +7,21 @@ from vform_eval.rollout import record_episode
 
 
 def leader_infos(obstacles):
+    """The leader's infos in the env's layout, ``obstacles`` in 4 padded slots."""
     reference = np.zeros((6, 3))
     reference[:, 0] = np.linspace(0.2, 0.7, 6)  # close: no command is clipped
+    cells = np.asarray(obstacles, dtype=float).reshape(-1, 2)
+    padded = np.zeros((4, 2))
+    padded[: len(cells)] = cells
+    padded[len(cells) :] = [0.1, 0.0]  # padding right beside the robot: must not repel
     return {
         "robot_2": {
             "pose": np.zeros(3),
-            "parent": None,
+            "parent": np.int64(-1),
             "reference": reference,
             "reference_velocity": np.tile([0.5, 0.0, 0.0], (6, 1)),
-            "obstacles": np.asarray(obstacles, dtype=float).reshape(-1, 2),
+            "obstacles": padded,
+            "obstacle_mask": np.arange(4) < len(cells),
         }
     }
 

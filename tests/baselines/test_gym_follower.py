@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import warnings
 
 import gymnasium
 import numpy as np
@@ -26,7 +27,9 @@ def test_registered_once_and_made_by_id():
 
 def test_passes_the_gymnasium_env_checker():
     env = FollowerEnv("corridor", max_steps=30)
-    with pytest.warns(UserWarning, match="infinity"):  # the parallel env's unbounded Box
+    with warnings.catch_warnings():
+        # Not even a warning: the observation Box is finite (v0's infinite bounds warned).
+        warnings.simplefilter("error")
         check_env(env, skip_render_check=True)
     assert env.follower == "robot_0" and env.parallel.formation.layer[0] == 2
 
@@ -69,3 +72,21 @@ def test_ppo_trains_on_it_directly():
     assert model.num_timesteps == 192
     action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
     assert env.action_space.contains(action)
+
+
+def test_gymnasium_vector_envs_stack_its_infos():
+    # v0's infos changed shape within ~25 steps ("could not broadcast (0,3) into (1,3)"):
+    # now every entry keeps one shape, so the vector env stacks them step after step.
+    envs = gymnasium.vector.SyncVectorEnv(
+        [lambda: FollowerEnv("paper", max_steps=40) for _ in range(2)]
+    )
+    try:
+        _, infos = envs.reset(seed=0)
+        actions = np.zeros((2, 3), dtype=np.float32)
+        for _ in range(40):
+            _, _, _, _, infos = envs.step(actions)
+        single = FollowerEnv("paper", max_steps=2).parallel.info_layout
+        for key, (shape, dtype) in single.items():
+            assert infos[key].shape == (2, *shape) and infos[key].dtype == dtype, key
+    finally:
+        envs.close()

@@ -10,7 +10,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 import vform_env
-from baselines.sb3 import AgentVecEnv, SubprocAgentVecEnv, make_vec_env
+from baselines.sb3 import DEFAULT_INFO_KEYS, AgentVecEnv, SubprocAgentVecEnv, make_vec_env
 from baselines.train import TaskCycle
 
 
@@ -125,7 +125,7 @@ def test_truncation_is_a_time_limit_with_terminal_observation():
         for j, agent in enumerate(direct.possible_agents):
             assert infos[j]["TimeLimit.truncated"] is True
             np.testing.assert_array_equal(infos[j]["terminal_observation"], observations[agent])
-            assert set(infos[j]) >= {"reward_terms", "collisions"}
+            assert set(infos[j]) >= set(DEFAULT_INFO_KEYS)
         # The auto-reset continues the env's noise stream (seed=None), as a direct reset does.
         restarted, _ = direct.reset()
         np.testing.assert_array_equal(obs, np.stack([restarted[a] for a in direct.agents]))

@@ -23,9 +23,12 @@ def env_infos():
     observations, infos = env.reset(seed=0)
     # At the paper's start the robots sense each other but no obstacle: give robot_3 three
     # valid cells within r_safe, so the obstacle cases below have something to corrupt.
-    assert infos[AGENT]["nearby"] and len(infos[AGENT]["obstacles"]) == 0
+    assert infos[AGENT]["nearby_mask"].any() and not infos[AGENT]["obstacle_mask"].any()
     infos = {agent: dict(info) for agent, info in infos.items()}
-    infos[AGENT]["obstacles"] = infos[AGENT]["pose"][:2] + np.array([[3.5, 0], [0, 3.5], [-4, 0]])
+    cells = np.zeros_like(infos[AGENT]["obstacles"])
+    cells[:3] = infos[AGENT]["pose"][:2] + np.array([[3.5, 0], [0, 3.5], [-4, 0]])
+    infos[AGENT]["obstacles"] = cells
+    infos[AGENT]["obstacle_mask"] = np.arange(len(cells)) < 3
     return env, observations, infos
 
 
@@ -51,13 +54,28 @@ def set_entry(agent, key, value):
     return corrupt
 
 
-def with_cell(value):
+def with_cell(value, row=1):
     def cells(old, H):
         new = np.array(old, dtype=float)
-        new[1, 0] = value
+        new[row, 0] = value
         return new
 
     return cells
+
+
+def with_flag(slot, value, dtype=None):
+    def flags(old, H):
+        new = np.array(old, dtype=dtype)
+        new[slot] = value
+        return new
+
+    return flags
+
+
+def v0_nearby(infos, H):
+    """The old layout: names, no indices."""
+    del infos[AGENT]["nearby_index"], infos[AGENT]["nearby_mask"]
+    infos[AGENT]["nearby"] = ("robot_1",)
 
 
 def drop_agent(infos, H):
@@ -88,6 +106,15 @@ BAD_INPUTS = [
     ("obstacles-flat", set_entry(AGENT, "obstacles", np.zeros(8)), r"\(8,\)"),
     ("obstacles-3d", set_entry(AGENT, "obstacles", np.zeros((2, 2, 2))), r"\(2, 2, 2\)"),
     ("obstacles-text", set_entry(AGENT, "obstacles", [["a", "b"]]), "obstacles"),
+    ("obstacles-unpadded", set_entry(AGENT, "obstacles", np.zeros((3, 2))), r"mask.*\(3,\)"),
+    ("obstacle-mask-short", set_entry(AGENT, "obstacle_mask", np.ones(5, bool)), r"\(5,\)"),
+    (
+        "obstacle-mask-half",
+        set_entry(AGENT, "obstacle_mask", with_flag(0, 0.5, float)),
+        "mask.*0.5",
+    ),
+    ("obstacle-mask-text", set_entry(AGENT, "obstacle_mask", ["yes"] * 60), "obstacle_mask"),
+    ("obstacle-mask-none", set_entry(AGENT, "obstacle_mask", None), "obstacle_mask"),
     ("pose-2", set_entry(AGENT, "pose", np.zeros(2)), r"pose.*\(2,\)"),
     ("pose-4", set_entry(AGENT, "pose", np.zeros(4)), r"pose.*\(4,\)"),
     ("pose-column", set_entry(AGENT, "pose", np.zeros((3, 1))), r"pose.*\(3, 1\)"),
@@ -96,16 +123,23 @@ BAD_INPUTS = [
     ("pose-nan", set_entry(AGENT, "pose", np.array([1.0, np.nan, 0.0])), "pose.*not finite"),
     ("pose-inf", set_entry(AGENT, "pose", np.array([np.inf, 1.0, 0.0])), "pose.*not finite"),
     ("pose-text", set_entry(AGENT, "pose", ["x", "y", "z"]), "pose"),
-    ("nearby-unknown", set_entry(AGENT, "nearby", ("robot_1", "robot_9")), "robot_9"),
-    ("nearby-itself", set_entry(AGENT, "nearby", (AGENT,)), "nearby.*itself"),
-    ("nearby-a-string", set_entry(AGENT, "nearby", "robot_1"), "nearby.*str"),
-    ("nearby-an-index", set_entry(AGENT, "nearby", (1,)), "nearby"),
-    ("nearby-none", set_entry(AGENT, "nearby", None), "nearby"),
+    ("nearby-unknown", set_entry(AGENT, "nearby_index", with_flag(0, 9)), "nearby_index.*9"),
+    ("nearby-negative", set_entry(AGENT, "nearby_index", with_flag(0, -5)), "nearby.*-5"),
+    ("nearby-itself", set_entry(AGENT, "nearby_index", with_flag(0, 3)), "nearby.*itself"),
+    ("nearby-a-string", set_entry(AGENT, "nearby_index", "robot_1"), "nearby_index.*str"),
+    ("nearby-names", set_entry(AGENT, "nearby_index", ("robot_1",)), "nearby_index.*tuple"),
+    ("nearby-floats", set_entry(AGENT, "nearby_index", [1.0, 4.0]), "nearby_index.*float"),
+    ("nearby-none", set_entry(AGENT, "nearby_index", None), "nearby_index"),
+    ("nearby-mask-short", set_entry(AGENT, "nearby_mask", np.ones(2, bool)), r"\(4,\)"),
+    ("nearby-mask-on-padding", set_entry(AGENT, "nearby_mask", np.ones(4, bool)), "padding"),
+    ("nearby-v0-names", v0_nearby, "nearby.*v0 layout"),
+    ("nearby-mask-alone", drop_key("nearby_index"), "nearby_mask.*no 'nearby_index'"),
     ("missing-agent", drop_agent, "lack"),
     ("unknown-agent", extra_agent, "robot_5"),
     ("info-not-a-dict", not_a_dict, "dict"),
     ("no-pose", drop_key("pose"), "'pose'"),
     ("no-obstacles", drop_key("obstacles"), "'obstacles'"),
+    ("no-obstacle-mask", drop_key("obstacle_mask"), "'obstacle_mask'"),
 ]
 BAD_REFERENCE = [  # the leader's reference: the message names the leader
     ("reference-nan", lambda ref, H: np.where(np.arange(len(ref))[:, None] == 2, np.nan, ref)),
@@ -150,9 +184,19 @@ def test_good_infos_still_drive_the_team(env_infos):
     assert set(actions) == set(env.possible_agents) and len(calls) == 5
     far = fresh(infos)
     far[AGENT]["obstacles"] = np.array([[1e308, 1e308], [1e308, -1e308]])
+    far[AGENT]["obstacle_mask"] = np.array([True, True])
     with np.errstate(over="ignore"):
         policy.act(observations, far)
-    assert policy.stats.steps == 2
+    # Padding is not read: whatever it holds, under a False mask, is no cell. Masks may be
+    # 0 / 1 numbers and indices any integers; without nearby entries nobody is nearby.
+    other = fresh(infos)
+    other[AGENT]["obstacles"] = with_cell(np.nan, row=10)(other[AGENT]["obstacles"], 0)
+    other[AGENT]["obstacle_mask"] = other[AGENT]["obstacle_mask"].astype(np.float32)
+    other[AGENT]["nearby_index"] = other[AGENT]["nearby_index"].astype(np.int32).tolist()
+    other[AGENT]["nearby_mask"] = other[AGENT]["nearby_mask"].astype(int)
+    del other["robot_0"]["nearby_index"], other["robot_0"]["nearby_mask"]
+    policy.act(observations, other)
+    assert policy.stats.steps == 3
 
 
 def test_an_env_with_more_robots_than_the_policy_was_built_for_is_refused():

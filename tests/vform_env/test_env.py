@@ -7,7 +7,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 import vform_env
-from vform_env import VFormationEnv, vform_v0
+from vform_env import VFormationEnv, vform_v1
 from vform_env.scenario import Scenario
 from vform_model.geometry import world_to_body, wrap_to_pi
 from vform_model.rules import formation_at_goal
@@ -26,10 +26,10 @@ def tracking_policy(infos: dict) -> dict:
     actions = {}
     for agent, info in infos.items():
         pose = info["pose"]
-        if info["parent"] is None:
+        if info["parent"] < 0:
             target = info["reference"][1]
         else:
-            parent = info["neighbour_poses"][0]
+            parent = info["neighbour_poses"][0]  # slot 0 is the parent
             c, s = np.cos(parent[2]), np.sin(parent[2])
             offset = info["offset"]
             target = np.array(
@@ -45,24 +45,24 @@ def tracking_policy(infos: dict) -> dict:
 
 
 def test_parallel_api():
-    parallel_api_test(vform_v0.parallel_env("cluttered", max_steps=60), num_cycles=60)
+    parallel_api_test(vform_v1.parallel_env("cluttered", max_steps=60), num_cycles=60)
 
 
 def test_aec_api():
-    api_test(vform_v0.env("cluttered", max_steps=40), num_cycles=40)
+    api_test(vform_v1.env("cluttered", max_steps=40), num_cycles=40)
 
 
 def test_versioned_module_is_what_the_package_exports():
     # The unversioned names are the current version's constructors, as in PettingZoo.
-    assert vform_env.parallel_env is vform_v0.parallel_env
-    assert vform_env.env is vform_v0.env and vform_env.raw_env is vform_v0.raw_env
-    raw = vform_v0.raw_env("cluttered", noise=False)
+    assert vform_env.parallel_env is vform_v1.parallel_env
+    assert vform_env.env is vform_v1.env and vform_env.raw_env is vform_v1.raw_env
+    raw = vform_v1.raw_env("cluttered", noise=False)
     assert type(raw) is parallel_to_aec_wrapper  # the AEC form, no wrapper around it
     assert isinstance(raw.env, VFormationEnv) and raw.unwrapped is raw.env
     assert raw.env.config.noise is False
-    wrapped = vform_v0.env("cluttered")
+    wrapped = vform_v1.env("cluttered")
     assert type(wrapped) is OrderEnforcingWrapper and type(wrapped.env) is parallel_to_aec_wrapper
-    assert raw.metadata["name"] == "vform_v0"
+    assert raw.metadata["name"] == "vform_v1"
 
 
 def test_default_env_builds_and_spaces_are_shared():
@@ -75,8 +75,11 @@ def test_default_env_builds_and_spaces_are_shared():
     for agent in env.possible_agents:
         assert observations[agent].shape == env.observation_space(agent).shape
         assert observations[agent].dtype == np.float32
-    assert infos["robot_2"]["parent"] is None and infos["robot_1"]["parent"] == "robot_2"
-    assert infos["robot_0"]["layer"] == 2
+    assert infos["robot_2"]["parent"] == -1 and infos["robot_1"]["parent"] == 2
+    assert infos["robot_0"]["layer"] == 2 and infos["robot_0"]["parent"] == 1
+    assert [infos[a]["agent_index"] for a in env.possible_agents] == list(range(5))
+    assert infos["robot_1"]["neighbour_index"].tolist() == [2, 0]  # parent first
+    assert infos["robot_0"]["neighbour_mask"].tolist() == [True, False]
 
 
 @pytest.mark.parametrize("noise", [True, False])
@@ -133,7 +136,11 @@ def test_obstacles_reach_observation_and_infos():
     scenario = Scenario.from_waypoints(occupancy, np.array([[8.0, 12.0], [30.0, 12.0]]))
     env = vform_env.parallel_env(scenario, noise=False)
     observations, infos = env.reset(seed=0)
-    assert np.allclose(infos["robot_2"]["obstacles"], [[12.5, 15.5]])
+    cells, mask = infos["robot_2"]["obstacles"], infos["robot_2"]["obstacle_mask"]
+    assert cells.shape == (env.config.max_obstacles, 2) and mask.tolist() == [True] + [False] * (
+        env.config.max_obstacles - 1
+    )
+    assert np.allclose(cells[mask], [[12.5, 15.5]]) and not cells[~mask].any()
     start = 9 + 4 * env.max_neighbours
     obs = observations["robot_2"]
     assert np.allclose(obs[start : start + 3], [4.5, 3.5, 1.0], atol=1e-5)
@@ -147,7 +154,7 @@ def test_reward_is_minus_weighted_terms():
         dict.fromkeys(env.possible_agents, np.array([0.9, 0.3, 0.2]))
     )
     for agent in env.possible_agents:
-        terms = infos[agent]["reward_terms"]
+        terms = {key[7:]: value for key, value in infos[agent].items() if key[:7] == "reward_"}
         assert set(terms) == {"formation", "consensus", "obstacle", "effort", "collision"}
         expected = -(
             2.0 * terms["formation"]
@@ -170,7 +177,7 @@ def test_driving_into_a_wall_counts_a_collision_and_penalises_it():
     for _ in range(150):
         _, _, _, _, infos = env.step(dict.fromkeys(env.possible_agents, np.array([1.0, 0.0, 0.0])))
         totals = infos["robot_2"]["collisions_total"]
-        penalised |= infos["robot_2"]["reward_terms"]["collision"] > 0
+        penalised |= infos["robot_2"]["reward_collision"] > 0
     assert totals >= 1 and penalised
     assert env.true_poses[:, 0].max() < 20.0
 
@@ -262,6 +269,8 @@ def test_bad_actions_raise_naming_the_agent_and_change_nothing(change, message):
         ({"noise": "on"}, "noise"),
         ({"max_steps": 0}, "max_steps"),
         ({"safety_radius": 1.0}, "safety_radius"),
+        ({"max_nearby": -1}, "max_nearby"),
+        ({"max_nearby": 2.0}, "max_nearby"),
     ],
 )
 def test_invalid_configuration_fails_at_construction(overrides, message):
@@ -317,18 +326,32 @@ def test_nearby_robots_are_those_within_sensing_radius_nearest_first():
     env = vform_env.parallel_env("open", num_robots=7, noise=False, sensing_radius=2.5)
     _, infos = env.reset(seed=0)
     poses = env.true_poses
+    assert env.max_nearby == 6  # min(max_nearby = 8, N - 1)
     for i, agent in enumerate(env.possible_agents):
         distance = np.hypot(*(poses[:, :2] - poses[i, :2]).T)
-        expected = [
-            f"robot_{j}"
-            for j in np.argsort(distance, kind="stable")
-            if j != i and distance[j] <= 2.5
+        expected = [j for j in np.argsort(distance, kind="stable") if j != i and distance[j] <= 2.5]
+        index, mask = infos[agent]["nearby_index"], infos[agent]["nearby_mask"]
+        assert index[mask].tolist() == expected and mask.tolist() == [
+            k < len(expected) for k in range(6)
         ]
-        assert list(infos[agent]["nearby"]) == expected
-        assert np.allclose(
-            infos[agent]["nearby_poses"], poses[[int(name.split("_")[1]) for name in expected]]
-        )
-    assert infos["robot_3"]["nearby"] and "robot_0" not in infos["robot_3"]["nearby"]
+        assert (index[~mask] == -1).all() and not infos[agent]["nearby_poses"][~mask].any()
+        assert np.allclose(infos[agent]["nearby_poses"][mask], poses[expected])
+    near = infos["robot_3"]["nearby_index"].tolist()
+    assert near[0] >= 0 and 0 not in near
+
+
+def test_the_range_sensor_reports_the_max_nearby_nearest():
+    # The K nearest of those in range, nearest first, in fixed-width infos.
+    env = vform_env.parallel_env(
+        "open", num_robots=7, noise=False, sensing_radius=50.0, max_nearby=2
+    )
+    _, infos = env.reset(seed=0)
+    poses = env.true_poses
+    for i, agent in enumerate(env.possible_agents):
+        distance = np.hypot(*(poses[:, :2] - poses[i, :2]).T)
+        nearest = [j for j in np.argsort(distance, kind="stable") if j != i][:2]
+        assert infos[agent]["nearby_index"].tolist() == nearest
+        assert infos[agent]["nearby_mask"].all()
 
 
 def test_human_render_opens_a_pygame_window(monkeypatch):
@@ -347,6 +370,7 @@ def test_zero_obstacle_slots_are_allowed():
     observations, infos = env.reset(seed=0)
     assert observations["robot_0"].shape == (9 + 4 * env.max_neighbours + 3,)
     assert infos["robot_0"]["obstacles"].shape == (0, 2)
+    assert infos["robot_0"]["obstacle_mask"].shape == (0,)
 
 
 def test_numpy_scalars_are_valid_overrides():

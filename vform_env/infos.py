@@ -1,0 +1,272 @@
+"""The env's infos: numbers only, one fixed shape and dtype per key, the same for every agent.
+
+Any client can stack them (over agents, envs or time) because nothing in them depends on
+the agent or the step: variable-length lists (neighbours, nearby robots, obstacle cells) are
+padded to a size fixed at construction and come with a mask, other robots are named by
+their index in ``env.possible_agents``, and the reward's terms are flat ``reward_<term>``
+scalars. The layout is the table in :mod:`vform_env.env` (:data:`INFO_KEYS` here, per env:
+:attr:`InfoBuilder.layout`).
+
+Every array handed out is new at every step and writable: a client may keep, stack or
+modify what it got without touching the env or another step's infos (rows of one fresh
+``(N, ...)`` array per key: one allocation per key and step, not per agent). Scalars are
+numpy scalars (``np.int64`` / ``np.float64``), immutable.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from vform_env.agents import AgentTopology
+from vform_env.rewards import TERM_NAMES
+from vform_model.formation import Formation
+
+__all__ = ["INFO_KEYS", "REWARD_KEYS", "InfoBuilder", "fill_neighbourhood"]
+
+# The info key of each reward term, in TERM_NAMES order.
+REWARD_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
+
+# Every key, in the order an agent's info dict lists them. Shapes use N (robots), M
+# (neighbour slots), K (nearby slots), O (max_obstacles) and H (reference_horizon).
+INFO_KEYS = (
+    "agent_index",
+    "pose",
+    "parent",
+    "layer",
+    "offset",
+    "formation_offset",
+    "neighbour_index",
+    "neighbour_mask",
+    "neighbour_poses",
+    "nearby_index",
+    "nearby_mask",
+    "nearby_poses",
+    "obstacles",
+    "obstacle_mask",
+    "reference",
+    "reference_velocity",
+    "time",
+    *REWARD_KEYS,
+    "collisions",
+    "collisions_total",
+    "action_clipped",
+    "clipped_actions",
+)
+
+
+@numba.njit(cache=True)
+def fill_neighbourhood(
+    measured: np.ndarray,
+    slot_owner: np.ndarray,
+    radius: float,
+    neighbour_poses: np.ndarray,
+    nearby_index: np.ndarray,
+    nearby_mask: np.ndarray,
+    nearby_poses: np.ndarray,
+) -> None:
+    """Every robot's topology neighbours' poses and the robots its range sensor sees.
+
+    Args:
+        measured: ``(N, 3)`` measured poses.
+        slot_owner: ``(N, M)`` each robot's neighbours, parent first, ``-1`` for an empty slot.
+        radius: Sensing radius [map units].
+        neighbour_poses: ``(N, M, 3)`` output: the slot's measured pose, zeros if empty.
+        nearby_index: ``(N, K)`` output: the other robots within ``radius``, nearest first
+            (ties by index), at most K of them (the K nearest); ``-1`` after the last.
+        nearby_mask: ``(N, K)`` output: ``True`` where ``nearby_index`` holds a robot.
+        nearby_poses: ``(N, K, 3)`` output: their measured poses, zeros after the last.
+    """
+    n, m = slot_owner.shape
+    k = nearby_index.shape[1]
+    distance = np.empty(max(k, 1))
+    for i in range(n):
+        for s in range(m):
+            j = slot_owner[i, s]
+            for c in range(3):
+                neighbour_poses[i, s, c] = 0.0 if j < 0 else measured[j, c]
+        found = 0
+        for j in range(n):
+            if j == i or k == 0:
+                continue
+            d = np.hypot(measured[j, 0] - measured[i, 0], measured[j, 1] - measured[i, 1])
+            # A tie with the K-th keeps the robot already there (the lower index).
+            if d > radius or (found == k and d >= distance[k - 1]):
+                continue
+            slot = min(found, k - 1)
+            while slot > 0 and distance[slot - 1] > d:
+                distance[slot] = distance[slot - 1]
+                nearby_index[i, slot] = nearby_index[i, slot - 1]
+                slot -= 1
+            distance[slot] = d
+            nearby_index[i, slot] = j
+            found = min(found + 1, k)
+        for s in range(k):
+            if s < found:
+                j = nearby_index[i, s]
+                nearby_mask[i, s] = True
+                for c in range(3):
+                    nearby_poses[i, s, c] = measured[j, c]
+            else:
+                nearby_index[i, s] = -1
+                nearby_mask[i, s] = False
+                for c in range(3):
+                    nearby_poses[i, s, c] = 0.0
+
+
+def _read_only(array: np.ndarray, dtype: type) -> np.ndarray:
+    out = np.array(array, dtype=dtype)
+    out.setflags(write=False)
+    return out
+
+
+class InfoBuilder:
+    """Builds every agent's infos each step, in the fixed layout of :data:`INFO_KEYS`.
+
+    Built once per env; holds only read-only tables (so copies of an env share it) and
+    allocates each step's arrays fresh.
+
+    Args:
+        topology: The agents' topology tables.
+        formation: The V (slots, offsets to parents, layers, parents).
+        max_nearby: Nearby slots K.
+        max_obstacles: Obstacle slots O.
+        horizon: Reference rows are ``H + 1``.
+    """
+
+    def __init__(
+        self,
+        topology: AgentTopology,
+        formation: Formation,
+        max_nearby: int,
+        max_obstacles: int,
+        horizon: int,
+    ) -> None:
+        n, m = topology.slot_owner.shape
+        self.max_nearby, self.max_obstacles = max_nearby, max_obstacles
+        relative = [formation.relative_offset(i) for i in range(n)]
+        self._offset = _read_only(np.reshape(relative, (n, 2)), np.float64)
+        self._formation_offset = _read_only(formation.offsets, np.float64)
+        self._neighbour_index = topology.slot_owner
+        self._neighbour_mask = _read_only(topology.slot_owner >= 0, np.bool_)
+        self._slots = _read_only(np.arange(max_obstacles), np.int64)
+        # numpy scalars are immutable: the same ones can be handed out every step.
+        self._agent_index = tuple(np.int64(i) for i in range(n))
+        self._parent = tuple(np.int64(p) for p in formation.parent)
+        self._layer = tuple(np.int64(layer) for layer in formation.layer)
+        h = horizon + 1
+        f8, i8, b1 = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
+        shapes = {
+            "agent_index": ((), i8),
+            "pose": ((3,), f8),
+            "parent": ((), i8),
+            "layer": ((), i8),
+            "offset": ((2,), f8),
+            "formation_offset": ((2,), f8),
+            "neighbour_index": ((m,), i8),
+            "neighbour_mask": ((m,), b1),
+            "neighbour_poses": ((m, 3), f8),
+            "nearby_index": ((max_nearby,), i8),
+            "nearby_mask": ((max_nearby,), b1),
+            "nearby_poses": ((max_nearby, 3), f8),
+            "obstacles": ((max_obstacles, 2), f8),
+            "obstacle_mask": ((max_obstacles,), b1),
+            "reference": ((h, 3), f8),
+            "reference_velocity": ((h, 3), f8),
+            "time": ((), f8),
+            **{key: ((), f8) for key in REWARD_KEYS},
+            "collisions": ((), i8),
+            "collisions_total": ((), i8),
+            "action_clipped": ((), i8),
+            "clipped_actions": ((), i8),
+        }
+        #: ``{key: (shape, dtype)}`` of every agent's infos, in :data:`INFO_KEYS` order.
+        self.layout = {key: shapes[key] for key in INFO_KEYS}
+
+    def build(
+        self,
+        names: list[str],
+        measured: np.ndarray,
+        sensing_radius: float,
+        cells: np.ndarray,
+        cell_counts: np.ndarray,
+        reference: np.ndarray,
+        reference_velocity: np.ndarray,
+        time: float,
+        terms: np.ndarray,
+        new_collisions: np.ndarray,
+        collisions_total: np.ndarray,
+        was_clipped: np.ndarray,
+        clipped_total: np.ndarray,
+    ) -> dict[str, dict]:
+        """``{name: info}`` for every robot, ``names[i]`` being robot ``i``.
+
+        Args:
+            names: Agent names.
+            measured: ``(N, 3)`` measured poses.
+            sensing_radius: Range of the nearby-robot sensor [map units].
+            cells: ``(N, >= O, 2)`` nearest obstacle-cell centres, nearest first, zeros
+                after each row's count (this array's rows are handed out: a fresh one).
+            cell_counts: ``(N,)`` cells found per robot.
+            reference: ``(H + 1, 3)`` the leader's reference from now on.
+            reference_velocity: ``(H + 1, 3)`` its body-frame velocity.
+            time: Env time [s].
+            terms: ``(N, len(TERM_NAMES))`` reward terms.
+            new_collisions: ``(N,)`` contacts begun this step.
+            collisions_total: ``(N,)`` contacts so far.
+            was_clipped: ``(N,)`` bool, whether the action was clipped this step.
+            clipped_total: ``(N,)`` clipped actions so far.
+        """
+        n, m = self._neighbour_index.shape
+        k, o = self.max_nearby, self.max_obstacles
+        neighbour_poses = np.empty((n, m, 3))
+        nearby_index = np.empty((n, k), dtype=np.int64)
+        nearby_mask = np.empty((n, k), dtype=np.bool_)
+        nearby_poses = np.empty((n, k, 3))
+        fill_neighbourhood(
+            measured,
+            self._neighbour_index,
+            sensing_radius,
+            neighbour_poses,
+            nearby_index,
+            nearby_mask,
+            nearby_poses,
+        )
+        rows = reference.shape[0]
+        # Every agent gets its own writable copy of the leader's reference: the rows of one
+        # fresh (N, H + 1, 3) array (a broadcasting assignment costs a fifth of np.tile).
+        references = np.empty((n, rows, 3))
+        references[:] = reference
+        velocities = np.empty((n, rows, 3))
+        velocities[:] = reference_velocity
+        # One column per key, in INFO_KEYS order, each iterating over the N robots.
+        columns = (
+            self._agent_index,
+            measured.copy(),
+            self._parent,
+            self._layer,
+            self._offset.copy(),
+            self._formation_offset.copy(),
+            self._neighbour_index.copy(),
+            self._neighbour_mask.copy(),
+            neighbour_poses,
+            nearby_index,
+            nearby_mask,
+            nearby_poses,
+            cells[:, :o],
+            self._slots < cell_counts[:, None],  # counts above O leave every slot filled
+            references,
+            velocities,
+            (np.float64(time),) * n,
+            *terms.T.copy(),
+            new_collisions.astype(np.int64),
+            collisions_total.copy(),
+            was_clipped.astype(np.int64),
+            clipped_total.copy(),
+        )
+        # Not strict: every column has N entries by construction, and strict zips cost half
+        # the time of this loop.
+        return {
+            name: dict(zip(INFO_KEYS, values, strict=False))
+            for name, values in zip(names, zip(*columns, strict=False), strict=False)
+        }
