@@ -27,6 +27,7 @@ from ray.rllib.utils.spaces.space_utils import unsquash_action
 
 from baselines.provenance import check_env_options, warn_provenance
 from baselines.rllib import CHECKPOINT, MODULE_ID, rllib_logs
+from baselines.sb3 import check_model_spaces
 
 __all__ = ["RLlibPolicy", "load_rllib", "resolve_checkpoint"]
 
@@ -92,17 +93,8 @@ class RLlibPolicy:
             ValueError: The module's observation or action shape differs from the env's.
         """
         base = getattr(env, "unwrapped", env)
+        check_model_spaces(base, module.observation_space, module.action_space, name)
         agent = base.possible_agents[0]
-        for what, ours, theirs in (
-            ("observation", base.observation_space(agent), module.observation_space),
-            ("action", base.action_space(agent), module.action_space),
-        ):
-            if theirs is None or ours.shape != theirs.shape:
-                shape = None if theirs is None else theirs.shape
-                raise ValueError(
-                    f"{name}: the module's {what} shape {shape} differs from the env's "
-                    f"{ours.shape}; build the env with the overrides in the run's train.json"
-                )
         return cls(module, base.possible_agents, base.action_space(agent))
 
     def reset(self) -> None:

@@ -40,7 +40,14 @@ from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper
 
 from vform_env.infos import REWARD_KEYS
 
-__all__ = ["DEFAULT_INFO_KEYS", "AgentVecEnv", "SB3Policy", "SubprocAgentVecEnv", "make_vec_env"]
+__all__ = [
+    "DEFAULT_INFO_KEYS",
+    "AgentVecEnv",
+    "SB3Policy",
+    "SubprocAgentVecEnv",
+    "check_model_spaces",
+    "make_vec_env",
+]
 
 # Only these env info entries cross to SB3 (the reward's terms, flat ``reward_<term>``
 # scalars, and the step's new contacts): the full infos (obstacle cells, reference segments)
@@ -387,6 +394,22 @@ def make_vec_env(
     return AgentVecEnv(env_fns, info_keys)
 
 
+def check_model_spaces(env, observation_space, action_space, name: str) -> None:
+    """Refuses a saved model whose observation or action shape (``None``: unknown) differs
+    from ``env``'s, naming ``name``: one rule for every kind of saved model."""
+    agent = env.possible_agents[0]
+    for what, ours, theirs in (
+        ("observation", env.observation_space(agent), observation_space),
+        ("action", env.action_space(agent), action_space),
+    ):
+        shape = None if theirs is None else theirs.shape
+        if shape != ours.shape:
+            raise ValueError(
+                f"{name}: the model's {what} shape {shape} differs from the env's "
+                f"{ours.shape}; build the env with the overrides in the model's train.json"
+            )
+
+
 class SB3Policy:
     """A trained SB3 model as a policy for :func:`vform_eval.rollout.record_episode`.
 
@@ -435,16 +458,7 @@ class SB3Policy:
             ValueError: The model's observation or action shape differs from the env's.
         """
         base = getattr(env, "unwrapped", env)
-        agent = base.possible_agents[0]
-        for what, ours, theirs in (
-            ("observation", base.observation_space(agent), model.observation_space),
-            ("action", base.action_space(agent), model.action_space),
-        ):
-            if ours.shape != theirs.shape:
-                raise ValueError(
-                    f"{name}: the model's {what} shape {theirs.shape} differs from the env's "
-                    f"{ours.shape}; build the env with the overrides in the model's train.json"
-                )
+        check_model_spaces(base, model.observation_space, model.action_space, name)
         return cls(model, base.possible_agents, kind)
 
     def reset(self) -> None:

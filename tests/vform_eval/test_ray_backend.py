@@ -98,7 +98,7 @@ def test_backend_options_are_checked_in_one_line(tmp_path, capsys):
 
 
 def test_a_saved_model_is_checked_by_the_driver_before_any_task(tmp_path, untrained_module):
-    with pytest.raises(ValueError, match="the module's observation shape"):
+    with pytest.raises(ValueError, match="the model's observation shape"):
         compare(
             suites.suite("smoke")[:1],
             [f"rllib:{untrained_module}"],
