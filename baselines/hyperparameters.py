@@ -84,15 +84,28 @@ def _in(low: float, high: float = math.inf, *, open_low: bool = False) -> Callab
     return lambda v: _real(v) and (v > low if open_low else v >= low) and v <= high
 
 
-def _count(low: int) -> tuple[str, Callable[[Any], bool]]:
-    return f"a whole number >= {low}", lambda v: _whole(v) and v >= low
+def _count(low: int, high: int | None = None) -> tuple[str, Callable[[Any], bool]]:
+    if high is None:
+        return f"a whole number >= {low}", lambda v: _whole(v) and v >= low
+    return f"a whole number in [{low}, {high:.0e}]", lambda v: _whole(v) and low <= v <= high
+
+
+# Sizes that allocate: a typo of a few orders of magnitude above these asks for more memory
+# than a workstation has (a PPO rollout is n_steps x slots x obs floats; a SAC replay
+# buffer buffer_size x 2 observations; a layer width^2 weights), so it is refused up front
+# instead of failing deep inside numpy or torch.
+_MAX_ROLLOUT_STEPS = 10**6
+_MAX_BUFFER = 10**7
+_MAX_WIDTH = 8192
 
 
 def _net_arch(v: Any) -> bool:
     """A list of layer widths, or a dict of such lists (``pi``/``vf``, ``pi``/``qf``)."""
     if isinstance(v, dict):
         return all(_net_arch(layers) and not isinstance(layers, dict) for layers in v.values())
-    return isinstance(v, list | tuple) and all(_whole(n) and int(n) == n >= 1 for n in v)
+    return isinstance(v, list | tuple) and all(
+        _whole(n) and int(n) == n and 1 <= n <= _MAX_WIDTH for n in v
+    )
 
 
 def _policy_kwargs(v: Any) -> bool:
@@ -129,20 +142,23 @@ _OBJECT = ("a Python object (not settable from the command line)", _is_object)
 _COMMON = {
     "learning_rate": _SCHEDULE,
     "gamma": ("a number in (0, 1]", _in(0, 1, open_low=True)),
-    "batch_size": _count(1),
+    "batch_size": _count(1, _MAX_BUFFER),
     "use_sde": _BOOL,
     "sde_sample_freq": _count(-1),
     "stats_window_size": _count(1),
-    "policy_kwargs": ("a dict whose net_arch lists whole numbers >= 1", _policy_kwargs),
+    "policy_kwargs": (
+        f"a dict whose net_arch lists whole numbers in [1, {_MAX_WIDTH}]",
+        _policy_kwargs,
+    ),
 }
 # What is known to break SB3 (or to make no sense) per key; a key SB3 accepts that is not
 # listed here goes through unchecked.
 HYPERPARAMETER_RULES: dict[str, dict[str, tuple[str, Callable[[Any], bool]]]] = {
     "ppo": _COMMON
     | {
-        "n_steps": _count(1),
+        "n_steps": _count(1, _MAX_ROLLOUT_STEPS),
         # SB3 asserts it: advantages are normalised per minibatch.
-        "batch_size": _count(2),
+        "batch_size": _count(2, _MAX_BUFFER),
         "n_epochs": _count(1),
         "gae_lambda": ("a number in [0, 1]", _in(0, 1)),
         "clip_range": _SCHEDULE,
@@ -157,7 +173,7 @@ HYPERPARAMETER_RULES: dict[str, dict[str, tuple[str, Callable[[Any], bool]]]] = 
     },
     "sac": _COMMON
     | {
-        "buffer_size": _count(1),
+        "buffer_size": _count(1, _MAX_BUFFER),
         "learning_starts": _count(0),
         "tau": ("a number in (0, 1]", _in(0, 1, open_low=True)),
         "train_freq": ("a whole number >= 1 or [n, 'step' | 'episode']", _train_freq),
@@ -165,7 +181,7 @@ HYPERPARAMETER_RULES: dict[str, dict[str, tuple[str, Callable[[Any], bool]]]] = 
             "a whole number >= 1, or -1",
             lambda v: _whole(v) and (v >= 1 or v == -1),
         ),
-        "n_steps": _count(1),
+        "n_steps": _count(1, _MAX_ROLLOUT_STEPS),
         "ent_coef": ("'auto', 'auto_X' (X > 0) or a number >= 0", _sac_ent_coef),
         "target_update_interval": _count(1),
         "target_entropy": ("'auto' or a number", lambda v: v == "auto" or _real(v)),

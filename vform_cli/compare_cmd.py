@@ -16,7 +16,14 @@ import shlex
 import sys
 from pathlib import Path
 
-from vform_cli.args import add_dmpc, add_env_overrides, add_solver, count, dmpc_options
+from vform_cli.args import (
+    add_dmpc,
+    add_env_overrides,
+    add_solver,
+    count,
+    dmpc_options,
+    unique_pairs,
+)
 from vform_cli.errors import UsageError
 from vform_env import suites
 from vform_eval.compare import BACKENDS, compare
@@ -97,7 +104,7 @@ def _compare(args: argparse.Namespace, policies: list[str], solver: str, dmpc: d
         episodes=args.episodes,
         out=args.out,
         max_steps=args.max_steps,
-        overrides=dict(args.overrides),
+        overrides=unique_pairs("--set", args.overrides),
         solver=solver,
         dmpc=dmpc,
         command=shlex.join(["vform", *sys.argv[1:]]),

@@ -21,8 +21,16 @@ __all__ = ["build_parser", "main"]
 _SUBCOMMANDS = (run_cmd, report_cmd, plan_cmd, scenarios_cmd, train_cmd, compare_cmd)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error style: one line naming the command and the fault,
+    exit status 2 (argparse prints its usage block first; ``--help`` still shows it)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {one_line(message)}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="vform",
         description="Layered virtual-leader DMPC for V formations of omni robots: "
         "scenarios, runs, reports, RL baselines.",
@@ -37,7 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
 # RunFormatError and OutputFolderError), any failure of the filesystem (OSError: missing
 # file, permission denied, read-only or full disk, a file where a folder should be), and a
 # suite scenario that changed. Anything else is a bug and keeps its traceback.
-_USER_ERRORS = (UsageError, ValueError, OSError, ScenarioChangedError)
+# MemoryError: a size the checks let through but this machine cannot hold (a replay buffer of
+# 10^13 transitions): the user's to change, so one line too.
+_USER_ERRORS = (UsageError, ValueError, OSError, MemoryError, ScenarioChangedError)
 INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
 
 

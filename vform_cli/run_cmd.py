@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 import vform_env
-from vform_cli.args import add_dmpc, add_env_overrides, add_solver, dmpc_options
+from vform_cli.args import add_dmpc, add_env_overrides, add_solver, dmpc_options, unique_pairs
 from vform_cli.errors import UsageError
 from vform_env import scenarios
 from vform_eval.policies import POLICY_NAMES, PolicySpec, make_policy
@@ -80,7 +80,7 @@ def add_parser(commands) -> None:
 def env_overrides(args: argparse.Namespace) -> dict:
     """``--set`` options merged with the flags that name EnvConfig fields (``--robots``,
     ``--noise``, ``--steps``), each given once; validated as an :class:`EnvConfig`."""
-    overrides = dict(args.overrides)
+    overrides = unique_pairs("--set", args.overrides)
     named = {"num_robots": args.robots, "noise": args.noise, "max_steps": args.steps}
     for key, value in named.items():
         if value is not None:

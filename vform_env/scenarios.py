@@ -31,7 +31,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-from vform_env.gridmap import GridMap
+from vform_env.gridmap import MAX_MAP_CELLS, GridMap
 from vform_env.planning import NoPathError, plan_path
 from vform_env.scenario import Scenario
 from vform_env.trajectory import resample_polyline
@@ -173,7 +173,13 @@ def _open(seed: int, formation: FormationSpec) -> Scenario:
     """
     offsets = formation.build().offsets
     margin = int(np.ceil(np.abs(offsets).max()))
-    grid = GridMap(np.zeros((60 + 2 * margin, 100 + 2 * margin), dtype=bool))
+    shape = (60 + 2 * margin, 100 + 2 * margin)
+    if shape[0] * shape[1] > MAX_MAP_CELLS:  # before allocating it: a huge V is a typo
+        raise ValueError(
+            f"scenario 'open': a V this wide (spacing {formation.spacing}) needs a "
+            f"{shape[0]} x {shape[1]} map, over the map size limit of {MAX_MAP_CELLS:,} cells"
+        )
+    grid = GridMap(np.zeros(shape, dtype=bool))
     waypoints = np.array([[8.0, 20.0], [40.0, 20.0], [60.0, 35.0], [80.0, 35.0], [92.0, 25.0]])
     return Scenario.from_waypoints(
         grid, waypoints + margin, name="open", seed=seed, formation=formation
