@@ -19,7 +19,7 @@ import numpy as np
 from controllers.sqp import METHODS
 from vform_model.validation import check_keys, is_int, is_real, require
 
-__all__ = ["PARAM_NAMES", "SOLVERS", "DMPCConfig"]
+__all__ = ["MAX_HORIZON", "PARAM_NAMES", "SOLVERS", "DMPCConfig"]
 
 # The DMPC's backends are exactly the generic solver's (controllers.sqp.minimize_box).
 SOLVERS = METHODS
@@ -77,6 +77,9 @@ PARAM_NAMES = (
 )
 
 
+MAX_HORIZON = 1000
+
+
 @dataclass(frozen=True)
 class DMPCConfig:
     """Parameters of one robot's local DMPC problem and of its solver.
@@ -95,7 +98,7 @@ class DMPCConfig:
       the previous cycle in a Gauss-Seidel sweep).
 
     Attributes:
-        horizon: Prediction horizon ``H`` [steps], >= 1.
+        horizon: Prediction horizon ``H`` [steps], in ``[1, MAX_HORIZON]`` = [1, 1000].
         dt: Sampling time ``T_s`` of the Euler prediction model [s].
         formation_weight: ``lambda_f`` of eq. (7), weight on the squared distance to the
             (virtual) leader's offset slot [1/m^2]; Table 1's "formation/position tracking
@@ -182,6 +185,9 @@ class DMPCConfig:
         for name, minimum in (("horizon", 1), ("max_iterations", 1), ("max_obstacles", 0)):
             value = getattr(self, name)
             require(name, is_int(value) and value >= minimum, f"an integer >= {minimum}", value)
+        # The env hands out at most 1000 reference rows (its MAX_REFERENCE_HORIZON), and each
+        # robot's problem has 3 H variables: a longer horizon is a typo, not an experiment.
+        require("horizon", self.horizon <= MAX_HORIZON, f"<= {MAX_HORIZON}", self.horizon)
         for name in _NON_NEGATIVE:
             value = getattr(self, name)
             require(name, is_real(value) and value >= 0, "a finite number >= 0", value)

@@ -69,8 +69,27 @@ class EnvConfig:
             (at most ``MAX_STEPS * dt``) [s].
         noise: Whether observations and infos carry Gaussian measurement noise; ``None``: the
             scenario's (on in every built-in scenario, as in the paper).
-        sigma_pos: Position noise standard deviation (paper Table 1) [map units].
-        sigma_theta_deg: Heading noise standard deviation (paper Table 1) [deg].
+        sigma_pos: Position noise standard deviation, drawn afresh for every robot and step
+            when ``noise`` is on: any finite value ``>= 0``; paper Table 1 is 0.01, the
+            sensor-fault conditions go to 100x that (1.0) [map units].
+        sigma_theta_deg: Heading noise standard deviation, likewise: any finite value
+            ``>= 0``; Table 1 is 0.1, 100x is 10 [deg].
+        sensor_bias_pos: Standard deviation of a per-robot *constant* position bias (a
+            sensor fault): at every reset each robot draws ``[bx, by]`` from
+            ``N(0, sensor_bias_pos^2)`` (world frame), added to every position it measures
+            that episode. Any finite value ``>= 0``; 0 (the default): no bias and nothing
+            drawn. Applies whether or not ``noise`` is on [map units].
+        sensor_bias_theta_deg: Standard deviation of the per-robot constant heading bias,
+            drawn with the position bias and likewise added to every heading measured that
+            episode; any finite value ``>= 0`` (0: none) [deg].
+        measurement_dropout: Probability, in ``[0, 1)``, that a robot's own pose
+            measurement is missing at a step, independently per robot and step (the
+            first measurement of an episode, at reset, is never missing). A robot whose
+            measurement is missing keeps its last measured pose; everything built from
+            measured poses (its observation, ``infos`` ``pose``, obstacle cells, and what
+            the others get of it as a neighbour or nearby robot) uses that held pose, and
+            ``infos[agent]["measurement_age"]`` counts the steps since its last fresh
+            measurement. 0 (the default): never missing, and nothing drawn.
         dt: Control period ``Ts``, in ``[MIN_DT, MAX_DT]`` = [1 ms, 10 s] (the reference is
             tabulated at every multiple of dt) [s].
         physics_substeps: pymunk steps per control period (``1 .. MAX_PHYSICS_SUBSTEPS`` =
@@ -130,6 +149,9 @@ class EnvConfig:
     noise: bool | None = None
     sigma_pos: float = 0.01
     sigma_theta_deg: float = 0.1
+    sensor_bias_pos: float = 0.0
+    sensor_bias_theta_deg: float = 0.0
+    measurement_dropout: float = 0.0
     dt: float = 0.1
     physics_substeps: int = 4
     robot_radius: float = 0.3
@@ -195,6 +217,8 @@ class EnvConfig:
             "extra_time",
             "sigma_pos",
             "sigma_theta_deg",
+            "sensor_bias_pos",
+            "sensor_bias_theta_deg",
             "formation",
             "consensus",
             "obstacle",
@@ -204,6 +228,13 @@ class EnvConfig:
         for name in non_negative:
             value = getattr(self, name)
             require(name, is_real(value) and value >= 0, "finite and >= 0", value)
+        dropout = self.measurement_dropout
+        require(
+            "measurement_dropout",
+            is_real(dropout) and 0 <= dropout < 1,
+            "a probability in [0, 1) (1 would never measure after the reset)",
+            dropout,
+        )
         bounded_int = {
             "physics_substeps": (1, MAX_PHYSICS_SUBSTEPS),
             "reference_horizon": (1, MAX_REFERENCE_HORIZON),

@@ -22,7 +22,8 @@ with each other, and every collision is counted.
 Observations
 ------------
 Every agent gets the same fixed-size float32 vector, built from *measured* poses (true pose
-plus Gaussian noise when ``noise`` is on). Body frame = the robot's measured pose.
+plus Gaussian noise when ``noise`` is on, and the sensor faults below when set). Body frame =
+the robot's measured pose.
 
 ==========================  ==========================================  =====================
 entries                     meaning                                     bound
@@ -61,6 +62,35 @@ A robot's *target* is what its errors are measured against: the reference pose a
 current time for the leader; for a follower, its parent's pose composed with the follower's
 offset in the parent's frame, with the parent's heading.
 
+Measurements and sensor faults
+------------------------------
+Each robot measures its own pose once per step (and at the reset); that one ``(N, 3)``
+array (``env.measured_poses``) is all any policy learns of where the robots are: its
+observation, ``infos`` ``pose``, the obstacle cells looked up around it, and, for the other
+robots, their ``neighbour_poses`` and ``nearby_poses`` (and the nearby search itself), which
+are what each of those robots measured of itself. The DMPC reads the same infos and gets
+nothing more. A measurement is, per robot:
+
+* ``true pose + noise + bias``, where the noise is Gaussian, drawn afresh for every robot
+  and step when ``noise`` is on (``sigma_pos`` [map units], ``sigma_theta_deg`` [deg]:
+  Table 1's 0.01 and 0.1 by default, any value ``>= 0``, up to 100x in the fault
+  conditions), and the bias is a per-robot constant ``[bx, by, btheta]`` drawn at every
+  reset from ``N(0, sensor_bias_pos^2)`` and ``N(0, sensor_bias_theta_deg^2)`` (zero when
+  both are 0, the default; applied whether or not ``noise`` is on);
+* or, with probability ``measurement_dropout`` per robot and step after the reset (the
+  reset's measurement is always there), *missing*: the robot keeps its last measured pose
+  (so do its observation, infos and what the others get of it), and
+  ``infos[agent]["measurement_age"]`` is the number of steps since its last fresh
+  measurement (0 when fresh). The age is in the infos for every policy; the observation
+  vector's layout is unchanged.
+
+Everything is drawn from the env's one generator, seeded by ``reset(seed=...)``, in a fixed
+order: at the reset the bias ``(N, 3)`` (only if a bias is set), then at every measurement
+the noise ``(N, 3)`` (only if ``noise``), then after a step the missing flags ``(N,)``
+(only if ``measurement_dropout > 0``). Faults left at 0 draw nothing, so a run without them
+is bit-identical to one before they existed, and a seed gives the same faults in every
+process.
+
 State
 -----
 ``state()`` is ``(6 N,)`` float32: every robot's true pose ``[x, y, theta]``, then every
@@ -87,6 +117,9 @@ key                     shape       dtype    meaning
 ======================  ==========  =======  ================================================
 ``agent_index``         ``()``      int64    this agent's index ``i``
 ``pose``                ``(3,)``    float64  measured pose ``[x, y, theta]`` (theta unwrapped)
+``measurement_age``     ``()``      int64    steps since this robot's last fresh pose
+                                             measurement (0 when fresh; ``pose`` is held
+                                             while it grows: *Measurements* above)
 ``parent``              ``()``      int64    the virtual leader's index, ``-1`` for the leader
 ``layer``               ``()``      int64    layer in the topology, 0 for the leader
 ``offset``              ``(2,)``    float64  target offset in the parent's frame (leader: 0)
@@ -160,13 +193,13 @@ The true state is available for metrics through :attr:`VFormationEnv.true_poses`
 Copying and pickling
 --------------------
 ``copy.deepcopy(env)`` *branches* the episode: the copy has the same poses, velocities,
-contacts and collision counts, noise RNG state, step count and last observation, and for the
-same actions its next steps return bit-identical observations, rewards and infos. The two
-share nothing mutable (the map, scenario, reference and config are immutable and shared);
-stepping either leaves the other as it was. A copy rebuilds the physics and replays at most
-about a thousand control steps of it (:mod:`vform_env.world` says why and when more): a few
-to about 20 milliseconds. A render window is not copied: the copy opens its own when it
-first renders.
+contacts and collision counts, noise RNG state, sensor biases and measurement ages, step
+count and last observation, and for the same actions its next steps return bit-identical
+observations, rewards and infos. The two share nothing mutable (the map, scenario,
+reference and config are immutable and shared); stepping either leaves the other as it
+was. A copy rebuilds the physics and replays at most about a thousand control steps of it
+(:mod:`vform_env.world` says why and when more): a few to about 20 milliseconds. A render
+window is not copied: the copy opens its own when it first renders.
 
 ``pickle`` (and ``copy.copy``) follow PettingZoo's ``EzPickle`` convention instead: they
 rebuild the env from its constructor arguments only, so the result has the same
@@ -195,7 +228,12 @@ Version history
   accepted; registered in PettingZoo's registry as ``vform/VFormation-v1``. Dynamics,
   rewards and termination are v0's: a policy reading the same quantities drives the same
   trajectories (the DMPC's are bit-identical). v0 is not kept beside it: a second info
-  builder for a layout no stacking client can use.
+  builder for a layout no stacking client can use. Then, still v1 as the new options'
+  defaults change nothing (no extra draw; the same runs, bit for bit): sensor faults
+  (*Measurements* above) — ``sensor_bias_pos`` / ``sensor_bias_theta_deg``, a per-robot
+  constant bias drawn at reset, ``measurement_dropout``, a missing measurement holding the
+  last one, with the new infos key ``measurement_age``; ``sigma_pos`` / ``sigma_theta_deg``
+  documented for the stronger noise of the fault conditions (up to 100x Table 1).
 """
 
 from __future__ import annotations
@@ -324,6 +362,19 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self._sigma = np.array(
             [config.sigma_pos, config.sigma_pos, np.deg2rad(config.sigma_theta_deg)]
         )
+        # Sensor faults (the module docstring's *Measurements*). Off, they draw nothing, so
+        # the noise stream, and every run without them, is what it was before they existed.
+        self._bias_sigma = np.array(
+            [
+                config.sensor_bias_pos,
+                config.sensor_bias_pos,
+                np.deg2rad(config.sensor_bias_theta_deg),
+            ]
+        )
+        self._biased = bool(self._bias_sigma.any())
+        self._bias = np.zeros((n, 3))
+        self._dropout = float(config.measurement_dropout)
+        self._measurement_age = np.zeros(n, dtype=np.int64)
         self._weights = np.array([getattr(config, name) for name in TERM_NAMES])
         self._obs_buffer = np.zeros((n, self.obs_size), dtype=np.float32)
         self._terms_buffer = np.zeros((n, len(TERM_NAMES)))
@@ -354,12 +405,16 @@ class VFormationEnv(ParallelEnv, EzPickle):
         """Starts an episode with the robots in their slots at the reference's start.
 
         Args:
-            seed: Seeds the measurement noise; the same seed replays the same episode.
+            seed: Seeds the measurement noise and the sensor faults (bias, dropout); the
+                same seed replays the same episode.
             options: Accepted for API compatibility and ignored: the scenario fixes the start.
         """
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         n = self.formation.num_robots
+        if self._biased:
+            # Drawn first, before the reset's measurement: one (N, 3) standard normal draw.
+            self._bias = self._rng.standard_normal((n, 3)) * self._bias_sigma
         self.agents = list(self.possible_agents)
         self.world = World(
             self.grid,
@@ -410,9 +465,28 @@ class VFormationEnv(ParallelEnv, EzPickle):
 
     # -- observations, reward terms, infos -----------------------------------------------
     def _measure(self) -> np.ndarray:
+        """Every robot's measured pose now, and its age (``self._measurement_age``).
+
+        Draws, in this order: the noise ``(N, 3)`` (if ``noise``), then, after a step (not at
+        a reset), which robots' measurements are missing ``(N,)`` (if
+        ``measurement_dropout``). The bias was drawn at the reset.
+        """
         if not self.noise:
-            return self._true_poses.copy()
-        return self._true_poses + self._rng.standard_normal(self._true_poses.shape) * self._sigma
+            measured = self._true_poses.copy()
+        else:
+            noise = self._rng.standard_normal(self._true_poses.shape) * self._sigma
+            measured = self._true_poses + noise
+        if self._biased:
+            measured += self._bias
+        age = self._measurement_age
+        if self.steps == 0:  # the reset's measurement is always there
+            age[:] = 0
+        elif self._dropout > 0.0:
+            missing = self._rng.random(len(measured)) < self._dropout
+            measured[missing] = self._measured[missing]
+            age += 1
+            age[~missing] = 0
+        return measured
 
     def _observe(
         self, new_collisions: np.ndarray, was_clipped: np.ndarray
@@ -440,6 +514,7 @@ class VFormationEnv(ParallelEnv, EzPickle):
             reference,
             reference_velocity,
             self.time,
+            self._measurement_age,
             terms,
             new_collisions,
             self.collisions_total,

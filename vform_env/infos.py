@@ -32,6 +32,7 @@ REWARD_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
 INFO_KEYS = (
     "agent_index",
     "pose",
+    "measurement_age",
     "parent",
     "layer",
     "offset",
@@ -159,6 +160,7 @@ class InfoBuilder:
         shapes = {
             "agent_index": ((), i8),
             "pose": ((3,), f8),
+            "measurement_age": ((), i8),
             "parent": ((), i8),
             "layer": ((), i8),
             "offset": ((2,), f8),
@@ -193,6 +195,7 @@ class InfoBuilder:
         reference: np.ndarray,
         reference_velocity: np.ndarray,
         time: float,
+        measurement_age: np.ndarray,
         terms: np.ndarray,
         new_collisions: np.ndarray,
         collisions_total: np.ndarray,
@@ -211,6 +214,7 @@ class InfoBuilder:
             reference: ``(H + 1, 3)`` the leader's reference from now on.
             reference_velocity: ``(H + 1, 3)`` its body-frame velocity.
             time: Env time [s].
+            measurement_age: ``(N,)`` steps since each robot's last fresh pose measurement.
             terms: ``(N, len(TERM_NAMES))`` reward terms.
             new_collisions: ``(N,)`` contacts begun this step.
             collisions_total: ``(N,)`` contacts so far.
@@ -243,6 +247,7 @@ class InfoBuilder:
         columns = (
             self._agent_index,
             measured.copy(),
+            measurement_age.copy(),
             self._parent,
             self._layer,
             self._offset.copy(),

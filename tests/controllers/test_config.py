@@ -80,6 +80,7 @@ def test_replace_and_round_trip():
         ("horizon", 0, "horizon must be an integer >= 1"),
         ("horizon", 2.5, "horizon must be an integer"),
         ("horizon", True, "horizon must be an integer"),
+        ("horizon", 1001, "horizon must be <= 1000"),
         ("max_iterations", 0, "max_iterations must be an integer >= 1"),
         ("max_obstacles", -1, "max_obstacles must be an integer >= 0"),
         ("formation_weight", -1.0, "formation_weight must be a finite number >= 0"),
