@@ -213,6 +213,9 @@ class EnvConfig:
         for name in positive:
             value = getattr(self, name)
             require(name, is_real(value) and value > 0, "finite and > 0", value)
+        # Observations are float32: a bound near its range (3.4e38) would overflow to inf,
+        # and no map of MAX_MAP_CELLS cells is a million units across at resolution 1.
+        require("obs_reach", self.obs_reach <= 1e6, "<= 1e6 map units", self.obs_reach)
         non_negative = (
             "extra_time",
             "sigma_pos",

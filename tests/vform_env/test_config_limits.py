@@ -39,6 +39,7 @@ from vform_env.world import World
         ({"max_obstacles": 10**9}, ("max_obstacles",)),
         ({"num_robots": MAX_ROBOTS + 1}, ("num_robots",)),
         ({"obs_radius": 8.0}, ("obs_radius", "obstacle_filter_radius")),
+        ({"obs_reach": 1e308}, ("obs_reach",)),
         ({"obstacle_filter_radius": 3.0}, ("obs_radius", "obstacle_filter_radius")),
         ({"safety_radius": 7.0}, ("safety_radius", "obstacle_filter_radius")),
         ({"v_max": 10**400}, ("v_max",)),
