@@ -27,17 +27,20 @@ first iteration that reaches ``timesteps`` (``num_timesteps`` records where). Th
 are the env's own, unscaled (see :func:`~baselines.rllib_hyperparameters.
 default_hyperparameters` for what that asks of PPO).
 
-Everything is checked before Ray starts or ``out_dir`` is created, in the SB3 path's order;
-a failed check leaves nothing behind.
+Everything is checked before Ray starts or ``out_dir`` is created, in the SB3 path's order
+(what in ``out_dir`` may be replaced: :func:`baselines.train_output.check_training_output`);
+a failed check leaves nothing behind. The final checkpoint is saved into a hidden folder and
+renamed to ``checkpoint/`` when complete, ``train.json`` is written atomically after it, and
+with ``overwrite`` the earlier training is only set aside while this one runs (put back if
+it fails or is interrupted, deleted once the new one is written:
+:class:`baselines.train_output.TrainingWrite`).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import platform
-import shutil
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -65,6 +68,12 @@ from baselines.rllib_hyperparameters import (
     default_hyperparameters,
     split,
 )
+from baselines.train_output import (
+    CHECKPOINT,
+    TrainingOutput,
+    TrainingWrite,
+    check_training_output,
+)
 from baselines.training_envs import DEFAULT_MAX_STEPS, EnvFactory, resolve_tasks, training_options
 from vform_env.suites import SuiteEntry
 from vform_io.paths import check_writable_folder
@@ -85,8 +94,8 @@ MODULE_ID = "shared"
 """The one RLModule every robot maps to."""
 ENV_NAME = "vform_parallel"
 """The name :func:`make_env` is registered under with Ray's env registry."""
-CHECKPOINT = "checkpoint"
-"""The final Algorithm checkpoint's folder in the run folder."""
+# CHECKPOINT ("checkpoint", from baselines.train_output): the final Algorithm checkpoint's
+# folder in the run folder.
 # The learner runs in the driver, like SB3's; see baselines.train.DEFAULT_TORCH_THREADS.
 DEFAULT_TORCH_THREADS = 1
 
@@ -127,6 +136,7 @@ class _Plan:
     name: str
     tasks: tuple[SuiteEntry, ...]
     options: dict
+    output: TrainingOutput
 
 
 @dataclass
@@ -215,15 +225,7 @@ def _check_and_resolve(
     given = check_hyperparameters(algo, dict(hyperparameters or {}))
     out_dir = Path(out_dir)
     check_writable_folder(out_dir)
-    if (out_dir / "model.zip").exists():
-        raise ValueError(f"{out_dir} holds an SB3 model (model.zip): give another folder")
-    final = out_dir / CHECKPOINT
-    if final.exists() and not overwrite:
-        raise FileExistsError(f"{final} already exists (pass --overwrite)")
-    if final.exists() and not (out_dir / "train.json").is_file():
-        raise ValueError(
-            f"refusing to replace {final}: vform train did not write it (no train.json beside it)"
-        )
+    output = check_training_output(out_dir, "rllib", overwrite)
     source, name, tasks = resolve_tasks(scenario_or_suite, seed)
     options = training_options(tasks, overrides, max_steps)
     return _Plan(
@@ -244,6 +246,7 @@ def _check_and_resolve(
         name=name,
         tasks=tasks,
         options=options,
+        output=output,
     )
 
 
@@ -291,14 +294,17 @@ def train_rllib(
         checkpoint_every: Agent transitions between checkpoints.
         torch_threads: torch's intra-op threads in this process (the learner's).
         progress: Show a progress bar.
-        overwrite: Replace an existing ``out_dir/checkpoint`` that ``vform train`` wrote.
+        overwrite: Replace the training already in ``out_dir`` (``checkpoint/``,
+            ``train.json``, ``tb/``, ``checkpoints/``; only if ``vform train`` wrote them),
+            set aside until this one is written.
         command: The command line, recorded in ``train.json``.
         verbose: Keep RLlib's warnings and info logs.
 
     Raises:
         ValueError: Unknown algorithm, scenario, suite or hyperparameter; a bad size or
-            value; an ``out_dir`` that cannot be written or holds an SB3 model.
-        FileExistsError: ``out_dir/checkpoint`` exists and ``overwrite`` is False.
+            value; an ``out_dir`` that cannot be written, holds an SB3 model or what may
+            not be replaced (``OutputFolderError``).
+        FileExistsError: ``out_dir`` holds a training and ``overwrite`` is False.
         ConnectionError: No Ray cluster at ``address``.
     """
     with rllib_logs(verbose):
@@ -355,14 +361,21 @@ def _train_checked(
     config.validate()  # RLlib's own checks, still before Ray starts
     torch.set_num_threads(plan.threads)
     start = time.perf_counter()
-    started = _start_ray(plan, num_cpus, verbose)
+    write = TrainingWrite(plan.output)
     try:
-        steps, iterations = _train(plan, config, progress)
-    finally:
-        if started:
-            ray.shutdown()
-    wall = time.perf_counter() - start
-    summary = _write_summary(plan, steps, iterations, wall, command)
+        started = _start_ray(plan, num_cpus, verbose)
+        try:
+            steps, iterations = _train(plan, config, progress, write)
+        finally:
+            if started:
+                ray.shutdown()
+        wall = time.perf_counter() - start
+        summary = _summary(plan, steps, iterations, wall, command)
+        write.write_summary(summary)
+    except BaseException:
+        write.abort()  # an earlier training set aside (--overwrite) is put back
+        raise
+    write.finish()
     return RLlibTrainResult(plan.out_dir / CHECKPOINT, summary)
 
 
@@ -403,20 +416,21 @@ def _scalars(result: dict, prefix: str = "") -> dict[str, float]:
     return found
 
 
-def _train(plan: _Plan, config: AlgorithmConfig, progress: bool) -> tuple[int, int]:
-    """Builds the Algorithm, trains it up to ``plan.timesteps``, saves the checkpoints;
-    returns ``(agent transitions, iterations)``."""
+def _train(
+    plan: _Plan, config: AlgorithmConfig, progress: bool, write: TrainingWrite
+) -> tuple[int, int]:
+    """Builds the Algorithm, trains it up to ``plan.timesteps``, saves the checkpoints (the
+    final one through ``write``); returns ``(agent transitions, iterations)``."""
     algorithm = config.build_algo()
     steps = iterations = 0
-    # Only now, every check passed and Ray up: a refused run leaves no folder behind.
-    plan.out_dir.mkdir(parents=True, exist_ok=True)
-    final = plan.out_dir / CHECKPOINT
-    if final.exists():
-        shutil.rmtree(final)  # _check_and_resolve allowed it (overwrite, and ours)
-    writer = SummaryWriter(str(plan.out_dir / "tb" / plan.algo))
-    description = f"training {plan.algo} (rllib)"
-    bar = tqdm(total=plan.timesteps, unit="step", desc=description, disable=not progress)
+    writer = bar = None
     try:
+        # Only now, every check passed and Ray up: a refused run leaves no folder behind.
+        # An earlier training (overwrite) is set aside, not deleted, until this one is in.
+        write.start()
+        writer = SummaryWriter(str(plan.out_dir / "tb" / plan.algo))
+        description = f"training {plan.algo} (rllib)"
+        bar = tqdm(total=plan.timesteps, unit="step", desc=description, disable=not progress)
         next_checkpoint = plan.checkpoint_every
         while steps < plan.timesteps:
             result = algorithm.train()
@@ -430,10 +444,12 @@ def _train(plan: _Plan, config: AlgorithmConfig, progress: bool) -> tuple[int, i
                 folder = plan.out_dir / "checkpoints" / f"{plan.algo}_{steps}_steps"
                 algorithm.save_to_path(str(folder.resolve()))
                 next_checkpoint = (steps // plan.checkpoint_every + 1) * plan.checkpoint_every
-        algorithm.save_to_path(str(final.resolve()))
+        write.install_checkpoint(lambda folder: algorithm.save_to_path(str(folder.resolve())))
     finally:
-        bar.close()
-        writer.close()
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
         logdir = Path(algorithm.logdir) if getattr(algorithm, "logdir", None) else None
         algorithm.stop()
         # Ray's Trainable makes an empty ~/ray_results/<date> folder per Algorithm: the run
@@ -453,9 +469,8 @@ def _versions() -> dict[str, str]:
     }
 
 
-def _write_summary(
-    plan: _Plan, steps: int, iterations: int, wall: float, command: str | None
-) -> dict:
+def _summary(plan: _Plan, steps: int, iterations: int, wall: float, command: str | None) -> dict:
+    """The content of ``train.json``."""
     summary = {
         "algo": plan.algo,
         "backend": "rllib",
@@ -484,6 +499,4 @@ def _write_summary(
         "versions": _versions(),
         "command": command,
     }
-    path = plan.out_dir / "train.json"
-    path.write_text(json.dumps(summary, indent=2, default=repr) + "\n")
     return summary

@@ -27,15 +27,20 @@ suite's scenarios, one episode each, sub-env ``k`` starting at entry ``k``.
 
 Everything is checked before the first worker starts or ``out_dir`` is created: the
 hyperparameters (:mod:`baselines.hyperparameters`), the env options against every
-training scenario, that ``out_dir`` can be written, and, with ``resume``, that no
+training scenario, that ``out_dir`` can be written and what in it may be replaced
+(:func:`baselines.train_output.check_training_output`: only what ``vform train`` wrote, a
+``train.json`` of another's or a symbolic link never), and, with ``resume``, that no
 hyperparameter given differs from the checkpoint's (a resumed run keeps them). A failed
-check leaves nothing behind.
+check leaves nothing behind. ``model.zip`` and ``train.json`` are written under hidden
+names and renamed in when complete; with ``overwrite`` the earlier training (model,
+``train.json``, ``tb/``, ``checkpoints/``) is set aside when training starts, put back if it
+fails or is interrupted, and deleted once the new one is written
+(:class:`baselines.train_output.TrainingWrite`).
 """
 
 from __future__ import annotations
 
 import importlib.util
-import json
 import platform
 import re
 import time
@@ -58,6 +63,7 @@ from baselines.hyperparameters import (
     default_hyperparameters,
 )
 from baselines.sb3 import ALGORITHMS
+from baselines.train_output import MODEL, TrainingOutput, TrainingWrite, check_training_output
 from baselines.training_envs import (
     DEFAULT_MAX_STEPS,
     TaskCycle,
@@ -197,16 +203,20 @@ def train(
             ``torch.set_num_threads`` when training starts (and left so);
             ``None``: :data:`DEFAULT_TORCH_THREADS`.
         progress: Show a progress bar.
-        overwrite: Replace an existing ``out_dir/model.zip`` (only one that ``vform
-            train`` wrote: a ``train.json`` lies beside it).
+        overwrite: Replace the training already in ``out_dir`` — ``model.zip``,
+            ``train.json``, ``tb/`` and ``checkpoints/``, all of them, and only if ``vform
+            train`` wrote them (:func:`~baselines.train_output.check_training_output`); the
+            owner's other files in ``out_dir`` stay. Without it (and without ``resume``) a
+            folder holding a training is refused.
         command: The command line, recorded in ``train.json``.
         verbose: SB3 verbosity.
 
     Raises:
         ValueError: Unknown algorithm, scenario, suite or hyperparameter; a bad
             hyperparameter value or size; a ``hyperparameters`` entry that differs from the
-            ``resume`` checkpoint's; an ``out_dir`` that cannot be written.
-        FileExistsError: ``out_dir/model.zip`` exists (without ``resume`` or ``overwrite``).
+            ``resume`` checkpoint's; an ``out_dir`` that cannot be written or holds what
+            may not be replaced (``OutputFolderError``).
+        FileExistsError: ``out_dir`` holds a training (without ``resume`` or ``overwrite``).
         FileNotFoundError: ``resume`` does not exist.
     """
     plan = _check_and_resolve(
@@ -226,20 +236,27 @@ def train(
     )
     torch.set_num_threads(plan.threads)
     start = time.perf_counter()
-    env = make_training_env(
-        plan.tasks, n_envs, plan.overrides, plan.max_steps, processes, plan.params["gamma"]
-    )
+    write = TrainingWrite(plan.output)
     try:
-        model, env = _build_or_load_model(plan, env, verbose)
-        resumed_from = model.num_timesteps
-        # Only now, every check passed: a refused run leaves no folder behind.
-        plan.out_dir.mkdir(parents=True, exist_ok=True)
-        _learn(model, plan, env.num_envs, progress)
-        model.save(plan.model_path)
-    finally:
-        env.close()
-    wall = time.perf_counter() - start
-    summary = _write_summary(plan, model, resumed_from, env.num_envs // n_envs, wall, command)
+        env = make_training_env(
+            plan.tasks, n_envs, plan.overrides, plan.max_steps, processes, plan.params["gamma"]
+        )
+        try:
+            model, env = _build_or_load_model(plan, env, verbose)
+            resumed_from = model.num_timesteps
+            # Only now, every check passed: a refused run leaves no folder behind.
+            write.start()
+            _learn(model, plan, env.num_envs, progress)
+            write.install_model(model.save)
+        finally:
+            env.close()
+        wall = time.perf_counter() - start
+        summary = _summary(plan, model, resumed_from, env.num_envs // n_envs, wall, command)
+        write.write_summary(summary)
+    except BaseException:
+        write.abort()  # an earlier training set aside (--overwrite) is put back
+        raise
+    write.finish()
     return TrainResult(model, plan.model_path, summary)
 
 
@@ -264,6 +281,7 @@ class _Plan:
     name: str
     tasks: tuple[SuiteEntry, ...]
     options: dict  # the resolved env options (train.json's env_options)
+    output: TrainingOutput  # what in out_dir is replaced or continued
 
 
 def _check_and_resolve(
@@ -302,14 +320,7 @@ def _check_and_resolve(
     params = default_hyperparameters(algo) | given
     out_dir = Path(out_dir)
     check_writable_folder(out_dir)
-    model_path = out_dir / "model.zip"
-    if model_path.exists() and resume is None and not overwrite:
-        raise FileExistsError(f"{model_path} already exists (pass --overwrite or --resume)")
-    if model_path.exists() and not (out_dir / "train.json").is_file():
-        raise ValueError(
-            f"refusing to replace {model_path}: vform train did not write it (no train.json "
-            "beside it)"
-        )
+    output = check_training_output(out_dir, "sb3", overwrite, resume is not None)
     if resume is not None and not Path(resume).is_file():
         raise FileNotFoundError(f"checkpoint {resume} not found")
     source, name, tasks = resolve_tasks(scenario_or_suite, seed)
@@ -321,7 +332,7 @@ def _check_and_resolve(
         timesteps=timesteps,
         seed=seed,
         out_dir=out_dir,
-        model_path=model_path,
+        model_path=out_dir / MODEL,
         n_envs=n_envs,
         resume=resume,
         max_steps=max_steps,
@@ -334,6 +345,7 @@ def _check_and_resolve(
         name=name,
         tasks=tasks,
         options=options,
+        output=output,
     )
 
 
@@ -391,7 +403,7 @@ def _learn(model, plan: _Plan, num_slots: int, progress: bool) -> None:
         )
 
 
-def _write_summary(
+def _summary(
     plan: _Plan,
     model,
     resumed_from: int,
@@ -399,10 +411,9 @@ def _write_summary(
     wall: float,
     command: str | None,
 ) -> dict:
-    """Writes ``train.json`` (keeping a resumed run's earlier one under ``previous``) and
-    returns its content."""
+    """The content of ``train.json`` (a resumed run keeps the folder's earlier one under
+    ``previous``)."""
     resume = plan.resume
-    path = plan.out_dir / "train.json"
     summary = {
         "algo": plan.algo,
         "backend": "sb3",
@@ -426,8 +437,6 @@ def _write_summary(
         "versions": _versions(),
         "command": command,
     }
-    if resume is not None and path.is_file():
-        summary["previous"] = json.loads(path.read_text())
-    # default=repr: an API caller's objects (an action noise) are recorded by their repr.
-    path.write_text(json.dumps(summary, indent=2, default=repr) + "\n")
+    if resume is not None and plan.output.summary is not None:
+        summary["previous"] = plan.output.summary
     return summary

@@ -9,8 +9,11 @@ that fail for root too (a file where a folder must be, a folder where a file mus
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
+import os
 import signal
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vform_cli import run_cmd
+from vform_cli import plan_cmd, run_cmd
 from vform_cli.main import build_parser, main
 from vform_eval import run_folder
 
@@ -259,3 +262,85 @@ def test_messages_with_line_breaks_stay_on_one_line(tmp_path, capsys, monkeypatc
     monkeypatch.setattr(run_cmd, "make_policy", multi)
     err = _one_line(capsys, main(["run", *SHORT, "--out", str(tmp_path / "r")]))
     assert err == "vform run: error: first line; second line"
+
+
+def _hashes(root: Path) -> dict[str, str]:
+    """Every file and link under ``root`` (hidden ones too) -> its sha256 or link target."""
+    out = {}
+    for path in sorted(root.rglob("*")):
+        key = str(path.relative_to(root))
+        if path.is_symlink():
+            out[key] = "link:" + os.readlink(path)
+        elif path.is_file():
+            out[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+        else:
+            out[key] = "dir"
+    return out
+
+
+PLAN = ["plan", "--scenario", "open", "--out"]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def test_plan_never_writes_through_a_symlink(tmp_path, capsys):
+    # echo precious > photo.png; ln -s $PWD/photo.png lnk.png; vform plan ... --out lnk.png
+    (tmp_path / "photo.png").write_text("precious\n")
+    (tmp_path / "lnk.png").symlink_to(tmp_path / "photo.png")
+    before = _hashes(tmp_path)
+    for extra in ([], ["--overwrite"]):
+        err = _one_line(capsys, main([*PLAN, str(tmp_path / "lnk.png"), *extra]))
+        assert "it is a symbolic link" in err, err
+    assert _hashes(tmp_path) == before
+
+
+def test_plan_replaces_an_existing_file_only_with_overwrite(tmp_path, capsys):
+    out = tmp_path / "plan.png"
+    out.write_text("my own figure\n")
+    before = _hashes(tmp_path)
+    err = _one_line(capsys, main([*PLAN, str(out)]))
+    assert "already exists (pass --overwrite" in err, err
+    assert _hashes(tmp_path) == before
+    assert main([*PLAN, str(out), "--overwrite"]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {out}"
+    assert out.read_bytes().startswith(PNG_MAGIC)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~umask  # not a private temp file's
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plan.png"]
+
+
+@pytest.mark.parametrize("name", ["afile", "plan.jpg", "plan.png.txt"])
+def test_plan_needs_a_png_name(tmp_path, capsys, name):
+    # `--out afile` printed "wrote afile" while matplotlib wrote afile.png.
+    err = _one_line(capsys, main([*PLAN, str(tmp_path / name)]))
+    assert "ending in .png" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("exc", "code"),
+    [(KeyboardInterrupt(), 130), (OSError(errno.ENOSPC, "No space left on device"), 2)],
+    ids=["ctrl-c", "disk-full"],
+)
+def test_an_interrupted_plan_leaves_no_half_file(tmp_path, capsys, monkeypatch, exc, code):
+    out = tmp_path / "plan.png"
+    out.write_bytes(PNG_MAGIC + b"the figure of yesterday")
+    before = _hashes(tmp_path)
+
+    def half(path, *args, **kwargs):
+        Path(path).write_bytes(PNG_MAGIC + b"half")
+        raise exc
+
+    monkeypatch.setattr(plan_cmd, "plot_plan", half)
+    _one_line(capsys, main([*PLAN, str(out), "--overwrite"]), code)
+    assert _hashes(tmp_path) == before
+    out.unlink()
+    _one_line(capsys, main([*PLAN, str(out)]), code)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_plan_refuses_an_unexpanded_tilde(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    err = _one_line(capsys, main([*PLAN, "~/figures/plan.png"]))
+    assert "the shell did not expand" in err, err
+    assert list(tmp_path.iterdir()) == []

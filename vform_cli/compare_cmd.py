@@ -44,7 +44,7 @@ def add_parser(commands) -> None:
         help="comma-separated: " + ", ".join(POLICY_NAMES) + " (default dmpc,pf,random)",
     )
     parser.add_argument("--episodes", type=count, default=1, help="episodes per entry")
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--out", type=Path, required=True, help="comparison folder to create")
     parser.add_argument("--max-steps", type=count, default=None, help="cap on episode length")
     add_solver(parser)
     add_dmpc(parser)
@@ -72,7 +72,11 @@ def add_parser(commands) -> None:
         "default: start Ray here",
     )
     parser.add_argument("--no-plots", action="store_true", help="tables only")
-    parser.add_argument("--overwrite", action="store_true", help="replace a comparison")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a comparison folder that vform compare wrote (nothing else)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run)
 

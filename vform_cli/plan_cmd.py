@@ -1,38 +1,77 @@
-"""``vform plan``: plot a scenario's map, raw A* path, CHOMP path and extra obstacles."""
+"""``vform plan``: plot a scenario's map, raw A* path, CHOMP path and extra obstacles.
+
+The figure is one PNG file, checked before planning (a ``.png`` name, not a folder, not a
+symbolic link, an existing file only with ``--overwrite``, a folder that can be written)
+and written whole or not at all: drawn into a hidden temporary file beside it and renamed
+over ``--out`` when complete (:func:`vform_io.paths.write_file_atomically`).
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from vform_cli.errors import UsageError
 from vform_env import scenarios
 from vform_eval.plots import plot_plan
-from vform_eval.safe_output import check_writable_folder
+from vform_io.paths import (
+    check_name_lengths,
+    check_path_text,
+    check_writable_folder,
+    write_file_atomically,
+)
 
 
 def add_parser(commands) -> None:
     parser = commands.add_parser("plan", help="plot a scenario's planned leader path")
     parser.add_argument("--scenario", required=True, help=f"one of {', '.join(scenarios.names())}")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, required=True, help="output PNG file")
+    parser.add_argument("--out", type=Path, required=True, help="output PNG file (FILE.png)")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing file --out (never a symbolic link or a folder)",
+    )
     parser.set_defaults(handler=run)
+
+
+def check_out(out: Path, overwrite: bool) -> Path:
+    """Refuses, before any work, an ``--out`` that is not a ``.png`` file vform may write."""
+    shown = str(out)
+    check_path_text(out, shown)
+    if out.suffix.lower() != ".png":
+        raise UsageError(f"--out {shown}: give a file name ending in .png (vform plan writes PNG)")
+    if out.is_symlink():
+        raise UsageError(f"refusing to write {shown}: it is a symbolic link")
+    if out.is_dir():
+        raise UsageError(f"{shown} is a folder; --out is the PNG file to write")
+    if os.path.lexists(out):
+        if not out.is_file():
+            raise UsageError(f"refusing to write {shown}: it is not a regular file")
+        if not overwrite:
+            raise FileExistsError(f"{shown} already exists (pass --overwrite to replace it)")
+    check_writable_folder(out.parent)
+    check_name_lengths(out, shown, suffix=out.suffix)
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
     # Before planning: a bad --out must not cost the work.
-    if args.out.is_dir():
-        raise UsageError(f"{args.out} is a folder; --out is the PNG file to write")
-    check_writable_folder(args.out.parent)
+    out = check_out(args.out, args.overwrite)
     scenario = scenarios.get_scenario(args.scenario, args.seed)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    plot_plan(
-        args.out,
-        scenario.grid,
-        scenario.raw_path,
-        scenario.path,
-        scenario.extra_obstacles,
-        title=f"{scenario.name} (seed {args.seed}): A* + CHOMP",
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_file_atomically(
+        out,
+        lambda temporary: plot_plan(
+            temporary,
+            scenario.grid,
+            scenario.raw_path,
+            scenario.path,
+            scenario.extra_obstacles,
+            title=f"{scenario.name} (seed {args.seed}): A* + CHOMP",
+        ),
+        overwrite=args.overwrite,
     )
-    print(f"wrote {args.out}")
+    print(f"wrote {out}")
     return 0

@@ -134,7 +134,12 @@ def add_parser(commands) -> None:
         help="rllib: CPUs of the Ray started here (default: this machine's, at least one "
         "per env runner plus the learner's)",
     )
-    parser.add_argument("--overwrite", action="store_true", help="replace DIR/model.zip")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the training in DIR (only what vform train wrote; the old one is kept "
+        "until the new one is written)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run)
 

@@ -12,6 +12,14 @@ way), recorded by :func:`vform_eval.rollout.record_episode` and scored by
 * ``bars_<metric>.png`` — a bar per policy with its confidence interval;
 * ``trajectories_<scenario>-<seed>.png`` — the map with each policy's paths (episode 0).
 
+``out`` is a *comparison folder*, created or replaced whole like a run folder
+(:mod:`vform_eval.safe_output`): checked before the first episode (never ``.``, a parent of
+the current directory, the home directory or a folder above it, ``/``, a symbolic link or
+a file), assembled in a hidden ``.NAME.partial-PID-TOKEN`` sibling and swapped in when
+complete. An existing folder is replaced only with ``overwrite``, and only if ``vform
+compare`` wrote it (:func:`comparison_refusal`: a ``comparison.json`` with the keys every
+release wrote, and nothing but the files above) or it is empty.
+
 Confidence intervals: Student-t on the mean over episodes (over entries and seeds for the
 overall aggregate); Wilson for the goal-reached rate. ``time_to_goal_s`` is averaged over
 the episodes that reached the goal; ``min_clearance`` is ``null`` on a map without
@@ -28,6 +36,9 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import os
+import re
+import shutil
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -41,11 +52,17 @@ from vform_eval.compare_report import comparison_markdown, display_names
 from vform_eval.plots import plot_bars, plot_overlay
 from vform_eval.policies import PolicyFactory, PolicySpec
 from vform_eval.rollout import record_episode
+from vform_eval.safe_output import (
+    check_output_folder,
+    clean_stale,
+    foreign_reason,
+    staging_folder,
+    swap_in,
+)
 from vform_eval.stats import METRICS, aggregate, episode_row
-from vform_io.paths import check_writable_folder
 from vform_model.formation import FormationSpec
 
-__all__ = ["BACKENDS", "compare", "entry_env", "run_episode"]
+__all__ = ["BACKENDS", "compare", "comparison_refusal", "entry_env", "run_episode"]
 
 # The episode runners by name; "ray" is imported on use (Ray is the optional rllib extra),
 # as vform_eval.policies imports the baselines: `vform compare` alone never loads Ray.
@@ -69,20 +86,86 @@ def run_episode(entry: SuiteEntry, env, factory: PolicyFactory, spec: PolicySpec
     return episode_row(record, spec.text, entry, k), record
 
 
-def _check_replaceable(path: Path, overwrite: bool) -> None:
-    """An existing ``comparison.json`` is replaced only with ``overwrite``, and only if it
-    is one ``vform compare`` wrote (a user's file of that name is never lost)."""
-    if not path.exists():
-        return
-    if not overwrite:
-        raise FileExistsError(f"{path} exists (pass --overwrite)")
+# The keys every release of `vform compare` has written to comparison.json.
+_COMPARISON_KEYS = frozenset(
+    {
+        "suite",
+        "entries",
+        "policies",
+        "episodes_per_entry",
+        "max_steps",
+        "solver",
+        "command",
+        "metrics",
+        "aggregates",
+        "per_entry",
+        "rows",
+    }
+)
+# What `vform compare` writes into its folder: comparison.json, comparison.md, a bar chart
+# per metric, an overlay per (scenario, seed).
+_COMPARISON_FILES = re.compile(
+    r"^(?:comparison\.json|comparison\.md|bars_[a-z0-9_]+\.png|trajectories_[A-Za-z0-9_]+--?\d+\.png)$"
+)
+
+
+def comparison_refusal(folder: str | os.PathLike) -> str | None:
+    """Why the existing folder ``folder`` is not one ``vform compare`` wrote (and so may not
+    be replaced), or ``None`` when it is: its ``comparison.json`` is a JSON object with the
+    keys every release wrote, and it holds nothing but the files ``vform compare`` writes.
+    An empty folder may be replaced too (with ``overwrite``, as any existing folder)."""
+    folder = Path(folder)
+    path = folder / "comparison.json"
     try:
-        content = json.loads(path.read_text(encoding="utf-8"))
-        ours = isinstance(content, dict) and {"suite", "policies", "rows"} <= content.keys()
+        if not any(folder.iterdir()):
+            return None  # an empty folder (made for the comparison): nothing in it to lose
+        if path.is_symlink() or not path.is_file():
+            ours = False
+        else:
+            content = json.loads(path.read_text(encoding="utf-8"))
+            ours = isinstance(content, dict) and content.keys() >= _COMPARISON_KEYS
     except (OSError, UnicodeDecodeError, ValueError):
         ours = False
     if not ours:
-        raise ValueError(f"refusing to replace {path}: vform compare did not write it")
+        return "it is not a vform comparison folder (no comparison.json written by vform compare)"
+    try:
+        foreign = sorted(
+            entry.name
+            for entry in folder.iterdir()
+            if not _COMPARISON_FILES.match(entry.name) or entry.is_symlink() or not entry.is_file()
+        )
+    except OSError as exc:
+        return f"it cannot be read ({exc.strerror or exc})"
+    return foreign_reason(foreign)
+
+
+def _write_folder(out: Path, result: dict, overlays: list, plots: bool, overwrite: bool) -> None:
+    """Assembles the comparison folder in a hidden sibling and swaps it in at ``out``."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(out.parent)
+    staging = staging_folder(out)
+    try:
+        (staging / "comparison.json").write_text(
+            json.dumps(result, indent=1, allow_nan=False) + "\n"
+        )
+        (staging / "comparison.md").write_text(comparison_markdown(result))
+        if plots:
+            names = display_names(result["policies"])
+            for key, label, _ in METRICS:
+                plot_bars(staging / f"bars_{key}.png", result, key, label, names)
+            for entry, env, paths in overlays:
+                plot_overlay(
+                    staging / f"trajectories_{entry.scenario}-{entry.seed}.png",
+                    f"{entry.label}: leader (thick) and robot paths, episode 0",
+                    env.reference.poses,
+                    paths,
+                    display_names(list(paths)),
+                )
+        staging.chmod(0o755)  # private while assembled; a comparison is meant to be shared
+        swap_in(staging, out, overwrite, refusal=comparison_refusal)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
 
 
 def compare(
@@ -109,7 +192,8 @@ def compare(
         policies: Policy specs (:class:`vform_eval.policies.PolicySpec`), e.g.
             ``["dmpc", "ppo:runs/ppo/model.zip", "pf", "random"]``.
         episodes: Episodes per entry (seeds ``entry.seed + k``).
-        out: Folder for the JSON, markdown and plots; ``None`` writes nothing.
+        out: The comparison folder to create (the JSON, markdown and plots); ``None``
+            writes nothing.
         max_steps: Cap on every episode's length (control steps).
         overrides: :class:`vform_env.EnvConfig` options for every episode (``max_steps``
             is set by the cap above).
@@ -118,8 +202,8 @@ def compare(
         command: The command line, recorded in the outputs.
         plots: Write the figures.
         progress: Show a progress bar.
-        overwrite: Replace an existing ``out/comparison.json`` (only one that ``vform
-            compare`` wrote).
+        overwrite: Replace an existing comparison folder ``out`` (only one that ``vform
+            compare`` wrote, holding nothing else: :func:`comparison_refusal`).
         allow_mismatch: Let saved models drive entries built with other env options than
             their ``train.json`` records (a warning lists the differences).
         backend: ``"inproc"`` or ``"ray"`` (episodes as Ray tasks; same rows).
@@ -130,16 +214,18 @@ def compare(
         The content of ``comparison.json``.
 
     Everything is checked before the first episode: the policies, every saved model
-    against every entry's env, and that ``out`` can be written; ``out`` is created only
-    when the results are written.
+    against every entry's env, and that ``out`` can be created or replaced; ``out`` is
+    created only when the results are complete, by a swap.
 
     Raises:
-        ValueError: No policies, duplicate or unknown policies, bad sizes, unknown suite, an
-            ``out`` that cannot be written or holds a ``comparison.json`` vform did not
-            write.
+        ValueError: No policies, duplicate or unknown policies, bad sizes, unknown suite.
+        OutputFolderError: (a ``ValueError``) an ``out`` that may not be written or
+            replaced: a protected folder (``.``, its parents, home, ``/``), a symbolic
+            link, a file, a folder ``vform compare`` did not write or with other files in
+            it, a name too long, a place that cannot be written.
         EnvMismatchError: A saved model was trained under other env options than an
             entry's (and ``allow_mismatch`` is False).
-        FileExistsError: ``out/comparison.json`` exists and ``overwrite`` is False.
+        FileExistsError: ``out`` exists and ``overwrite`` is False.
     """
     specs = [PolicySpec.parse(p) for p in policies]
     policies = [spec.text for spec in specs]
@@ -160,9 +246,9 @@ def compare(
     if not entries:
         raise ValueError("the suite has no entries")
     if out is not None:
-        out = Path(out)
-        check_writable_folder(out)
-        _check_replaceable(out / "comparison.json", overwrite)
+        out = check_output_folder(
+            out, overwrite, refusal=comparison_refusal, what="comparison folder"
+        )
     if overrides and "max_steps" in overrides:
         raise ValueError("give the episode cap as max_steps, not as an env override")
     # A suite entry is a frozen, hashed scenario built for its own V; flying another V on it
@@ -242,18 +328,5 @@ def compare(
         "rows": rows,
     }
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "comparison.json").write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
-        (out / "comparison.md").write_text(comparison_markdown(result))
-        if plots:
-            for key, label, _ in METRICS:
-                plot_bars(out / f"bars_{key}.png", result, key, label, display_names(policies))
-            for entry, env, paths in overlays:
-                plot_overlay(
-                    out / f"trajectories_{entry.scenario}-{entry.seed}.png",
-                    f"{entry.label}: leader (thick) and robot paths, episode 0",
-                    env.reference.poses,
-                    paths,
-                    display_names(list(paths)),
-                )
+        _write_folder(out, result, overlays, plots, overwrite)
     return result

@@ -14,34 +14,48 @@ someone dropped a file of their own is not replaced either.
   created or replaced whole: refuses a symbolic link, a file, the current directory or any
   folder above it, the home directory or any folder above it, the filesystem root, an
   existing folder without ``overwrite`` (``FileExistsError``), any existing folder that is
-  not a vform run folder, and a place that cannot be written (``os.access`` and a real
+  not a vform run folder, a path starting with an unexpanded ``~``, a name too long for
+  its hidden staging name, and a place that cannot be written (``os.access`` and a real
   probe file in the folder that would receive it).
 * :func:`check_writable_folder` — the writability part alone, for commands that write files
   *into* a folder rather than replacing it.
 * :func:`staging_folder`, :func:`swap_in` — a run is assembled in a hidden sibling
-  ``.NAME.partial-PID-XXXXXXXX`` and swapped in: the old folder is renamed aside to
-  ``.NAME.old-PID-XXXXXXXX``, the new one renamed in, then the old one deleted; a failure in
-  between renames the old one back.
-* :func:`clean_stale` — what a killed run left behind in a parent folder: a partial or
-  aside folder is touched only if its name is vform's, the process in its name is gone, and
-  it holds nothing but run-folder files. A partial is deleted; an aside whose original name
-  is free again (the run was killed mid-swap) is renamed back, otherwise deleted.
+  ``.NAME.partial-PID-TOKEN`` (:func:`vform_io.paths.make_hidden_folder`: its first file is
+  the marker :data:`vform_io.paths.STAGING_MARKER`, removed just before it is renamed in)
+  and swapped in: the old folder is renamed aside to ``.NAME.old-PID-TOKEN``, the new one
+  renamed in, then the old one deleted; a failure in between renames the old one back.
+  Both take the rule of what may be replaced (``refusal``), so other kinds of output
+  folder (``vform compare``'s) are replaced the same way.
+* :func:`clean_stale` — what a killed run left behind in a parent folder, touched only when
+  it is provably vform's: the name has exactly the form above, its process is gone, and a
+  partial holds the marker that names the same PID and token (it is deleted), or an aside
+  is a run folder whose ``meta.json`` carries :data:`MARKER_KEY` and holds nothing else
+  (it is renamed back if its original name is free again, the run having been killed
+  mid-swap, otherwise deleted). Anything else — folders of releases before the marker,
+  anyone's ``.notes.partial-2024`` or ``.thesis.old-backup1`` — is left alone.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import re
 import secrets
 import shutil
-import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 from vform_io.paths import (
     OutputFolderError,
     check_creatable_in,
+    check_name_lengths,
+    check_path_text,
     check_writable_folder,
+    drop_marker,
+    hidden_name,
+    make_hidden_folder,
+    marked_hidden_folder,
+    parse_hidden_name,
+    process_alive,
     protected_reason,
 )
 
@@ -53,6 +67,7 @@ __all__ = [
     "check_output_folder",
     "check_writable_folder",
     "clean_stale",
+    "foreign_reason",
     "replace_refusal",
     "staging_folder",
     "swap_in",
@@ -79,12 +94,11 @@ RUN_FOLDER_FILES = frozenset(
 # before the marker existed is recognised by them (with a zip archive as run.npz).
 _LEGACY_META_KEYS = frozenset({"scenario", "content_hash", "seed"})
 _ZIP_MAGIC = b"PK\x03\x04"
-# ``.NAME.partial-[PID-]XXXXXXXX``: tempfile's 8 characters; folders of releases before
-# this one carry no PID.
-_STALE = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old)-(?:(?P<pid>\d+)-)?[a-z0-9_]{8}$")
 
 
-def _is_run_folder(folder: Path) -> bool:
+def _is_run_folder(folder: Path, legacy: bool = True) -> bool:
+    """Whether ``folder``'s ``meta.json`` is vform's: the marker, or (``legacy``) the keys
+    of releases before it beside a zip archive as ``run.npz``."""
     meta_path = folder / "meta.json"
     if meta_path.is_symlink() or not meta_path.is_file():
         return False
@@ -96,6 +110,8 @@ def _is_run_folder(folder: Path) -> bool:
         return False
     if meta.get(MARKER_KEY) == MARKER_VERSION:
         return True
+    if not legacy:
+        return False
     npz = folder / "run.npz"
     if not meta.keys() >= _LEGACY_META_KEYS or npz.is_symlink() or not npz.is_file():
         return False
@@ -124,29 +140,42 @@ def replace_refusal(folder: str | os.PathLike) -> str | None:
         foreign = _foreign_entries(folder)
     except OSError as exc:
         return f"it cannot be read ({exc.strerror or exc})"
-    if foreign:
-        more = f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
-        shown = ", ".join(foreign[:5]) + more
-        return f"it holds files vform did not write ({shown})"
-    return None
+    return foreign_reason(foreign)
 
 
-def check_output_folder(path: str | os.PathLike, overwrite: bool = False) -> Path:
+def foreign_reason(foreign: list[str]) -> str | None:
+    """``"it holds files vform did not write (a, b and 3 more)"``, or ``None`` for none."""
+    if not foreign:
+        return None
+    more = f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
+    return f"it holds files vform did not write ({', '.join(foreign[:5])}{more})"
+
+
+def check_output_folder(
+    path: str | os.PathLike,
+    overwrite: bool = False,
+    *,
+    refusal: Callable[[Path], str | None] = replace_refusal,
+    what: str = "run folder",
+) -> Path:
     """Checks, before any work, that a folder may be created or replaced whole at ``path``.
 
-    Returns the absolute path. Nothing is created or removed.
+    Returns the absolute path. Nothing is created or removed. ``refusal`` says why an
+    existing folder may not be replaced (default: :func:`replace_refusal`, the run-folder
+    rule); ``what`` names the kind of folder in the messages.
 
     Raises:
         FileExistsError: ``path`` is an existing folder and ``overwrite`` is False.
-        OutputFolderError: ``path`` is empty, a symbolic link, a file, the current directory
-            or a folder above it, the home directory or a folder above it, the filesystem
-            root, an existing folder that is not a vform run folder (with ``overwrite``), or
+        OutputFolderError: ``path`` is empty, starts with an unexpanded ``~``, has a name
+            too long for its hidden staging name, is a symbolic link, a file, the current
+            directory or a folder above it, the home directory or a folder above it, the
+            filesystem root, an existing folder ``refusal`` refuses (with ``overwrite``), or
             its parent cannot be created or written.
     """
     shown = str(path)
-    if not shown:
-        raise OutputFolderError("the output folder is an empty path")
+    check_path_text(path, shown)
     absolute = Path(os.path.abspath(path))
+    check_name_lengths(absolute, shown)
     if Path(path).is_symlink() or absolute.is_symlink():
         raise OutputFolderError(f"refusing to write {shown}: it is a symbolic link")
     reason = protected_reason(Path(os.path.realpath(absolute)))
@@ -154,10 +183,10 @@ def check_output_folder(path: str | os.PathLike, overwrite: bool = False) -> Pat
         raise OutputFolderError(f"refusing to write {shown}: {reason}")
     if os.path.lexists(absolute):
         if not absolute.is_dir():
-            raise OutputFolderError(f"refusing to write {shown}: it is a file, not a run folder")
+            raise OutputFolderError(f"refusing to write {shown}: it is a file, not a {what}")
         if not overwrite:
             raise FileExistsError(f"{shown} already exists (pass --overwrite to replace it)")
-        reason = replace_refusal(absolute)
+        reason = refusal(absolute)
         if reason is not None:
             raise OutputFolderError(f"refusing to replace {shown}: {reason}")
     check_creatable_in(absolute.parent, shown)
@@ -165,24 +194,33 @@ def check_output_folder(path: str | os.PathLike, overwrite: bool = False) -> Pat
 
 
 def staging_folder(out: Path) -> Path:
-    """A fresh hidden sibling of ``out`` to assemble it in (its name carries our PID)."""
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{os.getpid()}-", dir=out.parent))
+    """A fresh hidden sibling ``.NAME.partial-PID-TOKEN`` of ``out`` to assemble it in,
+    holding only vform's marker file (which :func:`swap_in` removes)."""
+    return make_hidden_folder(Path(out).parent, Path(out).name, "partial")
 
 
-def swap_in(staging: Path, out: Path, overwrite: bool = False) -> None:
-    """Moves the complete ``staging`` folder to ``out``, replacing a run folder there.
+def swap_in(
+    staging: Path,
+    out: Path,
+    overwrite: bool = False,
+    refusal: Callable[[Path], str | None] = replace_refusal,
+) -> None:
+    """Moves the complete ``staging`` folder to ``out``, replacing a folder there that
+    ``refusal`` allows (default: a vform run folder).
 
     The existing folder is checked again (it may have changed while the episode ran),
     renamed aside, the new one renamed in, and only then the old one deleted; if the second
     rename fails the old folder is renamed back.
     """
+    staging, out = Path(staging), Path(out)
     if os.path.lexists(out):
         if not overwrite:
             raise FileExistsError(f"{out} already exists (pass --overwrite to replace it)")
-        reason = replace_refusal(out) if not out.is_symlink() else "it is a symbolic link"
+        reason = refusal(out) if not out.is_symlink() else "it is a symbolic link"
         if reason is not None:
             raise OutputFolderError(f"refusing to replace {out}: {reason}")
-        aside = out.parent / f".{out.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
+        aside = out.parent / hidden_name(out.name, "old", secrets.token_hex(4))
+        drop_marker(staging)
         os.rename(out, aside)
         try:
             os.rename(staging, out)
@@ -192,30 +230,23 @@ def swap_in(staging: Path, out: Path, overwrite: bool = False) -> None:
         # A failure here leaves only the aside, which the next save to this parent removes.
         shutil.rmtree(aside, ignore_errors=True)
     else:
+        drop_marker(staging)
         os.rename(staging, out)
-
-
-def _alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except OSError:  # exists, owned by someone else
-        return True
-    return True
 
 
 def clean_stale(parent: str | os.PathLike) -> list[Path]:
     """Removes (or restores) what killed runs left in ``parent``; returns what it touched.
 
-    Only folders named ``.NAME.partial-...`` / ``.NAME.old-...`` whose process is gone and
-    that hold nothing but run-folder files; an aside must also be a vform run folder. A
-    folder of a run still going (its PID alive) is left alone; a run in another PID
-    namespace (another container writing to the same folder) is not seen, so do not share
-    one output parent between containers. Best effort: a folder that cannot be read or
-    removed is skipped.
+    Only what is provably vform's, and only when the process named in it is gone: a
+    ``.NAME.partial-PID-TOKEN`` folder that holds the marker naming that PID and token
+    (deleted), and a ``.NAME.old-PID-TOKEN`` folder that is a run folder with
+    :data:`MARKER_KEY` in its ``meta.json`` and nothing else in it (renamed back to NAME
+    when that is free, else deleted). A partial without the marker (written by a release
+    before it, or not by vform) and any other folder are left alone: a stale folder costs
+    disk space, a wrong guess would cost someone's files. A run in another PID namespace
+    (another container writing to the same folder) is not seen, so do not share one output
+    parent between containers. Best effort: a folder that cannot be read or removed is
+    skipped.
     """
     parent = Path(parent)
     touched = []
@@ -224,16 +255,17 @@ def clean_stale(parent: str | os.PathLike) -> list[Path]:
     except OSError:
         return touched
     for entry in entries:
-        match = _STALE.match(entry.name)
+        match = parse_hidden_name(entry.name)
         if match is None or entry.is_symlink() or not entry.is_dir():
             continue
-        if match["pid"] is not None and _alive(int(match["pid"])):
+        if process_alive(int(match["pid"])):
             continue
         try:
-            if _foreign_entries(entry):
-                continue
-            if match["kind"] == "old":
-                if not _is_run_folder(entry):
+            if match["kind"] == "partial":
+                if marked_hidden_folder(entry, "partial") is None:
+                    continue
+            else:
+                if not _is_run_folder(entry, legacy=False) or _foreign_entries(entry):
                     continue
                 original = parent / match["name"]
                 if not os.path.lexists(original):

@@ -1,9 +1,13 @@
 """RLlib's new API stack as the training backend: one-iteration runs in local mode, the run
-folder they leave, the checkpoint as an ``rllib:PATH`` policy, the checks before Ray starts."""
+folder they leave, the checkpoint as an ``rllib:PATH`` policy, the checks before Ray starts,
+and what in an output folder a training may replace (with a stand-in Algorithm: no Ray)."""
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import json
+import os
 import re
 import subprocess
 import sys
@@ -13,9 +17,12 @@ import numpy as np
 import pytest
 import ray
 import torch
+from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 from ray.rllib.core.columns import Columns
+from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_MODULE_STEPS_SAMPLED_LIFETIME
 
 import vform_env
+from baselines import rllib as rllib_module
 from baselines.provenance import EnvMismatchError, ProvenanceWarning, env_options
 from baselines.rllib import CHECKPOINT, train_rllib
 from baselines.rllib_hyperparameters import check_hyperparameters
@@ -34,7 +41,7 @@ TINY = {
         "replay_buffer_config": {"type": "MultiAgentEpisodeReplayBuffer", "capacity": 1000},
     },
 }
-# train.json's keys on the SB3 path (baselines.train._write_summary).
+# train.json's keys on the SB3 path (baselines.train._summary).
 SB3_KEYS = {
     "algo",
     "source",
@@ -249,3 +256,153 @@ def test_vform_run_with_the_dmpc_never_imports_ray(tmp_path):
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT
     )
     assert result.returncode == 0, result.stderr[-2000:]
+
+
+# --- What in the output folder an RLlib training may replace ------------------------------
+
+
+def _tree(root: Path) -> dict[str, str]:
+    """Every file and link under ``root`` (hidden ones too) -> its sha256 or link target."""
+    out = {}
+    for path in sorted(root.rglob("*")):
+        key = str(path.relative_to(root))
+        if path.is_symlink():
+            out[key] = "link:" + os.readlink(path)
+        elif path.is_file():
+            out[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+        else:
+            out[key] = "dir"
+    return out
+
+
+def _finished_training(folder: Path) -> Path:
+    """A folder as a finished `vform train --backend rllib` leaves it, beside its owner's
+    files (the summary has every key vform writes; the checkpoints are stand-ins)."""
+    summary = dict.fromkeys(SB3_KEYS) | {"algo": "ppo", "backend": "rllib", "env_overrides": {}}
+    (folder / "checkpoint" / "learner_group").mkdir(parents=True)
+    (folder / "checkpoint" / "rllib_checkpoint.json").write_text('{"old": true}')
+    (folder / "checkpoint" / "learner_group" / "state.pkl").write_bytes(b"old weights")
+    (folder / "checkpoints" / "ppo_100_steps").mkdir(parents=True)
+    (folder / "checkpoints" / "ppo_100_steps" / "rllib_checkpoint.json").write_text("{}")
+    (folder / "tb" / "ppo").mkdir(parents=True)
+    (folder / "tb" / "ppo" / "events.out.tfevents.1.host.1.0").write_bytes(b"old scalars")
+    (folder / "train.json").write_text(json.dumps(summary))
+    (folder / "notes.txt").write_text("my notes\n")
+    return folder
+
+
+class _FakeAlgorithm:
+    """Stands in for RLlib's Algorithm: 100 agent transitions per iteration, a checkpoint
+    that is one file; ``fail`` raises in ``train`` or while saving the final checkpoint."""
+
+    logdir = None
+
+    def __init__(self, fail: str | None = None):
+        self.fail, self.steps, self.saved = fail, 0, []
+
+    def train(self):
+        if self.fail == "ctrl-c while training":
+            raise KeyboardInterrupt
+        self.steps += 100
+        return {ENV_RUNNER_RESULTS: {NUM_MODULE_STEPS_SAMPLED_LIFETIME: {"shared": self.steps}}}
+
+    def save_to_path(self, path):
+        Path(path).mkdir(parents=True, exist_ok=True)
+        (Path(path) / "rllib_checkpoint.json").write_text('{"new": true}')
+        self.saved.append(Path(path))
+        if self.fail == "disk full while saving":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return path
+
+    def stop(self):
+        pass
+
+
+@pytest.fixture()
+def fake_algorithm(monkeypatch):
+    """Trains with :class:`_FakeAlgorithm` instead of starting Ray."""
+    made = []
+
+    def build(self, *args, **kwargs):
+        made.append(_FakeAlgorithm(made_fail[0]))
+        return made[-1]
+
+    made_fail = [None]
+    monkeypatch.setattr(rllib_module, "_start_ray", lambda *args: False)
+    monkeypatch.setattr(AlgorithmConfig, "build_algo", build)
+    return made_fail, made
+
+
+@pytest.fixture()
+def no_ray(monkeypatch):
+    def started(*args, **kwargs):
+        raise AssertionError("Ray started before the output folder was checked")
+
+    monkeypatch.setattr(rllib_module, "_start_ray", started)
+
+
+def _rllib(out, **kwargs):
+    options = {"max_steps": 20, "hyperparameters": TINY["ppo"], "progress": False}
+    return train_rllib("ppo", "open", 200, seed=0, out_dir=out, **(options | kwargs))
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_a_train_json_or_checkpoint_vform_did_not_write_is_refused(tmp_path, no_ray, overwrite):
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    (proj / "train.json").write_text('{"my": "config"}')
+    (proj / "notes.txt").write_text("mine\n")
+    # A train.json of someone else's, alone or beside a checkpoint; a checkpoint alone.
+    for step, message in [
+        (lambda: None, r"train\.json was not written by vform train"),
+        (lambda: (proj / "checkpoint").mkdir(), r"train\.json was not written by vform train"),
+        (lambda: (proj / "train.json").unlink(), "vform train did not write it"),
+    ]:
+        step()
+        before = _tree(tmp_path)
+        with pytest.raises(ValueError, match=message):
+            _rllib(proj, overwrite=overwrite)
+        assert _tree(tmp_path) == before
+    assert not ray.is_initialized()
+
+
+def test_a_symlinked_checkpoint_is_refused(tmp_path, no_ray):
+    proj = _finished_training(tmp_path / "proj")
+    (proj / "checkpoint").rename(tmp_path / "elsewhere")
+    (proj / "checkpoint").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    before = _tree(tmp_path)
+    with pytest.raises(ValueError, match="its checkpoint is a symbolic link"):
+        _rllib(proj, overwrite=True)
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("fail", ["ctrl-c while training", "disk full while saving"])
+def test_an_interrupted_overwrite_keeps_the_earlier_checkpoint(tmp_path, fake_algorithm, fail):
+    fake_algorithm[0][0] = fail
+    proj = _finished_training(tmp_path / "proj")
+    before = _tree(tmp_path)
+    with pytest.raises(KeyboardInterrupt if fail.startswith("ctrl-c") else OSError):
+        _rllib(proj, overwrite=True)
+    assert _tree(tmp_path) == before  # the previous model, whole; nothing of the new run
+
+
+def test_overwrite_replaces_the_whole_training_at_the_end(tmp_path, fake_algorithm):
+    proj = _finished_training(tmp_path / "proj")
+    old = _tree(proj)
+    result = _rllib(proj, overwrite=True, checkpoint_every=10**6)
+    new = _tree(proj)
+    (algorithm,) = fake_algorithm[1]
+    # Saved under a hidden name first, renamed to checkpoint/ when complete.
+    assert [p.name.startswith(".checkpoint.partial-") for p in algorithm.saved] == [True]
+    assert json.loads((proj / CHECKPOINT / "rllib_checkpoint.json").read_text()) == {"new": True}
+    assert not (proj / CHECKPOINT / "learner_group").exists()
+    assert not (proj / "checkpoints").exists()  # none of the earlier run's left to resume
+    assert [k for k in new if "tfevents" in k] != [k for k in old if "tfevents" in k]
+    assert json.loads((proj / "train.json").read_text()) == json.loads(json.dumps(result.summary))
+    assert new["notes.txt"] == old["notes.txt"]
+    assert sorted(p.name for p in proj.iterdir() if p.name.startswith(".")) == []
+    # Without --overwrite, the training now there is kept.
+    before = _tree(tmp_path)
+    with pytest.raises(FileExistsError, match=re.escape("already exists (pass --overwrite)")):
+        _rllib(proj)
+    assert _tree(tmp_path) == before

@@ -1,18 +1,28 @@
 """``vform train`` input checks: bad hyperparameters, output folders, --resume with --hp,
-and torch's thread count — every refusal happens before training and leaves no folder."""
+and torch's thread count — every refusal happens before training and leaves no folder; and
+what in an output folder a training may replace: only what vform train wrote (files of
+anyone else's survive byte-identical), the whole earlier training with --overwrite, put back
+if the new one fails."""
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import json
+import os
+import shutil
+from pathlib import Path
 
 import pytest
 import torch
 
+from baselines import train as train_module
 from baselines.hyperparameters import check_hyperparameters
 from baselines.sb3 import ALGORITHMS
 from baselines.train import train
 from vform_cli.main import build_parser, main
 from vform_eval.policies import TRAINED_KINDS
+from vform_io.paths import OutputFolderError
 
 # The smallest sizes of tests/baselines/test_sb3_training.py: one rollout of 32 steps x 5
 # robots per 160 transitions.
@@ -210,3 +220,209 @@ def test_the_trained_policy_kinds_are_the_algorithms_vform_train_knows():
     for kind in TRAINED_KINDS:
         argv = ["train", "--algo", kind, "--scenario", "open", "--timesteps", "1", "--out", "x"]
         assert parser.parse_args(argv).algo == kind
+
+
+# --- What in the output folder vform train may replace ------------------------------------
+
+
+def _tree(root: Path) -> dict[str, str]:
+    """Every file and link under ``root`` (hidden ones too) -> its sha256 or link target."""
+    out = {}
+    for path in sorted(root.rglob("*")):
+        key = str(path.relative_to(root))
+        if path.is_symlink():
+            out[key] = "link:" + os.readlink(path)
+        elif path.is_file():
+            out[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+        else:
+            out[key] = "dir"
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """A finished tiny training: model.zip, train.json, tb/ppo_1, checkpoints/ppo_160_*."""
+    out = tmp_path_factory.mktemp("trained") / "run"
+    _tiny(out, hyperparameters=TINY_PPO)
+    return out
+
+
+def _copy_of(trained: Path, where: Path) -> Path:
+    """The finished training copied to ``where``, beside files of the folder's owner."""
+    shutil.copytree(trained, where)
+    (where / "notes.txt").write_text("my notes\n")
+    (where / "data").mkdir()
+    (where / "data" / "x.bin").write_bytes(bytes(range(256)))
+    return where
+
+
+@pytest.fixture()
+def no_training(monkeypatch):
+    """Makes `vform train` fail loudly if it ever gets as far as building the envs."""
+
+    def started(*args, **kwargs):
+        raise AssertionError("training started before the output folder was checked")
+
+    monkeypatch.setattr(train_module, "make_training_env", started)
+
+
+CLI = ["train", "--algo", "ppo", "--scenario", "open", "--timesteps", "64", "--hp", "n_steps=32",
+       "--hp", "batch_size=32", "--envs", "1", "--vec", "inproc", "--quiet"]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "content",
+    ['{"my": "config"}', "[1, 2]", "not json", '{"algo": "ppo", "timesteps": 64}'],
+    ids=["object", "list", "text", "few-keys"],
+)
+def test_a_train_json_vform_did_not_write_is_never_replaced(tmp_path, capsys, no_training, content):
+    # echo '{"my":"config"}' > proj/train.json; vform train ... --out proj
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    (proj / "train.json").write_text(content)
+    (proj / "notes.txt").write_text("mine\n")
+    before = _tree(tmp_path)
+    for extra in ([], ["--overwrite"]):
+        err = _one_line_error([*CLI, "--out", str(proj), *extra], capsys)
+        assert "train.json was not written by vform train" in err, err
+    # Nor does it vouch for a model.zip beside it.
+    (proj / "model.zip").write_bytes(b"PK\x03\x04someone's model")
+    before = _tree(tmp_path)
+    err = _one_line_error([*CLI, "--out", str(proj), "--overwrite"], capsys)
+    assert "train.json was not written by vform train" in err, err
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("name", ["model.zip", "train.json", "checkpoints", "tb"])
+def test_symbolic_links_in_the_output_folder_are_refused(
+    tmp_path, trained, capsys, no_training, name
+):
+    proj = _copy_of(trained, tmp_path / "proj")
+    target = tmp_path / f"elsewhere_{name}"
+    (proj / name).rename(target)
+    (proj / name).symlink_to(target, target_is_directory=target.is_dir())
+    before = _tree(tmp_path)
+    for extra in ([], ["--overwrite"]):
+        err = _one_line_error([*CLI, "--out", str(proj), *extra], capsys)
+        assert f"its {name} is a symbolic link" in err, err
+    assert _tree(tmp_path) == before
+
+
+def test_a_finished_training_is_kept_without_overwrite(tmp_path, trained, no_training):
+    proj = _copy_of(trained, tmp_path / "proj")
+    before = _tree(tmp_path)
+    with pytest.raises(FileExistsError, match=r"model.zip already exists \(pass --overwrite"):
+        _tiny(proj, hyperparameters=TINY_PPO)
+    (proj / "model.zip").unlink()  # a train.json alone is a training too
+    before = _tree(tmp_path)
+    with pytest.raises(FileExistsError, match=r"train.json already exists \(pass --overwrite"):
+        _tiny(proj, hyperparameters=TINY_PPO)
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize(
+    ("plant", "shown"),
+    [
+        (lambda p: (p / "checkpoints" / "best.zip").write_bytes(b"mine"), "checkpoints/best.zip"),
+        (lambda p: (p / "tb" / "ppo_1" / "notes.txt").write_text("mine"), "tb/ppo_1/notes.txt"),
+        (lambda p: (p / "tb" / "my_runs").mkdir(), "tb/my_runs"),
+    ],
+)
+def test_overwrite_refuses_a_training_with_files_vform_did_not_write(
+    tmp_path, trained, no_training, plant, shown
+):
+    proj = _copy_of(trained, tmp_path / "proj")
+    plant(proj)
+    before = _tree(tmp_path)
+    with pytest.raises(OutputFolderError, match=f"files vform did not write \\({shown}\\)"):
+        _tiny(proj, hyperparameters=TINY_PPO, overwrite=True)
+    assert _tree(tmp_path) == before
+
+
+def test_tb_and_checkpoints_without_a_train_json_are_not_taken_for_vforms(
+    tmp_path, trained, no_training
+):
+    proj = _copy_of(trained, tmp_path / "proj")
+    (proj / "train.json").unlink()
+    (proj / "model.zip").unlink()
+    before = _tree(tmp_path)
+    for overwrite in (False, True):
+        with pytest.raises(OutputFolderError, match=r"but no train\.json of vform's"):
+            _tiny(proj, hyperparameters=TINY_PPO, overwrite=overwrite)
+    assert _tree(tmp_path) == before
+
+
+def _hidden(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+def test_overwrite_replaces_the_whole_earlier_training(tmp_path, trained):
+    proj = _copy_of(trained, tmp_path / "proj")
+    old = _tree(proj)
+    # No checkpoint this time: none of the earlier run's may be left for a later --resume.
+    result = _tiny(proj, hyperparameters=TINY_PPO, overwrite=True, checkpoint_every=10**6)
+    new = _tree(proj)
+    assert not list((proj / "checkpoints").iterdir())  # made by SB3's callback, empty
+    assert [key for key in new if key.startswith("tb/")] != [k for k in old if k.startswith("tb/")]
+    assert len([key for key in new if "tfevents" in key]) == 1  # the new run's only
+    assert new["model.zip"] != old["model.zip"]
+    assert json.loads((proj / "train.json").read_text()) == json.loads(json.dumps(result.summary))
+    assert {k: new[k] for k in ("notes.txt", "data", "data/x.bin")} == {
+        k: old[k] for k in ("notes.txt", "data", "data/x.bin")
+    }
+    assert _hidden(proj) == []  # no aside, no temporary file left
+
+
+@pytest.mark.parametrize("failure", ["ctrl-c while learning", "disk full when saving"])
+def test_an_interrupted_overwrite_keeps_the_earlier_training(
+    tmp_path, trained, monkeypatch, failure
+):
+    proj = _copy_of(trained, tmp_path / "proj")
+    before = _tree(tmp_path)
+    if failure == "ctrl-c while learning":
+
+        def learn(model, plan, num_slots, progress):
+            (plan.out_dir / "checkpoints").mkdir(exist_ok=True)
+            (plan.out_dir / "checkpoints" / "ppo_999_steps.zip").write_bytes(b"PK\x03\x04new")
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(train_module, "_learn", learn)
+        expected = KeyboardInterrupt
+    else:
+
+        def full(handle):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(os, "fsync", full)
+        expected = OSError
+    with pytest.raises(expected):
+        _tiny(proj, hyperparameters=TINY_PPO, overwrite=True)
+    assert _tree(tmp_path) == before
+
+
+def test_resume_in_place_writes_the_model_and_train_json_whole(tmp_path, trained, monkeypatch):
+    proj = _copy_of(trained, tmp_path / "proj")
+    checkpoint = proj / "checkpoints" / "ppo_160_steps.zip"
+    kept = {k: v for k, v in _tree(proj).items() if k in ("model.zip", "train.json")}
+
+    def full(handle):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(os, "fsync", full)
+        with pytest.raises(OSError, match="No space"):
+            _tiny(proj, 320, resume=checkpoint, hyperparameters=TINY_PPO)
+    assert {k: v for k, v in _tree(proj).items() if k in ("model.zip", "train.json")} == kept
+    assert _hidden(proj) == []
+    # --resume still continues in place, keeping the earlier summary.
+    earlier = json.loads((proj / "train.json").read_text())
+    resumed = _tiny(proj, 320, resume=checkpoint, hyperparameters=TINY_PPO)
+    assert resumed.model.num_timesteps == 320 and resumed.summary["previous"] == earlier
+    assert json.loads((proj / "train.json").read_text())["previous"] == earlier
+
+
+def test_an_unexpanded_tilde_is_refused(tmp_path, monkeypatch, capsys, no_training):
+    monkeypatch.chdir(tmp_path)
+    err = _one_line_error([*CLI, "--out", "~/runs/ppo"], capsys)
+    assert "the shell did not expand" in err, err
+    assert list(tmp_path.iterdir()) == []

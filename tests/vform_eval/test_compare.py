@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import json
+import os
+from pathlib import Path
 
 import pytest
 from stable_baselines3 import PPO
@@ -12,7 +16,28 @@ from baselines.sb3 import AgentVecEnv
 from vform_cli import compare_cmd
 from vform_cli.main import build_parser, main
 from vform_env import suites
-from vform_eval.compare import aggregate, compare
+from vform_eval import compare as compare_module
+from vform_eval.compare import aggregate, compare, comparison_refusal
+from vform_eval.safe_output import OutputFolderError
+
+# comparison.json's keys, in order: what the format has been (and stays).
+COMPARISON_KEYS = [
+    "suite",
+    "entries",
+    "policies",
+    "episodes_per_entry",
+    "max_steps",
+    "env_overrides",
+    "allow_mismatch",
+    "solver",
+    "dmpc",
+    "command",
+    "backend",
+    "metrics",
+    "aggregates",
+    "per_entry",
+    "rows",
+]
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +53,8 @@ def untrained_ppo(tmp_path_factory):
 def test_compare_on_the_smoke_suite_writes_every_row_and_plot(tmp_path, untrained_ppo):
     policies = ["dmpc", "pf", "random", f"ppo:{untrained_ppo}"]
     entries = suites.suite("smoke")
-    result = compare("smoke", policies, episodes=1, out=tmp_path, command="vform compare ...")
+    out = tmp_path / "cmp"
+    result = compare("smoke", policies, episodes=1, out=out, command="vform compare ...")
     rows = result["rows"]
     assert {(r["policy"], r["entry"]) for r in rows} == {
         (p, e.label) for p in policies for e in entries
@@ -43,20 +69,23 @@ def test_compare_on_the_smoke_suite_writes_every_row_and_plot(tmp_path, untraine
     assert agg["dmpc"]["mean_pos_error"]["ci95"] is not None
     assert all(r["compute_time_per_step_s"] > 0 for r in rows)
 
-    saved = json.loads((tmp_path / "comparison.json").read_text())
+    saved = json.loads((out / "comparison.json").read_text())
     assert saved["rows"] == rows and saved["command"] == "vform compare ..."
-    markdown = (tmp_path / "comparison.md").read_text()
+    assert list(saved) == COMPARISON_KEYS  # the content of comparison.json, as before
+    markdown = (out / "comparison.md").read_text()
     assert all(f"| {p} |" in markdown for p in ("dmpc", "pf", "random"))
     header = next(line for line in markdown.splitlines() if line.startswith("| policy |"))
     for line in markdown.splitlines():
         if line.startswith(("| policy |", "| dmpc |")):
             assert line.count("|") == len(result["metrics"]) + 2, header
-    assert len(list(tmp_path.glob("bars_*.png"))) == len(result["metrics"])
-    assert {p.name for p in tmp_path.glob("trajectories_*.png")} == {
+    assert len(list(out.glob("bars_*.png"))) == len(result["metrics"])
+    assert {p.name for p in out.glob("trajectories_*.png")} == {
         f"trajectories_{e.scenario}-{e.seed}.png" for e in entries
     }
+    assert comparison_refusal(out) is None  # what it wrote, it may replace
+    assert [p.name for p in tmp_path.iterdir()] == ["cmp"]  # no staging folder left
     with pytest.raises(FileExistsError):
-        compare("smoke", ["pf"], out=tmp_path)
+        compare("smoke", ["pf"], out=out)
 
 
 def test_episodes_use_consecutive_seeds_and_the_cap():
@@ -119,15 +148,15 @@ def test_compare_command(tmp_path, capsys):
     parser = build_parser()
     args = parser.parse_args(
         ["compare", "--suite", "smoke", "--policies", "pf, random", "--episodes", "1",
-         "--max-steps", "8", "--out", str(tmp_path), "--no-plots", "--quiet"]
+         "--max-steps", "8", "--out", str(tmp_path / "cmp"), "--no-plots", "--quiet"]
     )  # fmt: skip
     assert args.handler is compare_cmd.run
     assert compare_cmd.run(args) == 0
     printed = json.loads(capsys.readouterr().out)
     assert set(printed["policies"]) == {"pf", "random"}
-    saved = json.loads((tmp_path / "comparison.json").read_text())
+    saved = json.loads((tmp_path / "cmp" / "comparison.json").read_text())
     assert saved["max_steps"] == 8 and saved["command"].startswith("vform ")
-    assert not list(tmp_path.glob("*.png"))
+    assert not list((tmp_path / "cmp").glob("*.png"))
     assert parser.parse_args(["compare", "--out", "x"]).suite == "standard"
     with pytest.raises(SystemExit):
         parser.parse_args(["compare", "--out", "x", "--episodes", "0"])
@@ -146,16 +175,157 @@ def test_compare_through_the_vform_command(tmp_path, capsys):
             "--max-steps",
             "10",
             "--out",
-            str(tmp_path),
+            str(tmp_path / "cmp"),
             "--no-plots",
             "--quiet",
         ]
     )
     assert code == 0
-    rows = json.loads((tmp_path / "comparison.json").read_text())
+    rows = json.loads((tmp_path / "cmp" / "comparison.json").read_text())
     assert set(rows["policies"]) == {"dmpc", "random"}
     assert (
         main(["compare", "--suite", "smoke", "--policies", "magic", "--out", str(tmp_path / "x")])
         == 2
     )
     assert "unknown" in capsys.readouterr().err
+
+
+def _tree(root: Path) -> dict[str, str]:
+    """Every file and link under ``root`` (hidden ones too) -> its sha256 or link target."""
+    out = {}
+    for path in sorted(root.rglob("*")):
+        key = str(path.relative_to(root))
+        if path.is_symlink():
+            out[key] = "link:" + os.readlink(path)
+        elif path.is_file():
+            out[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+        else:
+            out[key] = "dir"
+    return out
+
+
+@pytest.fixture()
+def no_episode(monkeypatch):
+    """Makes `vform compare` fail loudly if it ever gets as far as an episode."""
+
+    def started(*args, **kwargs):
+        raise AssertionError("an episode started before the output folder was checked")
+
+    monkeypatch.setattr(compare_module, "run_episode", started)
+
+
+ENTRY = suites.suite("smoke")[0]
+CLI = ["compare", "--suite", "smoke", "--policies", "random", "--max-steps", "3", "--quiet"]
+
+
+def _small(out, **kwargs):
+    return compare([ENTRY], ["random"], max_steps=3, out=out, **kwargs)
+
+
+def _one_line(capsys, argv) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_a_folder_of_someone_elses_files_is_never_written(tmp_path, capsys, no_episode):
+    # echo NOTES > cmp/comparison.md; vform compare --suite smoke ... --out cmp
+    cmp = tmp_path / "cmp"
+    cmp.mkdir()
+    (cmp / "comparison.md").write_text("NOTES\n")
+    (cmp / "bars_mean_pos_error.png").write_bytes(b"my own chart")
+    before = _tree(tmp_path)
+    with pytest.raises(FileExistsError, match="pass --overwrite"):
+        _small(cmp)
+    with pytest.raises(OutputFolderError, match="not a vform comparison folder"):
+        _small(cmp, overwrite=True)
+    assert "already exists" in _one_line(capsys, [*CLI, "--out", str(cmp)])
+    err = _one_line(capsys, [*CLI, "--out", str(cmp), "--overwrite"])
+    assert "not a vform comparison folder" in err, err
+    # A comparison.json of someone else's does not make the folder vform's.
+    (cmp / "comparison.json").write_text('{"suite": "mine", "policies": [], "rows": []}')
+    before = _tree(tmp_path)
+    with pytest.raises(OutputFolderError, match="not a vform comparison folder"):
+        _small(cmp, overwrite=True)
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize(
+    ("out", "message"),
+    [
+        (".", "it is the current directory"),
+        ("..", "it is a parent of the current directory"),
+        ("{tmp}", "it is a parent of the current directory"),
+        ("{tmp}/home", "it is the home directory"),
+        ("~", "the shell did not expand"),
+        ("{tmp}/link", "it is a symbolic link"),
+        ("{tmp}/a_file.txt", "it is a file, not a comparison folder"),
+        ("/", "it is the filesystem root"),
+    ],
+)
+def test_protected_folders_are_refused_before_any_episode(
+    tmp_path, monkeypatch, capsys, no_episode, out, message
+):
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "thesis.tex").write_text("\\section{Results}\n")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    (tmp_path / "work").mkdir()
+    (tmp_path / "work" / "comparison.md").write_text("mine\n")
+    monkeypatch.chdir(tmp_path / "work")
+    (tmp_path / "a_file.txt").write_text("not a folder\n")
+    (tmp_path / "link").symlink_to(tmp_path / "home", target_is_directory=True)
+    before = _tree(tmp_path)
+    for overwrite in ([], ["--overwrite"]):
+        err = _one_line(capsys, [*CLI, "--out", out.format(tmp=tmp_path), *overwrite])
+        assert message in err, err
+    assert _tree(tmp_path) == before
+
+
+def test_a_comparison_folder_is_replaced_whole_and_only_if_it_is_vforms(tmp_path):
+    cmp = tmp_path / "cmp"
+    first = _small(cmp)
+    assert (cmp / "trajectories_open-0.png").is_file()
+    (cmp / "my_notes.txt").write_text("mine\n")
+    before = _tree(tmp_path)
+    with pytest.raises(OutputFolderError, match=r"files vform did not write \(my_notes.txt\)"):
+        _small(cmp, overwrite=True, plots=False)
+    assert _tree(tmp_path) == before
+    (cmp / "my_notes.txt").unlink()
+    second = _small(cmp, overwrite=True, plots=False, command="second")
+    # The old folder is gone whole (its figures too), the new one is what compare returned.
+    assert sorted(p.name for p in cmp.iterdir()) == ["comparison.json", "comparison.md"]
+    saved = json.loads((cmp / "comparison.json").read_text())
+    assert saved == json.loads(json.dumps(second)) and saved["command"] == "second"
+    assert first["command"] is None
+    assert [p.name for p in tmp_path.iterdir()] == ["cmp"]
+
+
+def test_a_failure_while_writing_keeps_the_old_comparison(tmp_path, monkeypatch, capsys):
+    cmp = tmp_path / "cmp"
+    _small(cmp)
+    before = _tree(tmp_path)
+
+    def full(path, *args, **kwargs):
+        Path(path).write_bytes(b"half a chart")
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(compare_module, "plot_bars", full)
+    err = _one_line(capsys, [*CLI, "--out", str(cmp), "--overwrite"])
+    assert "No space left on device" in err, err
+    assert _tree(tmp_path) == before  # the old one intact, no partial left
+
+
+def test_a_name_too_long_for_the_staging_name_is_refused_first(tmp_path, capsys, no_episode):
+    err = _one_line(capsys, [*CLI, "--out", str(tmp_path / ("c" * 240))])
+    assert "give a name of at most" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_empty_folder_is_taken_with_overwrite(tmp_path):
+    cmp = tmp_path / "cmp"
+    cmp.mkdir()
+    with pytest.raises(FileExistsError, match="pass --overwrite"):
+        _small(cmp, plots=False)
+    _small(cmp, plots=False, overwrite=True)
+    assert sorted(p.name for p in cmp.iterdir()) == ["comparison.json", "comparison.md"]

@@ -2,7 +2,10 @@
 
 Every refusal is checked against a tree of unrelated files hashed before and after (every
 file under the test's folder, hidden ones included), and the episode is made to fail if it
-starts: a refusal must come before any work.
+starts: a refusal must come before any work. The clean-up of what killed runs left touches
+only what provably is vform's: folders named like vform's hidden folders but not made by
+it (no marker, a name of another form, an aside that is not a marked run folder) survive
+byte-identical.
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ from vform_eval.safe_output import (
     staging_folder,
     swap_in,
 )
+from vform_io import paths
+from vform_io.paths import STAGING_MARKER
 
 
 def _tree(root: Path) -> dict[str, str]:
@@ -243,6 +248,9 @@ def _dead_pid() -> int:
     return child.pid
 
 
+ROOT = Path(__file__).resolve().parents[2]
+
+
 def _fake_partial(parent: Path, name: str, files: dict[str, bytes]) -> Path:
     folder = parent / name
     folder.mkdir()
@@ -251,30 +259,111 @@ def _fake_partial(parent: Path, name: str, files: dict[str, bytes]) -> Path:
     return folder
 
 
+def _partials_of_a_dead_run(parent: Path, names: list[str], files: dict[str, bytes]) -> list[Path]:
+    """Staging folders made by staging_folder in a process that then died (killed mid-run)."""
+    code = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from vform_eval.safe_output import staging_folder\n"
+        "for name in sys.argv[2:]:\n"
+        "    staging = staging_folder(Path(sys.argv[1]) / name)\n"
+        f"    for file, data in {files!r}.items():\n"
+        "        (staging / file).write_bytes(data)\n"
+        "    print(staging)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code, str(parent), *names],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+        check=True,
+    )
+    return [Path(line) for line in result.stdout.split()]
+
+
+def test_staging_folder_is_marked_and_the_marker_never_reaches_the_run(tmp_path, record):
+    staging = staging_folder(tmp_path / "run")
+    match = re.fullmatch(rf"\.run\.partial-{os.getpid()}-(?P<token>[0-9a-f]{{8}})", staging.name)
+    assert match, staging.name
+    marker = json.loads((staging / STAGING_MARKER).read_text())
+    assert marker == {
+        "vform_staging": 1,
+        "kind": "partial",
+        "pid": os.getpid(),
+        "token": match["token"],
+    }
+    save_run(record, tmp_path / "a")
+    save_run(record, tmp_path / "a", overwrite=True)
+    assert STAGING_MARKER not in {p.name for p in (tmp_path / "a").iterdir()}
+    assert check_output_folder(tmp_path / "a", overwrite=True) == tmp_path / "a"
+
+
 def test_stale_partials_are_cleaned_only_when_they_are_vforms(tmp_path, record):
     dead, alive = _dead_pid(), os.getpid()
     run_files = {"run.npz": b"PK\x03\x04half", "table2.md": b"# Table 2"}
-    ours = [
-        _fake_partial(tmp_path, f".run.partial-{dead}-abcd1234", run_files),
-        _fake_partial(tmp_path, f".other.partial-{dead}-zz_9zz9z", {}),  # killed at once
-        _fake_partial(tmp_path, ".run.partial-q1w2e3r4", run_files),  # before PIDs in names
-    ]
+    # Made by vform (staging_folder, marker first) in a process that is gone.
+    ours = _partials_of_a_dead_run(tmp_path, ["run", "other"], run_files)
+    ours += _partials_of_a_dead_run(tmp_path, ["cmp"], {})  # killed at once
+    assert len(ours) == 3 and all((p / STAGING_MARKER).is_file() for p in ours)
+    wrong_token = _partials_of_a_dead_run(tmp_path, ["x"], run_files)[0]
+    marker = json.loads((wrong_token / STAGING_MARKER).read_text())
+    (wrong_token / STAGING_MARKER).write_text(json.dumps(marker | {"token": "00000000"}))
+    linked = _partials_of_a_dead_run(tmp_path, ["y"], {})[0]
+    (linked / STAGING_MARKER).rename(tmp_path / "marker_copy")
+    (linked / STAGING_MARKER).symlink_to(tmp_path / "marker_copy")
     keep = [
+        wrong_token,
+        linked,
+        # Releases before the marker, or someone's own: names of vform's form, no marker.
+        _fake_partial(tmp_path, f".run.partial-{dead}-abcd1234", run_files),
+        _fake_partial(tmp_path, f".other.partial-{dead}-zz_9zz9z", {}),
+        _fake_partial(tmp_path, ".run.partial-q1w2e3r4", run_files),  # no PID
+        _fake_partial(tmp_path, ".notes.partial-20240101", {"table2.md": b"mine\n"}),
         _fake_partial(tmp_path, f".run.partial-{dead}-k1k1k1k1", {"mine.txt": b"mine"}),
         _fake_partial(tmp_path, f".run.partial-{alive}-a1a1a1a1", run_files),  # still running
-        _fake_partial(tmp_path, f".run.partial-{dead}-TOOLONGNAME", run_files),  # not our name
+        _fake_partial(tmp_path, f".run.partial-{dead}-TOOLONGNAME", run_files),
         _fake_partial(tmp_path, ".partial-abcd1234", run_files),
         _fake_partial(tmp_path, "run.partial-abcd1234", run_files),
         _fake_partial(tmp_path, f".run.old-{dead}-0a0a0a0a", run_files),  # an aside, not a run
     ]
+    # A marker copied into someone's folder of another name does not make it vform's.
+    (keep[-1] / STAGING_MARKER).write_bytes((ours[0] / STAGING_MARKER).read_bytes())
     (tmp_path / f".x.partial-{dead}-ffffffff").write_text("a file, not a folder")
     (tmp_path / f".y.partial-{dead}-eeeeeeee").symlink_to(keep[0], target_is_directory=True)
     kept = {p.name: _tree(p) for p in keep}
     save_run(record, tmp_path / "new")
-    assert not any(p.exists() for p in ours)
+    assert not any(os.path.lexists(p) for p in ours)
     assert {p.name: _tree(p) for p in keep} == kept
     assert (tmp_path / f".x.partial-{dead}-ffffffff").is_file()
     assert (tmp_path / f".y.partial-{dead}-eeeeeeee").is_symlink()
+
+
+def test_the_reviewers_partial_and_backups_survive_a_run_beside_them(tmp_path, record, capsys):
+    # mkdir res/.notes.partial-20240101; echo mine > .../table2.md; cp -r res/myrun
+    # res/.myrun.old-backup01; cp -r res/myrun res/.thesis.old-backup01; vform run ...
+    res = tmp_path / "res"
+    save_run(record, res / "myrun")
+    notes = _fake_partial(res, ".notes.partial-20240101", {"table2.md": b"mine\n"})
+    for backup in (".myrun.old-backup01", ".thesis.old-backup01", ".a.old-0123abcd"):
+        (res / backup).mkdir()
+        for file in (res / "myrun").iterdir():
+            (res / backup / file.name).write_bytes(file.read_bytes())
+    before = _tree(res)
+    argv = ["run", "--scenario", "open", "--policy", "random", "--steps", "5", "--quiet"]
+    assert main([*argv, "--out", str(res / "other")]) == 0
+    assert main([*argv, "--out", str(res / "thesis")]) == 0
+    capsys.readouterr()
+    after = _tree(res)
+    assert {k: v for k, v in after.items() if not k.startswith(("other", "thesis"))} == before
+    assert (notes / "table2.md").read_text() == "mine\n"
+    # `thesis` is the new run, not the backup renamed back.
+    assert json.loads((res / "thesis" / "meta.json").read_text())["policy"] == "random"
+    assert sorted(p.name for p in res.iterdir() if not p.name.startswith(".")) == [
+        "myrun",
+        "other",
+        "thesis",
+    ]
 
 
 def test_an_aside_left_by_a_killed_swap_is_restored_or_removed(tmp_path, record):
@@ -293,6 +382,51 @@ def test_an_aside_left_by_a_killed_swap_is_restored_or_removed(tmp_path, record)
     os.rename(tmp_path / "a", tmp_path / f".a.old-{dead}-0123abcd")
     save_run(record, tmp_path / "d")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "d"]
+
+
+def test_an_aside_is_touched_only_if_it_is_a_marked_run_folder_of_exact_name(tmp_path, record):
+    dead = _dead_pid()
+    save_run(record, tmp_path / "src")
+    legacy = json.loads((tmp_path / "src" / "meta.json").read_text())
+    del legacy[MARKER_KEY]
+    names = [
+        f".a.old-{dead}-0123ABCD",  # not hex as vform writes it
+        f".b.old-{dead}-0123abc",  # 7 digits
+        ".c.old-0123abcd",  # no PID
+        f".d.old-0{dead}-0123abcd",  # a PID vform does not write
+        f".e.old-{dead}-0123abcd",  # a run folder from before the marker
+        f".f.old-{dead}-0123abcd",  # with a file of its owner's
+    ]
+    for name in names:
+        (tmp_path / name).mkdir()
+        for file in (tmp_path / "src").iterdir():
+            (tmp_path / name / file.name).write_bytes(file.read_bytes())
+    (tmp_path / names[4] / "meta.json").write_text(json.dumps(legacy))
+    (tmp_path / names[5] / "notes.txt").write_text("mine\n")
+    before = _tree(tmp_path)
+    assert clean_stale(tmp_path) == []
+    assert _tree(tmp_path) == before
+
+
+def test_a_name_too_long_for_its_staging_name_is_refused_before_the_episode(
+    tmp_path, capsys, no_episode
+):
+    before = _tree(tmp_path)
+    # Fits the filesystem's 255 bytes, but ".NAME.partial-PID-TOKEN" would not.
+    _refused(capsys, str(tmp_path / ("x" * 240)), "give a name of at most")
+    _refused(capsys, str(tmp_path / ("y" * 300) / "run"), "more than the")
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("out", ["~/runs/x", "~", "~root/runs/x"])
+def test_an_unexpanded_tilde_is_refused(tmp_path, monkeypatch, capsys, no_episode, out):
+    monkeypatch.chdir(tmp_path)
+    _refused(capsys, out, "which the shell did not expand")
+    assert list(tmp_path.iterdir()) == []  # no folder named ~
+    with pytest.raises(OutputFolderError, match="did not expand"):
+        check_writable_folder(out)
+    # A name that merely starts with ~ is a name.
+    assert check_output_folder("~no_such_user_here/x") == tmp_path / "~no_such_user_here" / "x"
 
 
 def test_writability_is_checked_before_the_episode(tmp_path, capsys, no_episode, monkeypatch):
@@ -315,7 +449,7 @@ def test_writability_is_checked_before_the_episode(tmp_path, capsys, no_episode,
         def denied(*args, number=number, **kwargs):
             raise OSError(number, os.strerror(number))
 
-        monkeypatch.setattr(safe_output.tempfile, "mkstemp", denied)
+        monkeypatch.setattr(paths.tempfile, "mkstemp", denied)
         code = main(_run_args(str(tmp_path / "run")))
         err = capsys.readouterr().err.strip()
         assert code == 2 and len(err.splitlines()) == 1 and text in err, err
