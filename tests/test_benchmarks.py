@@ -17,6 +17,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 BENCHMARKS = ROOT / "benchmarks"
 
+# The big-map figures of benchmarks/planning.py with a goal in seconds (issue 15, item 4).
+BIG_MAP_GOALS = ("load_npy", "load_yaml", "plan", "env_reset")
 # Per benchmark: figures that must be finite and > 0, figures that must be finite (any sign),
 # and flags that must be booleans.
 EXPECTED = {
@@ -26,9 +28,30 @@ EXPECTED = {
         ("goal_met",),
     ),
     "planning": (
-        ("astar_s", "chomp_s", "total_s", "path_length", "astar_length", "max_curvature"),
+        (
+            "astar_s",
+            "chomp_s",
+            "total_s",
+            "path_length",
+            "astar_length",
+            "max_curvature",
+            *(f"{name}_{figure}" for name in BIG_MAP_GOALS for figure in ("s", "goal_s")),
+            "big_resolution",
+            "big_occupied_pct",
+            "big_obstacle_boxes",
+            "gridmap_index_mb",
+            "gridmap_build_s",
+            "big_plan_points",
+            "big_plan_length",
+            "big_steps_per_s",
+            "paper_steps_per_s",
+            "steps_ratio",
+            "steps_ratio_goal",
+            "huge_gridmap_build_s",
+            "huge_gridmap_peak_mb",
+        ),
         (),
-        ("goal_met",),
+        ("goal_met", "steps_goal_met", *(f"{name}_goal_met" for name in BIG_MAP_GOALS)),
     ),
     "solver": (
         (
@@ -133,6 +156,18 @@ def test_quick_mode_figures_agree_with_each_other(quick_run):
         size = int(report["map"].split("x")[0])
         assert report["path_length"] >= math.hypot(size - 5, size - 5)
         assert report["goal_met"] == (report["total_s"] < report["goal_s"])
+        for name in BIG_MAP_GOALS:
+            assert report[f"{name}_goal_met"] == (report[f"{name}_s"] < report[f"{name}_goal_s"])
+        ratio = report["big_steps_per_s"] / report["paper_steps_per_s"]
+        assert report["steps_ratio"] == pytest.approx(ratio, rel=1e-2)
+        assert report["steps_goal_met"] == (report["steps_ratio"] >= report["steps_ratio_goal"])
+        # The warehouse: a scan 10-20 % occupied, planned on from corner to corner (1.2 m from
+        # the walls), its index a quarter of a byte per cell.
+        cols, rows = map(int, report["big_map"].split("x"))
+        width, height = cols * report["big_resolution"], rows * report["big_resolution"]
+        assert 10 <= report["big_occupied_pct"] <= 20
+        assert report["big_plan_length"] >= math.hypot(width - 2.4, height - 2.4)
+        assert report["gridmap_index_mb"] * 2**20 <= 0.26 * rows * cols
     elif name == "solver":
         assert report["repeats"] >= 1 and 1 <= report["problems"] <= report["recorded"]
         for backend in ("sqp", "sqp-gn", "sqp-bfgs-identity", "slsqp", "slsqp-fd"):

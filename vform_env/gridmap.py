@@ -14,17 +14,28 @@ No map may have more than :data:`MAX_MAP_CELLS` cells, whether built in code or 
 loaders read the size from the ``.npy`` header or the image header and refuse an oversized
 map *before* allocating it. Every loader error is a one-line :class:`MapFormatError` that
 names the file.
+
+Obstacle queries (nearest cells, clearance) are exact ring scans over a block index of the
+grid (:mod:`vform_env.gridindex`, ~0.25 bytes per cell, built in milliseconds): their cost
+follows the distance to the nearest obstacles, not the size of the map or the number of
+occupied cells.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-import numba
 import numpy as np
-from scipy.spatial import cKDTree
 
+from vform_env.gridindex import (
+    block_index,
+    cells_in_disc,
+    clearance_kernel,
+    nearest_kernel,
+)
 from vform_env.mapfiles import (
     MAX_MAP_CELLS,
     MAX_YAML_BYTES,
@@ -40,58 +51,6 @@ from vform_model.validation import is_real, require, shown
 __all__ = ["MAX_MAP_CELLS", "MAX_YAML_BYTES", "ROS_MODES", "GridMap", "MapFormatError"]
 
 
-@numba.njit(cache=True)
-def _window_nearest(
-    occupancy: np.ndarray,
-    resolution: float,
-    origin_x: float,
-    origin_y: float,
-    points: np.ndarray,
-    radius: float,
-    centres: np.ndarray,
-    counts: np.ndarray,
-) -> None:
-    """The nearest occupied cells within ``radius`` of each point, by scanning its window.
-
-    Scanning the ``(2r+1)^2`` cells around a point costs a few microseconds and needs no
-    index, which beats a KD-tree query at the sizes an env step asks for. Ties keep
-    row-major scan order, so results are deterministic.
-    """
-    rows, cols = occupancy.shape
-    k = centres.shape[1]
-    if k == 0:
-        counts[:] = 0
-        return
-    reach = int(np.ceil(radius / resolution)) + 1
-    best = np.empty(k)
-    r2 = radius * radius
-    for p in range(points.shape[0]):
-        px, py = points[p, 0], points[p, 1]
-        col0 = int(np.floor((px - origin_x) / resolution))
-        row0 = int(np.floor((py - origin_y) / resolution))
-        found = 0
-        for row in range(max(0, row0 - reach), min(rows, row0 + reach + 1)):
-            cy = origin_y + (row + 0.5) * resolution
-            for col in range(max(0, col0 - reach), min(cols, col0 + reach + 1)):
-                if not occupancy[row, col]:
-                    continue
-                cx = origin_x + (col + 0.5) * resolution
-                d2 = (cx - px) ** 2 + (cy - py) ** 2
-                if d2 > r2 or (found == k and d2 >= best[k - 1]):
-                    continue
-                slot = min(found, k - 1)
-                while slot > 0 and best[slot - 1] > d2:
-                    best[slot] = best[slot - 1]
-                    centres[p, slot, 0] = centres[p, slot - 1, 0]
-                    centres[p, slot, 1] = centres[p, slot - 1, 1]
-                    slot -= 1
-                best[slot] = d2
-                centres[p, slot, 0] = cx
-                centres[p, slot, 1] = cy
-                found = min(found + 1, k)
-        counts[p] = found
-
-
 @dataclass(frozen=True, eq=False)
 class GridMap:
     """An immutable occupancy grid with world <-> cell conversion and obstacle queries.
@@ -105,8 +64,11 @@ class GridMap:
     occupancy: np.ndarray
     resolution: float = 1.0
     origin: tuple[float, float] = (0.0, 0.0)
-    _centres: np.ndarray = field(init=False, repr=False)
-    _tree: cKDTree | None = field(init=False, repr=False)
+    # The obstacle index (vform_env.gridindex): ~0.25 bytes per cell, where a KD-tree of the
+    # occupied centres took ~40 bytes per occupied cell.
+    _index: tuple = field(init=False, repr=False)
+    _any: bool = field(init=False, repr=False)
+    _derived: dict = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         grid = np.asarray(self.occupancy)
@@ -144,13 +106,23 @@ class GridMap:
         object.__setattr__(self, "occupancy", grid)
         object.__setattr__(self, "resolution", float(self.resolution))
         object.__setattr__(self, "origin", origin)
-        rows, cols = np.nonzero(grid)
-        centres = self.cell_centre(rows, cols)
-        centres.setflags(write=False)
-        object.__setattr__(self, "_centres", centres)
-        object.__setattr__(self, "_tree", cKDTree(centres) if len(centres) else None)
+        bits, counts, empty = block_index(grid)
+        object.__setattr__(self, "_index", (bits, counts, empty, grid.shape[1]))
+        object.__setattr__(self, "_any", bool(counts.any()))
+        object.__setattr__(self, "_derived", {})
 
-    # -- pickling: the KD-tree is rebuilt rather than serialised ------------------------
+    def derived(self, name: str, compute: Callable[[], Any]) -> Any:
+        """``compute()``, evaluated on the first call for ``name`` and kept with the map.
+
+        For data that only depends on this immutable map and is needed again and again, such
+        as the rectangles a :class:`~vform_env.world.World` covers the obstacles with at every
+        reset: a big map then pays for them once. The result must not be modified.
+        """
+        if name not in self._derived:
+            self._derived[name] = compute()
+        return self._derived[name]
+
+    # -- pickling: the index and derived data are rebuilt rather than serialised ---------
     def __getstate__(self) -> dict:
         return {"occupancy": self.occupancy, "resolution": self.resolution, "origin": self.origin}
 
@@ -184,9 +156,19 @@ class GridMap:
         return ox, ox + cols * self.resolution, oy, oy + rows * self.resolution
 
     @property
+    def index_nbytes(self) -> int:
+        """Bytes held by the obstacle index (``vform_env.gridindex``), about 0.25 per cell."""
+        return sum(part.nbytes for part in self._index[:3])
+
+    @property
     def occupied_centres(self) -> np.ndarray:
-        """``(M, 2)`` world centres of the occupied cells, row-major order."""
-        return self._centres
+        """``(M, 2)`` world centres of the occupied cells, row-major order (read-only)."""
+        return self.derived("occupied_centres", self._occupied_centres)
+
+    def _occupied_centres(self) -> np.ndarray:
+        centres = self.cell_centre(*np.nonzero(self.occupancy))
+        centres.setflags(write=False)
+        return centres
 
     def cell_centre(self, rows: np.ndarray | int, cols: np.ndarray | int) -> np.ndarray:
         """World centres ``(..., 2)`` of cells ``(rows, cols)``."""
@@ -220,12 +202,23 @@ class GridMap:
         return out
 
     # -- obstacle queries --------------------------------------------------------------
+    # Exact answers from ring scans over the block counts (vform_env.gridindex): the cells
+    # ranked by d2 = dx**2 + dy**2, ties in row-major order.
+    def _kernel_args(self) -> tuple:
+        return *self._index, self.resolution, *self.origin
+
     def cells_within(self, point: np.ndarray, radius: float) -> np.ndarray:
-        """``(m, 2)`` centres of occupied cells within ``radius`` of ``point``, nearest first."""
-        if self._tree is None:
+        """``(m, 2)`` centres of occupied cells within ``radius`` of ``point``, nearest first.
+
+        Ties keep row-major order; a cell exactly at ``radius`` is included.
+        """
+        point = np.asarray(point, dtype=float)
+        if not self._any or not np.all(np.isfinite(point)) or not radius >= 0:
             return np.empty((0, 2))
-        idx = self._tree.query_ball_point(np.asarray(point, dtype=float), r=radius)
-        cells = self._centres[idx]
+        bits, counts, _, cols = self._index
+        x, y = float(point[0]), float(point[1])
+        flat = cells_in_disc(bits, counts, cols, self.resolution, *self.origin, x, y, float(radius))
+        cells = self.cell_centre(*np.divmod(flat, self.shape[1]))
         order = np.argsort(np.hypot(*(cells - point).T), kind="stable")
         return cells[order]
 
@@ -237,7 +230,8 @@ class GridMap:
         Args:
             points: ``(P, 2)`` query points.
             k: Number of cells per point.
-            max_distance: Cells farther than this are left out [map units].
+            max_distance: Cells farther than this are left out [map units]; ``inf`` (or NaN)
+                searches the whole map.
 
         Returns:
             ``(centres, mask)``: ``(P, k, 2)`` centres, nearest first (ties in row-major
@@ -245,18 +239,12 @@ class GridMap:
         """
         points = np.atleast_2d(np.asarray(points, dtype=float))
         centres = np.full((len(points), k, 2), np.nan)
-        if self._tree is None or k == 0:
+        if not self._any or k == 0:
             return centres, np.zeros((len(points), k), dtype=bool)
-        if np.isfinite(max_distance):
-            counts = np.zeros(len(points), dtype=np.int64)
-            self.nearest_cells_into(points, float(max_distance), centres, counts)
-            return centres, np.arange(k) < counts[:, None]
-        dist, idx = self._tree.query(points, k=k)
-        dist = dist.reshape(len(points), k)
-        idx = idx.reshape(len(points), k)
-        mask = np.isfinite(dist)
-        centres[mask] = self._centres[idx[mask]]
-        return centres, mask
+        radius = float(max_distance) if np.isfinite(max_distance) else np.inf
+        counts = np.zeros(len(points), dtype=np.int64)
+        self.nearest_cells_into(points, radius, centres, counts)
+        return centres, np.arange(k) < counts[:, None]
 
     def nearest_cells_into(
         self, points: np.ndarray, radius: float, centres: np.ndarray, counts: np.ndarray
@@ -265,13 +253,12 @@ class GridMap:
 
         Args:
             points: ``(P, 2)`` float64 query points.
-            radius: Search radius [map units], finite.
+            radius: Search radius [map units] (``inf``: the whole map).
             centres: ``(P, k, 2)`` float64 output; row ``p`` starts with ``counts[p]``
                 centres, nearest first; the rest is left as it was.
             counts: ``(P,)`` int64 output.
         """
-        ox, oy = self.origin
-        _window_nearest(self.occupancy, self.resolution, ox, oy, points, radius, centres, counts)
+        nearest_kernel(*self._kernel_args(), points, radius, centres, counts)
 
     def clearance(self, points: np.ndarray, radius: float = 0.0) -> np.ndarray:
         """Distance from discs at ``points`` to the nearest occupied cell's square.
@@ -285,20 +272,12 @@ class GridMap:
             on a map with no obstacles.
         """
         points = np.asarray(points, dtype=float)
-        flat = points.reshape(-1, 2)
-        if self._tree is None:
+        if not self._any:
             return np.full(points.shape[:-1], np.inf)
-        # The nearest square is among the cells whose centres are within half a diagonal
-        # of the nearest centre's distance; 9 candidates cover the ties on a grid.
-        k = min(9, len(self._centres))
-        _, idx = self._tree.query(flat, k=k)
-        idx = idx.reshape(len(flat), k)
-        half = 0.5 * self.resolution
-        delta = np.abs(self._centres[idx] - flat[:, None, :]) - half
-        outside = np.hypot(*np.maximum(delta, 0.0).transpose(2, 0, 1))
-        inside = np.minimum(np.max(delta, axis=-1), 0.0)
-        dist = np.min(outside + inside, axis=1) - radius
-        return dist.reshape(points.shape[:-1])
+        flat = np.ascontiguousarray(points.reshape(-1, 2))
+        dist = np.empty(len(flat))
+        clearance_kernel(*self._kernel_args(), flat, dist)
+        return (dist - radius).reshape(points.shape[:-1])
 
     def with_cells(self, cells: np.ndarray) -> GridMap:
         """A copy with the given ``(K, 2)`` ``(row, col)`` cells set occupied."""

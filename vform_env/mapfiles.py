@@ -35,10 +35,10 @@ __all__ = [
 ]
 
 MAX_MAP_CELLS = 10**8
-"""The most cells a map may have: 10^4 x 10^4, i.e. 100 MB as bool, plus 16 bytes per
-occupied cell for the obstacle index. Generous for robot maps (a 0.05 m ROS map of
-500 m x 500 m fits) while a corrupt header claiming 10^12 cells is refused before the loader
-tries to allocate a terabyte."""
+"""The most cells a map may have: 10^4 x 10^4, i.e. 100 MB as bool, plus about 0.25 bytes per
+cell for the obstacle index (:mod:`vform_env.gridindex`). Generous for robot maps (a 0.05 m
+ROS map of 500 m x 500 m fits) while a corrupt header claiming 10^12 cells is refused before
+the loader tries to allocate a terabyte. (Planning needs more: A* holds ~41 bytes per cell.)"""
 MAX_YAML_BYTES = 1 << 20
 """A ROS map YAML holds a handful of fields; anything above 1 MiB is not one."""
 ROS_MODES = ("trinary", "scale", "raw")

@@ -198,18 +198,20 @@ def _astar_kernel(blocked, moves, start_row, start_col, goal_row, goal_col):
     """8-connected A* in cell units; returns ``(parent, cost)``, ``cost = inf`` if unreachable.
 
     An indexed binary heap with decrease-key keeps the memory at O(cells) and each node in
-    the open list at most once.
+    the open list at most once. Node indices, insertion counters and heap slots are int32
+    (a map has at most ``MAX_MAP_CELLS`` = 10^8 < 2^31 cells): 41 bytes per cell instead of
+    57, i.e. 70 MB instead of 97 MB on a 1674 x 1006 map.
     """
     rows, cols = blocked.shape
     n = rows * cols
     g = np.full(n, np.inf)
     f = np.full(n, np.inf)
     h = np.zeros(n)
-    seq = np.zeros(n, dtype=np.int64)
-    parent = np.full(n, -1, dtype=np.int64)
+    seq = np.zeros(n, dtype=np.int32)
+    parent = np.full(n, -1, dtype=np.int32)
     closed = np.zeros(n, dtype=np.bool_)
-    pos = np.full(n, -1, dtype=np.int64)
-    heap = np.empty(n, dtype=np.int64)
+    pos = np.full(n, -1, dtype=np.int32)
+    heap = np.empty(n, dtype=np.int32)
     diag_extra = np.sqrt(2.0) - 1.0
     start = start_row * cols + start_col
     goal = goal_row * cols + goal_col

@@ -2,9 +2,12 @@
 
 This is the only module that touches pymunk. Each episode gets a fresh :class:`World`:
 
-* obstacles are static boxes on the space's static body, built from the occupancy grid with
-  runs of occupied cells merged into rectangles (:func:`merge_cells`), so a 200x200 map
-  becomes a few hundred shapes at most;
+* obstacles are static boxes on a static body of the World's own, built from the occupancy
+  grid with runs of occupied cells merged into rectangles (:func:`merge_cells`), so a 200x200
+  map becomes a few hundred shapes at most, a 1674 x 1006 warehouse scan at 0.03 m ~9,000.
+  The rectangles are computed once per map (kept with the :class:`GridMap`), the pymunk shapes
+  once per World: a rebuild of the space (below) moves them into the new space, in the same
+  order, so they get the same ids as fresh shapes would;
 * robots are dynamic discs with infinite moment of inertia (contacts never spin them), no
   friction and no bounce. Every physics substep the body-frame command is rotated by the
   body's *current* heading and written to the body's velocity, so free motion follows the
@@ -28,7 +31,11 @@ pymunk, so no bias velocity or warm-start impulse is pending and the rebuild cha
 physics, only the order in which pymunk will visit future contact pairs (trajectories with
 and without rebasing have been bit-identical in every run tried, the tests included). Memory
 is then ``32 N rebase_after`` bytes and a copy replays at most ``rebase_after`` steps (about
-20 us each), unless one contact lasts longer.
+20 us each), unless one contact lasts longer. By default ``rebase_after`` is 1024 steps, or one
+step per obstacle box on maps with more boxes: moving ~3 us worth of shapes per box into the
+new space then costs at most ~3 us per step, where a rebuild every 1024 steps on a 9,000-box
+map cost 30 us per step; a copy, which spends ~10 us per box building its own shapes, then
+replays at most about three times as long as it builds.
 """
 
 from __future__ import annotations
@@ -128,6 +135,7 @@ class World:
         substeps: Physics substeps per control period.
         rebase_after: Logged steps after which the World restarts its replay log at the next
             quiet moment (see the module docstring): bounds memory and the cost of a copy.
+            ``None``: 1024, or the number of obstacle boxes where that is larger.
     """
 
     def __init__(
@@ -137,21 +145,25 @@ class World:
         robot_radius: float,
         dt: float,
         substeps: int,
-        rebase_after: int = 1024,
+        rebase_after: int | None = None,
     ) -> None:
         self.dt = float(dt)
         self.substeps = int(substeps)
         self.robot_radius = float(robot_radius)
-        if int(rebase_after) < 1:
+        if rebase_after is not None and int(rebase_after) < 1:
             raise ValueError(f"rebase_after must be at least 1, got {rebase_after!r}")
-        self.rebase_after = int(rebase_after)
         self.grid = grid
         poses = np.array(poses, dtype=float)
         if poses.ndim != 2 or poses.shape[1] != 3:
             raise ValueError(f"poses must have shape (N, 3), got {poses.shape}")
         self.num_robots = len(poses)
-        self._boxes = self._obstacle_boxes(grid)
+        self._boxes = grid.derived("world.obstacle_boxes", lambda: self._obstacle_boxes(grid))
         self.num_obstacle_shapes = len(self._boxes)
+        self.rebase_after = (
+            max(1024, self.num_obstacle_shapes) if rebase_after is None else int(rebase_after)
+        )
+        self._static, self._static_shapes = self._obstacle_shapes(self._boxes)
+        self.space: pymunk.Space | None = None
         capacity = min(64, self.rebase_after)
         self._log_commands = np.zeros((capacity, self.num_robots, 3))
         self._log_headings = np.zeros((capacity, self.num_robots))
@@ -162,21 +174,16 @@ class World:
 
         Also the checkpoint a copy starts from: the log of steps since is emptied.
         """
+        if self.space is not None:  # a shape belongs to one space at a time
+            self.space.remove(self._static, *self._static_shapes)
         self.space = pymunk.Space()
         # Push-out speed: most of a penetration is removed within one substep, so a robot
         # pressing on a wall at full speed sinks in by only a few percent of its radius.
         self.space.collision_bias = 0.2 ** (1.0 / (self.dt / self.substeps))
         self.space.collision_slop = 1e-3 * self.robot_radius
         self.space.iterations = 10
-        static = self.space.static_body
-        shapes = []
-        for corners in self._boxes:
-            box = pymunk.Poly(static, corners)
-            box.friction = 0.0
-            box.elasticity = 0.0
-            box.collision_type = _OBSTACLE_COLLISION_TYPE
-            shapes.append(box)
-        self.space.add(*shapes)
+        # Boxes first, as they always were: shape ids follow the order shapes are added.
+        self.space.add(self._static, *self._static_shapes)
         self.bodies: list[pymunk.Body] = []
         for index, ((x, y, theta), (vx, vy, w)) in enumerate(zip(poses, velocities, strict=True)):
             body = pymunk.Body(1.0, float("inf"))
@@ -225,7 +232,21 @@ class World:
         self._logged = 0
 
     @staticmethod
-    def _obstacle_boxes(grid: GridMap) -> list[list[tuple[float, float]]]:
+    def _obstacle_shapes(boxes) -> tuple[pymunk.Body, list[pymunk.Poly]]:
+        """A static body and one frictionless, inelastic box shape per corner list on it.
+
+        The body stands where a space's own static body does (at the origin, unrotated), so
+        contacts are computed exactly as with that one. Friction and elasticity are pymunk's
+        defaults, 0, and left unset: two fewer calls per box.
+        """
+        body = pymunk.Body(body_type=pymunk.Body.STATIC)
+        shapes = [pymunk.Poly(body, corners) for corners in boxes]
+        for shape in shapes:
+            shape.collision_type = _OBSTACLE_COLLISION_TYPE
+        return body, shapes
+
+    @staticmethod
+    def _obstacle_boxes(grid: GridMap) -> tuple[tuple[tuple[float, float], ...], ...]:
         """The corners of one box per merged rectangle of occupied cells."""
         res = grid.resolution
         ox, oy = grid.origin
@@ -233,8 +254,8 @@ class World:
         for row0, col0, row1, col1 in merge_cells(grid.occupancy):
             x0, x1 = ox + col0 * res, ox + col1 * res
             y0, y1 = oy + row0 * res, oy + row1 * res
-            boxes.append([(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
-        return boxes
+            boxes.append(((x0, y0), (x1, y0), (x1, y1), (x0, y1)))
+        return tuple(boxes)
 
     def _batch_rows(self) -> np.ndarray:
         """Where each robot's record sits in pymunk's batch iteration order."""
@@ -349,9 +370,12 @@ class World:
         memo[id(self)] = clone
         for name in ("dt", "substeps", "robot_radius", "rebase_after", "num_robots"):
             setattr(clone, name, getattr(self, name))
-        # Immutable: the map (a frozen GridMap) and the box corners built from it are shared.
+        # Immutable: the map (a frozen GridMap) and the box corners built from it are shared;
+        # the pymunk shapes are not (a shape belongs to one space).
         clone.grid, clone._boxes = self.grid, self._boxes
         clone.num_obstacle_shapes = self.num_obstacle_shapes
+        clone._static, clone._static_shapes = self._obstacle_shapes(self._boxes)
+        clone.space = None
         clone._log_commands = np.zeros_like(self._log_commands)
         clone._log_headings = np.zeros_like(self._log_headings)
         clone._build(*self._checkpoint)

@@ -159,3 +159,24 @@ def test_a_world_moved_outside_step_refuses_to_be_copied():
 def test_rebase_after_must_be_positive():
     with pytest.raises(ValueError, match="rebase_after"):
         _busy_world(rebase_after=0)
+
+
+def test_a_rebuild_moves_the_same_box_shapes_into_the_new_space():
+    world = _busy_world(rebase_after=1)
+    boxes = {id(s) for s in world.space.shapes if s.collision_type == 2}
+    assert len(boxes) == world.num_obstacle_shapes
+    space = world.space
+    commands = _commands(300, seed=3, press=False)
+    for command in commands:
+        world.step(command, world.poses[:, 2])
+        if world.space is not space:
+            break
+    assert world.space is not space  # rebuilt at a quiet moment
+    moved = [s for s in world.space.shapes if s.collision_type == 2]
+    assert {id(s) for s in moved} == boxes and len(moved) == world.num_obstacle_shapes
+    assert not [s for s in space.shapes if s.collision_type == 2]  # the old space let go
+
+
+def test_rebase_after_defaults_to_1024_steps_on_small_maps():
+    assert _busy_world(rebase_after=None).rebase_after == 1024
+    assert _busy_world(rebase_after=7).rebase_after == 7
