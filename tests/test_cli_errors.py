@@ -9,7 +9,6 @@ that fail for root too (a file where a folder must be, a folder where a file mus
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
 import os
 import signal
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import file_tree as _hashes
 
 from vform_cli import plan_cmd, run_cmd
 from vform_cli.main import build_parser, main
@@ -262,20 +262,6 @@ def test_messages_with_line_breaks_stay_on_one_line(tmp_path, capsys, monkeypatc
     monkeypatch.setattr(run_cmd, "make_policy", multi)
     err = _one_line(capsys, main(["run", *SHORT, "--out", str(tmp_path / "r")]))
     assert err == "vform run: error: first line; second line"
-
-
-def _hashes(root: Path) -> dict[str, str]:
-    """Every file and link under ``root`` (hidden ones too) -> its sha256 or link target."""
-    out = {}
-    for path in sorted(root.rglob("*")):
-        key = str(path.relative_to(root))
-        if path.is_symlink():
-            out[key] = "link:" + os.readlink(path)
-        elif path.is_file():
-            out[key] = hashlib.sha256(path.read_bytes()).hexdigest()
-        else:
-            out[key] = "dir"
-    return out
 
 
 PLAN = ["plan", "--scenario", "open", "--out"]

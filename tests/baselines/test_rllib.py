@@ -5,9 +5,7 @@ and what in an output folder a training may replace (with a stand-in Algorithm: 
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
-import os
 import re
 import subprocess
 import sys
@@ -20,6 +18,7 @@ import torch
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 from ray.rllib.core.columns import Columns
 from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_MODULE_STEPS_SAMPLED_LIFETIME
+from support import file_tree as _tree
 
 import vform_env
 from baselines import rllib as rllib_module
@@ -259,20 +258,6 @@ def test_vform_run_with_the_dmpc_never_imports_ray(tmp_path):
 
 
 # --- What in the output folder an RLlib training may replace ------------------------------
-
-
-def _tree(root: Path) -> dict[str, str]:
-    """Every file and link under ``root`` (hidden ones too) -> its sha256 or link target."""
-    out = {}
-    for path in sorted(root.rglob("*")):
-        key = str(path.relative_to(root))
-        if path.is_symlink():
-            out[key] = "link:" + os.readlink(path)
-        elif path.is_file():
-            out[key] = hashlib.sha256(path.read_bytes()).hexdigest()
-        else:
-            out[key] = "dir"
-    return out
 
 
 def _finished_training(folder: Path) -> Path:

@@ -7,7 +7,6 @@ if the new one fails."""
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
 import os
 import shutil
@@ -15,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from support import file_tree as _tree
 
 from baselines import train as train_module
 from baselines.hyperparameters import check_hyperparameters
@@ -223,20 +223,6 @@ def test_the_trained_policy_kinds_are_the_algorithms_vform_train_knows():
 
 
 # --- What in the output folder vform train may replace ------------------------------------
-
-
-def _tree(root: Path) -> dict[str, str]:
-    """Every file and link under ``root`` (hidden ones too) -> its sha256 or link target."""
-    out = {}
-    for path in sorted(root.rglob("*")):
-        key = str(path.relative_to(root))
-        if path.is_symlink():
-            out[key] = "link:" + os.readlink(path)
-        elif path.is_file():
-            out[key] = hashlib.sha256(path.read_bytes()).hexdigest()
-        else:
-            out[key] = "dir"
-    return out
 
 
 @pytest.fixture(scope="module")

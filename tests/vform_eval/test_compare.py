@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
-import os
 from pathlib import Path
 
 import pytest
 from stable_baselines3 import PPO
+from support import file_tree as _tree
 
 import vform_env
 from baselines.sb3 import AgentVecEnv
@@ -188,20 +187,6 @@ def test_compare_through_the_vform_command(tmp_path, capsys):
         == 2
     )
     assert "unknown" in capsys.readouterr().err
-
-
-def _tree(root: Path) -> dict[str, str]:
-    """Every file and link under ``root`` (hidden ones too) -> its sha256 or link target."""
-    out = {}
-    for path in sorted(root.rglob("*")):
-        key = str(path.relative_to(root))
-        if path.is_symlink():
-            out[key] = "link:" + os.readlink(path)
-        elif path.is_file():
-            out[key] = hashlib.sha256(path.read_bytes()).hexdigest()
-        else:
-            out[key] = "dir"
-    return out
 
 
 @pytest.fixture()

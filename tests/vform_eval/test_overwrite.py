@@ -11,7 +11,6 @@ byte-identical.
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
 import os
 import re
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import file_tree as _tree
 
 import vform_env
 from baselines.classic import PotentialFieldPolicy
@@ -40,22 +40,6 @@ from vform_eval.safe_output import (
 )
 from vform_io import paths
 from vform_io.paths import STAGING_MARKER
-
-
-def _tree(root: Path) -> dict[str, str]:
-    """Every file and link under ``root`` (hidden ones too) -> its sha256 or link target."""
-    out = {}
-    for dirpath, dirnames, filenames in os.walk(root):
-        for name in dirnames + filenames:
-            path = Path(dirpath) / name
-            key = str(path.relative_to(root))
-            if path.is_symlink():
-                out[key] = "link:" + os.readlink(path)
-            elif path.is_file():
-                out[key] = hashlib.sha256(path.read_bytes()).hexdigest()
-            else:
-                out[key] = "dir"
-    return out
 
 
 def _user_files(folder: Path) -> Path:
