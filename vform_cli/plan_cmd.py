@@ -9,7 +9,6 @@ over ``--out`` when complete (:func:`vform_io.paths.write_file_atomically`).
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from vform_cli.errors import UsageError
@@ -17,6 +16,7 @@ from vform_env import scenarios
 from vform_eval.plots import plot_plan
 from vform_io.paths import (
     check_name_lengths,
+    check_output_file,
     check_path_text,
     check_writable_folder,
     write_file_atomically,
@@ -42,15 +42,9 @@ def check_out(out: Path, overwrite: bool) -> Path:
     check_path_text(out, shown)
     if out.suffix.lower() != ".png":
         raise UsageError(f"--out {shown}: give a file name ending in .png (vform plan writes PNG)")
-    if out.is_symlink():
-        raise UsageError(f"refusing to write {shown}: it is a symbolic link")
-    if out.is_dir():
+    if out.is_dir() and not out.is_symlink():
         raise UsageError(f"{shown} is a folder; --out is the PNG file to write")
-    if os.path.lexists(out):
-        if not out.is_file():
-            raise UsageError(f"refusing to write {shown}: it is not a regular file")
-        if not overwrite:
-            raise FileExistsError(f"{shown} already exists (pass --overwrite to replace it)")
+    check_output_file(out, overwrite)
     check_writable_folder(out.parent)
     check_name_lengths(out, shown, suffix=out.suffix)
     return out

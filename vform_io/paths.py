@@ -39,6 +39,7 @@ __all__ = [
     "OutputFolderError",
     "check_creatable_in",
     "check_name_lengths",
+    "check_output_file",
     "check_path_text",
     "check_writable_folder",
     "drop_marker",
@@ -321,7 +322,7 @@ def write_file_atomically(
         OutputFolderError: ``path`` is a symbolic link or not a regular file.
     """
     path = Path(path)
-    _refuse_target(path, overwrite)
+    check_output_file(path, overwrite)
     token = secrets.token_hex(_TOKEN_HEX)
     temporary = path.with_name(hidden_name(path.name, "partial", token) + path.suffix)
     # The mode a plain open() would give (0o666 less the umask), not mkstemp's 0o600.
@@ -334,7 +335,7 @@ def write_file_atomically(
             os.fsync(handle)
         finally:
             os.close(handle)
-        _refuse_target(path, overwrite)
+        check_output_file(path, overwrite)
         if overwrite:
             os.replace(temporary, path)
         else:
@@ -346,7 +347,9 @@ def write_file_atomically(
     return path
 
 
-def _refuse_target(path: Path, overwrite: bool) -> None:
+def check_output_file(path: Path, overwrite: bool) -> None:
+    """Refuses to write the file ``path`` if it is a symbolic link, not a regular file, or
+    exists and ``overwrite`` is False."""
     if path.is_symlink():
         raise OutputFolderError(f"refusing to write {path}: it is a symbolic link")
     if os.path.lexists(path):
@@ -366,7 +369,7 @@ def _link_without_clobbering(temporary: Path, path: Path) -> None:
     except OSError as exc:
         if exc.errno not in _NO_HARD_LINKS:
             raise
-        _refuse_target(path, overwrite=False)
+        check_output_file(path, overwrite=False)
         os.rename(temporary, path)
         return
     os.unlink(temporary)
