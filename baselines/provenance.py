@@ -57,6 +57,7 @@ UNCOMPARED_OPTIONS = frozenset(
         "max_obstacles",
         "reference_horizon",
         "sensing_radius",
+        "max_moving",
     }
 )
 
@@ -96,6 +97,8 @@ def env_options(env) -> dict[str, Any] | None:
         leader_index=int(spec.leader),
         noise=bool(base.noise),
         max_steps=int(base.max_steps),
+        # One string, as --set takes it: a JSON list would read as "varied over a suite".
+        failures=",".join(config.failures),
     )
     return options
 

@@ -43,7 +43,7 @@ import os
 import platform
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium
@@ -477,7 +477,7 @@ def _summary(plan: _Plan, steps: int, iterations: int, wall: float, command: str
         "source": plan.source,
         "scenario": plan.name if plan.source == "scenario" else None,
         "suite": plan.name if plan.source == "suite" else None,
-        "tasks": [asdict(task) for task in plan.tasks],
+        "tasks": [task.as_dict() for task in plan.tasks],
         "timesteps": plan.timesteps,
         "num_timesteps": int(steps),
         "iterations": int(iterations),

@@ -44,7 +44,7 @@ import importlib.util
 import platform
 import re
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -420,7 +420,7 @@ def _summary(
         "source": plan.source,
         "scenario": plan.name if plan.source == "scenario" else None,
         "suite": plan.name if plan.source == "suite" else None,
-        "tasks": [asdict(task) for task in plan.tasks],
+        "tasks": [task.as_dict() for task in plan.tasks],
         "timesteps": int(plan.timesteps),
         "num_timesteps": int(model.num_timesteps),
         "resumed_from": str(resume) if resume is not None else None,

@@ -117,7 +117,8 @@ class EnvFactory:
         for task in self.tasks:
             caps = [m for m in (task.max_steps, self.max_steps) if m is not None]
             overrides = {**self.overrides, "max_steps": min(caps) if caps else None}
-            envs.append(vform_env.parallel_env(suites.build(task), **overrides))
+            options = suites.env_options(task, overrides)  # the entry's own, e.g. its channel
+            envs.append(vform_env.parallel_env(suites.build(task), **options))
         return envs[0] if len(envs) == 1 else TaskCycle(envs, self.start)
 
 

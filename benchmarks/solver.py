@@ -134,7 +134,20 @@ def converged_cost(problem: LocalProblem, warm: np.ndarray, config: DMPCConfig) 
 
 @njit
 def _evaluate_many(
-    count, V, z0, target, track, neighbours, distance, obstacles, others, params, grad, terms, hess
+    count,
+    V,
+    z0,
+    target,
+    track,
+    neighbours,
+    distance,
+    obstacles,
+    others,
+    others_radius,
+    params,
+    grad,
+    terms,
+    hess,
 ):
     total = 0.0
     for k in range(count):
@@ -148,6 +161,7 @@ def _evaluate_many(
             distance,
             obstacles,
             others,
+            others_radius,
             params,
             True,
             grad,

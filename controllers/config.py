@@ -30,6 +30,7 @@ NEIGHBOUR_MODES = ("in", "undirected")
 # Real-valued fields by the sign they need (the relations between fields are checked in
 # DMPCConfig.__post_init__).
 _NON_NEGATIVE = (
+    "moving_margin",
     "formation_weight",
     "formation_heading_weight",
     "consensus_distance_weight",
@@ -41,6 +42,7 @@ _NON_NEGATIVE = (
 )
 _POSITIVE = (
     "dt",
+    "robot_radius",
     "obstacle_radius",
     "safety_radius",
     "obstacle_filter_radius",
@@ -150,6 +152,17 @@ class DMPCConfig:
         step_tolerance: Stop when a step's inf-norm is below this [input units].
         second_layer_formation: ``"virtual_leader"`` or ``"none"``; see above.
         consensus_neighbours: ``"in"`` or ``"undirected"``; see above.
+        robot_radius: The robots' disc radius [map units]: a moving obstacle of radius
+            ``R`` enters the separation barrier as a robot ``R - robot_radius`` larger, so
+            the barrier keeps the same gap to its surface as to another robot's.
+        moving_margin: Extra gap the separation barrier keeps to a moving obstacle's surface,
+            beyond the one it keeps to another robot's: a disc neither communicates nor
+            yields, and its constant-velocity prediction is only as good as its path is
+            straight [map units], ``>= 0``.
+        silence_timeout: A follower whose virtual leader's latest message is older than this
+            stops tracking it and holds where it is (barriers kept: a safe stop) until a
+            fresh message arrives; younger messages are used propagated by their age, so
+            it holds its slot by prediction meanwhile [steps], ``>= 0``.
     """
 
     horizon: int = 5
@@ -180,9 +193,17 @@ class DMPCConfig:
     step_tolerance: float = 1e-4
     second_layer_formation: str = "virtual_leader"
     consensus_neighbours: str = "in"
+    robot_radius: float = 0.3
+    moving_margin: float = 0.5
+    silence_timeout: int = 10
 
     def __post_init__(self) -> None:
-        for name, minimum in (("horizon", 1), ("max_iterations", 1), ("max_obstacles", 0)):
+        for name, minimum in (
+            ("horizon", 1),
+            ("max_iterations", 1),
+            ("max_obstacles", 0),
+            ("silence_timeout", 0),
+        ):
             value = getattr(self, name)
             require(name, is_int(value) and value >= minimum, f"an integer >= {minimum}", value)
         # The env hands out at most 1000 reference rows (its MAX_REFERENCE_HORIZON), and each

@@ -15,10 +15,13 @@ slot composed once per problem in :attr:`controllers.problem.LocalProblem.target
   ``wrap`` = :func:`vform_model.geometry.wrap_to_pi` in both implementations;
 * consensus: ``sum_j lambda_d (||p - p_j|| - d_ref_j)^2 + lambda_theta wrap(theta - theta_j)^2``;
 * obstacle: ``sum_m barrier(||p - c_m||)`` (section 4.1.3, see :func:`barrier`);
-* separation: ``sum_r sep(||p - q_r||)`` over other robots' positions ``q_r[h]`` (predicted
-  when received, else their measured pose held), a log barrier between
-  ``separation_radius`` and ``separation_safety_radius`` (see :func:`separation_barrier`;
-  not in the paper, ``separation_weight = 0`` removes it);
+* separation: ``sum_r sep(||p - q_r|| - e_r)`` over other robots' positions ``q_r[h]``
+  (predicted when received, else their measured pose held) and moving obstacles' (predicted
+  at constant velocity), a log barrier between ``separation_radius`` and
+  ``separation_safety_radius`` (see :func:`separation_barrier`; not in the paper,
+  ``separation_weight = 0`` removes it). ``e_r`` (``others_radius``) is how much larger
+  than a robot the other one is: 0 for a robot, a disc's radius minus the robot's for a
+  moving obstacle, so the barrier keeps the same gap to a disc's surface as to a robot's;
 * effort: ``lambda_v sum_h ||v[h]||^2``;
 * terminal: ``(z[H] - z_ref)' Q_f (z[H] - z_ref)`` with ``z_ref = (T[H], theta_anchor[H])``
   and the heading component wrapped. It is kept when ``track`` is False: the paper gives
@@ -251,7 +254,7 @@ def cost_and_grad_numpy(
     if len(problem.others):
         diff = z[None, 1:, :2] - problem.others[:, 1:, :2]  # (R, H, 2)
         dist = np.linalg.norm(diff, axis=2)
-        value, slope = separation_barrier(dist, cfg)
+        value, slope = separation_barrier(dist - problem.others_radius[:, None], cfg)
         unit = np.where(dist[..., None] > _TINY, diff / np.maximum(dist, _TINY)[..., None], 0.0)
         terms["separation"] = float(np.sum(value))
         lam[1:, :2] += np.sum(slope[..., None] * unit, axis=0)
@@ -348,6 +351,7 @@ def cost_and_grad(
     neighbour_distance,
     obstacles,
     others,
+    others_radius,
     params,
     smooth,
     grad,
@@ -368,7 +372,8 @@ def cost_and_grad(
         target: ``(H+1, 3)`` formation reference ``(T[h], theta_anchor[h])``
             (:attr:`LocalProblem.target`).
         track: Whether the formation term is active.
-        neighbours, neighbour_distance, obstacles, others: As in :class:`LocalProblem`.
+        neighbours, neighbour_distance, obstacles, others, others_radius: As in
+            :class:`LocalProblem`.
         params: ``DMPCConfig.cost_parameters()``.
         smooth: Use the solver's barrier merit (see :func:`barrier`).
         grad: ``(3 H,)`` output gradient.
@@ -451,10 +456,13 @@ def cost_and_grad(
         for r in range(others.shape[0] if separate else 0):
             dx, dy = x - others[r, h, 0], y - others[r, h, 1]
             d2 = dx * dx + dy * dy
-            if d2 >= ss2:
+            extra = others_radius[r]
+            reach = p[_SEP_SAFE] + extra
+            if d2 >= (ss2 if extra == 0.0 else reach * reach):
                 continue
             dist = math.sqrt(d2)
-            value, slope, curv = _separation_scalar(dist, p)
+            # The barrier is in the gap's terms; its gradient points along dist's, the same.
+            value, slope, curv = _separation_scalar(dist - extra, p)
             terms[5] += value
             ax, ay, axx, axy, ayy = _radial(dx, dy, dist, slope, curv)
             gx, gy, wxx, wxy, wyy = gx + ax, gy + ay, wxx + axx, wxy + axy, wyy + ayy

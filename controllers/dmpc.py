@@ -9,10 +9,18 @@ Each control step the :class:`DMPCTeam` walks the layered topology from the lead
   its children's, published in the previous step and shifted by one step,
 * its local obstacle cells,
 * the robots its range sensor sees nearby (measured poses, held over the horizon; or the
-  received prediction when the robot is also a topology neighbour), for the separation term,
+  received prediction when the robot is also a topology neighbour), and the moving
+  obstacles it senses (predicted at constant velocity over the horizon), for the separation
+  term,
 
 solves it (:func:`controllers.local.solve_local`), applies the first command and publishes
 its own predicted states. Only predicted state sequences travel on the bus, never commands.
+
+The bus can be driven by the env's channel (delays and losses): then, for every link, the
+env says how old the latest message that reached the receiver is (``ages``), and the
+receiver reads exactly that message from the bus, propagated by its age (shifted that many
+steps). A follower whose virtual leader has been silent longer than ``silence_timeout``
+holds where it is instead of tracking (its barriers kept) until a fresh message arrives.
 
 A failed solve never stops the loop: the robot falls back to its previous plan shifted by
 one step (while one is left), then to a stop, and the fallback is counted.
@@ -59,43 +67,96 @@ class MessageBus:
 
     A robot may only read what a robot it receives from (``adjacency[i, j] = 1``, or the
     reverse edge in ``"undirected"`` mode) has published; reading anything else is an error,
-    so the controllers cannot cheat on the topology. Delivery is perfect: every message
-    arrives at once, none is lost.
+    so the controllers cannot cheat on the topology. Without ``age`` delivery is perfect:
+    a receiver reads the latest message. With ``age`` (the env's channel) it reads the one
+    the channel delivered: the latest published at or before ``step - age``.
 
     Args:
         formation: The topology.
         mode: ``"in"`` or ``"undirected"`` (see :meth:`Formation.neighbours`).
+        history: Messages kept per sender (at least the channel's delay + 2; older ones a
+            receiver has are in its own copy).
     """
 
-    def __init__(self, formation: Formation, mode: str = "in") -> None:
+    def __init__(self, formation: Formation, mode: str = "in", history: int = 2) -> None:
         self._allowed = [set(formation.neighbours(i, mode)) for i in range(formation.num_robots)]
-        self._latest: dict[int, tuple[int, np.ndarray]] = {}
+        self._history = max(2, int(history))
+        self._sent: dict[int, list[tuple[int, np.ndarray]]] = {}
+        self._held: dict[tuple[int, int], tuple[int, np.ndarray]] = {}
         self.messages = 0
 
     def clear(self) -> None:
-        self._latest.clear()
+        self._sent.clear()
+        self._held.clear()
         self.messages = 0
 
     def publish(self, sender: int, step: int, states: np.ndarray) -> None:
         """Publishes ``sender``'s ``(H + 1, 3)`` predicted states computed at ``step``."""
-        self._latest[sender] = (step, states)
+        sent = self._sent.setdefault(sender, [])
+        sent.append((step, states))
+        if len(sent) > self._history:
+            del sent[0]
         self.messages += 1
 
-    def receive(self, receiver: int, sender: int, step: int) -> np.ndarray | None:
-        """``sender``'s latest prediction aligned to ``step`` (``None`` before its first).
+    def receive(
+        self, receiver: int, sender: int, step: int, age: int | None = None
+    ) -> np.ndarray | None:
+        """``sender``'s prediction aligned to ``step`` (``None`` when there is none).
 
-        A prediction published ``k`` steps earlier is shifted ``k`` times (at most
-        ``len(states) - 1``: by then every row is the last one, so a sender silent for
-        thousands of steps costs no more than one silent for a horizon).
+        Without ``age``, the latest one; with it, the latest published at or before
+        ``step - age`` (``age < 0``: nothing has arrived). A prediction published ``k``
+        steps earlier is shifted ``k`` times (at most ``len(states) - 1``: by then every row
+        is the last one, so a sender silent for thousands of steps costs no more than one
+        silent for a horizon).
         """
         if sender not in self._allowed[receiver]:
             raise ValueError(f"robot {receiver} does not receive from robot {sender}")
-        if sender not in self._latest:
+        message = self.message(receiver, sender, step, age)
+        if message is None:
             return None
-        published, states = self._latest[sender]
+        published, states = message
         for _ in range(min(step - published, len(states) - 1)):
             states = shift_horizon(states)
         return states
+
+    def remapped(self, formation: Formation, mode: str, where: dict[int, int]) -> MessageBus:
+        """A bus for a re-formed team that keeps what this one carried: ``where`` maps each
+        surviving robot's index here to its index there; held copies are kept for the links
+        the new topology still has."""
+        bus = MessageBus(formation, mode, self._history)
+        for sender, sent in self._sent.items():
+            if sender in where:
+                bus._sent[where[sender]] = list(sent)
+        for (receiver, sender), held in self._held.items():
+            if receiver in where and sender in where:
+                pair = (where[receiver], where[sender])
+                if pair[1] in bus._allowed[pair[0]]:
+                    bus._held[pair] = held
+        bus.messages = self.messages
+        return bus
+
+    def message(
+        self, receiver: int, sender: int, step: int, age: int | None = None
+    ) -> tuple[int, np.ndarray] | None:
+        """``(published step, states)`` of the message ``receiver`` holds from ``sender``."""
+        sent = self._sent.get(sender, ())
+        if age is None:
+            return sent[-1] if sent else None
+        if age < 0:
+            return None
+        newest = step - age
+        # The latest published at or before `newest`: from the sender's recent messages, or
+        # the receiver's own copy once the sender's history has moved on.
+        held = self._held.get((receiver, sender))
+        best = held if held is not None and held[0] <= newest else None
+        for message in reversed(sent):
+            if message[0] <= newest:
+                if best is None or message[0] > best[0]:
+                    best = message
+                break
+        if best is not None:
+            self._held[(receiver, sender)] = best
+        return best
 
 
 @dataclass
@@ -115,6 +176,9 @@ class RobotController:
     solver: Solver = solve_local
     plan: np.ndarray | None = field(default=None, init=False)
     plan_age: int = field(default=0, init=False)
+    # Where it holds while its parent is silent (fixed when the silence begins, so that it
+    # does not chase its own measurement noise), None while it tracks.
+    hold_point: np.ndarray | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         f, i = self.formation, self.index
@@ -129,7 +193,7 @@ class RobotController:
         )
 
     def reset(self) -> None:
-        self.plan, self.plan_age = None, 0
+        self.plan, self.plan_age, self.hold_point = None, 0, None
 
     def problem(
         self,
@@ -138,6 +202,8 @@ class RobotController:
         neighbour_states: list[np.ndarray],
         obstacles: np.ndarray,
         others: list[np.ndarray] = (),
+        others_radius: list[float] = (),
+        hold: bool = False,
     ) -> LocalProblem:
         """This step's local problem.
 
@@ -146,19 +212,31 @@ class RobotController:
             anchor: ``(H + 1, 3)`` the reference (leader) or the parent's prediction.
             neighbour_states: ``(H + 1, 3)`` predictions of ``self.neighbours``, in order.
             obstacles: ``(m, 2)`` nearby obstacle-cell centres.
-            others: ``(H + 1, 3)`` predicted or held poses of nearby robots.
+            others: ``(H + 1, 3)`` predicted or held poses of nearby robots and moving
+                obstacles.
+            others_radius: How much larger than a robot each of ``others`` is.
+            hold: Hold still where the robot was when it began holding, instead of tracking
+                its slot (the parent is silent).
         """
         H = self.config.horizon
+        offset = self.offset
+        if not hold:
+            self.hold_point = None
+        else:
+            if self.hold_point is None:
+                self.hold_point = np.asarray(pose, dtype=float).copy()
+            anchor, offset = np.tile(self.hold_point, (H + 1, 1)), np.zeros(2)
         return LocalProblem(
             self.config,
             pose,
             anchor,
-            self.offset,
-            self.track,
+            offset,
+            self.track or hold,
             np.array(neighbour_states).reshape(len(neighbour_states), H + 1, 3),
             self.neighbour_distance,
             select_obstacles(obstacles, pose, self.config),
             np.array(others).reshape(len(others), H + 1, 3),
+            np.array(others_radius, dtype=float).reshape(len(others)),
         )
 
     def solve(self, problem: LocalProblem) -> tuple[np.ndarray, SolveResult, str]:
@@ -220,7 +298,11 @@ class DMPCTeam:
     """
 
     def __init__(
-        self, formation: Formation, config: DMPCConfig | None = None, solver: Solver = solve_local
+        self,
+        formation: Formation,
+        config: DMPCConfig | None = None,
+        solver: Solver = solve_local,
+        history: int = 2,
     ) -> None:
         self.formation = formation
         self.config = DMPCConfig() if config is None else config
@@ -241,7 +323,7 @@ class DMPCTeam:
         self.robots = [
             RobotController(i, formation, self.config, solver) for i in range(formation.num_robots)
         ]
-        self.bus = MessageBus(formation, self.config.consensus_neighbours)
+        self.bus = MessageBus(formation, self.config.consensus_neighbours, history)
         self.order = [robot for layer in formation.layers() for robot in layer]
         self.step_count = 0
 
@@ -251,12 +333,31 @@ class DMPCTeam:
         self.bus.clear()
         self.step_count = 0
 
+    def reformed(self, formation: Formation, where: dict[int, int]) -> DMPCTeam:
+        """The team of the robots that remain, flying ``formation``, without a restart.
+
+        ``where`` maps each surviving robot's index here to its index in ``formation``;
+        each keeps its plan (the next warm start), the bus keeps its messages, the step
+        count goes on.
+        """
+        team = DMPCTeam(formation, self.config, self.robots[0].solver, self.bus._history)
+        for old, new in where.items():
+            team.robots[new].plan = self.robots[old].plan
+            team.robots[new].plan_age = self.robots[old].plan_age
+            team.robots[new].hold_point = self.robots[old].hold_point
+        team.bus = self.bus.remapped(formation, self.config.consensus_neighbours, where)
+        team.step_count = self.step_count
+        return team
+
     def step(
         self,
         poses: np.ndarray,
         obstacles: list[np.ndarray],
         reference: np.ndarray,
         nearby: list[list[int]] | None = None,
+        ages: list[dict[int, int]] | None = None,
+        moving: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+        fixed: list[list[np.ndarray]] | None = None,
     ) -> StepReport:
         """One control cycle.
 
@@ -265,6 +366,12 @@ class DMPCTeam:
             obstacles: Per robot, ``(m_i, 2)`` nearby obstacle-cell centres.
             reference: ``(>= H + 1, 3)`` the leader's reference from now on.
             nearby: Per robot, the indices of the robots its sensor sees (``None``: none).
+            ages: Per robot, ``{neighbour: age}`` of the latest message the channel delivered
+                from each topology neighbour (``None``: perfect delivery).
+            moving: Per robot, the moving obstacles it senses: positions ``(q, 2)``,
+                velocities ``(q, 2)``, radii ``(q,)`` (``None``: none).
+            fixed: Per robot, ``(3,)`` poses of other robots its sensor sees that are not
+                in the team (failed ones), held over the horizon (``None``: none).
 
         Returns:
             The cycle's :class:`StepReport`.
@@ -278,23 +385,53 @@ class DMPCTeam:
         solve_time, iterations, cost = np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(n)
         status, outcome = [""] * n, [""] * n
         step = self.step_count
+        horizon_steps = np.arange(H + 1) * cfg.dt
         for i in self.order:
             robot = self.robots[i]
             pose = np.asarray(poses[i], dtype=float)
+            age = None if ages is None else ages[i]
+            hold = False
             if robot.parent < 0:
                 anchor = np.asarray(reference[: H + 1], dtype=float)
             else:
-                anchor = self.bus.receive(i, robot.parent, step)
+                parent_age = None if age is None else age.get(robot.parent, -1)
+                anchor = self.bus.receive(i, robot.parent, step, parent_age)
+                message = self.bus.message(i, robot.parent, step, parent_age)
+                silent = step if message is None else step - message[0]
+                hold = age is not None and silent > cfg.silence_timeout
             neighbour_states = []
             for j in robot.neighbours:
-                states = anchor if j == robot.parent else self.bus.receive(i, j, step)
+                states = (
+                    anchor
+                    if j == robot.parent
+                    else self.bus.receive(i, j, step, None if age is None else age.get(j, -1))
+                )
                 # Before a neighbour's first message, assume it stands still.
                 neighbour_states.append(np.tile(poses[j], (H + 1, 1)) if states is None else states)
-            others = []
+            if anchor is None:  # nothing from the parent yet: hold
+                anchor, hold = np.tile(pose, (H + 1, 1)), True
+            others, others_radius = [], []
             for j in () if nearby is None else nearby[i]:
-                states = self.bus.receive(i, j, step) if j in robot.neighbours else None
+                states = (
+                    self.bus.receive(i, j, step, None if age is None else age.get(j, -1))
+                    if j in robot.neighbours
+                    else None
+                )
                 others.append(np.tile(poses[j], (H + 1, 1)) if states is None else states)
-            problem = robot.problem(pose, anchor, neighbour_states, obstacles[i], others)
+                others_radius.append(0.0)
+            for held in () if fixed is None else fixed[i]:
+                others.append(np.tile(held, (H + 1, 1)))
+                others_radius.append(0.0)
+            if moving is not None:
+                for centre, velocity, radius in zip(*moving[i], strict=True):
+                    # Constant velocity over the horizon; the heading column is unused.
+                    predicted = np.zeros((H + 1, 3))
+                    predicted[:, :2] = centre + horizon_steps[:, None] * velocity
+                    others.append(predicted)
+                    others_radius.append(float(radius) - cfg.robot_radius + cfg.moving_margin)
+            problem = robot.problem(
+                pose, anchor, neighbour_states, obstacles[i], others, others_radius, hold
+            )
             plan, result, outcome[i] = robot.solve(problem)
             predicted = rollout(pose, plan, cfg.dt)
             self.bus.publish(i, step, predicted)

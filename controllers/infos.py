@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["PolicyInputs", "read_infos"]
+__all__ = ["PolicyInputs", "read_ages", "read_infos", "read_moving"]
 
 PolicyInputs = tuple[np.ndarray, list[np.ndarray], np.ndarray, list[list[int]]]
 _F64, _I64, _BOOL = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
@@ -250,6 +250,8 @@ def read_infos(
     index: Mapping[str, int],
     leader: int,
     horizon: int,
+    indices: Sequence[int] | None = None,
+    num_indices: int | None = None,
 ) -> PolicyInputs:
     """Everything one DMPC cycle needs from ``infos``, checked.
 
@@ -261,6 +263,9 @@ def read_infos(
         index: ``agents[i] -> i``.
         leader: Index of the leader, whose ``reference`` is read.
         horizon: The DMPC horizon ``H`` (the reference needs ``H + 1`` poses).
+        indices: Each agent's robot index in ``nearby_index`` terms (``None``: ``i``); after
+            failures the team is a subset of the env's robots.
+        num_indices: How many robot indices there are (``None``: ``len(agents)``).
 
     Returns:
         ``(poses, obstacles, reference, nearby)``: ``(N, 3)`` measured poses, per robot an
@@ -302,9 +307,82 @@ def read_infos(
     reference = _read_reference(
         agents[leader], _entry(rows[leader], agents[leader], "reference"), horizon
     )
-    n = len(agents)
+    n = len(agents) if num_indices is None else num_indices
+    own = range(len(agents)) if indices is None else indices
     nearby = [
-        _read_nearby(agent, i, row, n)
-        for i, (agent, row) in enumerate(zip(agents, rows, strict=True))
+        _read_nearby(agent, i, row, n) for i, agent, row in zip(own, agents, rows, strict=True)
     ]
     return poses, obstacles, reference, nearby
+
+
+def read_ages(rows: list, agents: Sequence[str], local: Mapping[int, int]) -> list[dict[int, int]]:
+    """Per robot, ``{neighbour: age}`` of the latest message its channel delivered from each
+    topology neighbour: ``neighbour_age`` where ``neighbour_mask``, neighbours named by
+    ``neighbour_index`` (env indices, mapped to the team's by ``local``; ``-1``: nothing
+    received yet).
+
+    Raises:
+        ValueError: Naming the agent, when the entries are missing or malformed.
+    """
+    out = []
+    for agent, row in zip(agents, rows, strict=True):
+        index = np.asarray(_entry(row, agent, "neighbour_index"))
+        age = np.asarray(_entry(row, agent, "neighbour_age"))
+        mask = _as_mask(
+            agent, "neighbour_mask", _entry(row, agent, "neighbour_mask"), len(index), "slot"
+        )
+        if index.dtype.kind not in "iu" or age.dtype.kind not in "iu" or age.shape != index.shape:
+            raise ValueError(
+                f"DMPCPolicy: infos[{agent!r}]['neighbour_index'] and ['neighbour_age'] must be "
+                f"integer arrays of one shape, got {index.dtype} {index.shape} and {age.dtype} "
+                f"{age.shape}"
+            )
+        out.append(
+            {
+                local[int(j)]: int(a)
+                for j, a, m in zip(index.tolist(), age.tolist(), mask.tolist(), strict=True)
+                if m and int(j) in local
+            }
+        )
+    return out
+
+
+def read_moving(
+    rows: list, agents: Sequence[str]
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+    """Per robot, the moving obstacles it senses: ``(positions (q, 2), velocities (q, 2),
+    radii (q,))`` where ``moving_mask``; ``None`` when no robot senses any (or the infos have
+    no ``moving_*`` entries).
+
+    Raises:
+        ValueError: Naming the agent, when a sensed entry is malformed or not finite.
+    """
+    masks = [row.get("moving_mask") for row in rows]
+    if all(m is None or not np.any(m) for m in masks):
+        return None
+    out = []
+    for agent, row, mask in zip(agents, rows, masks, strict=True):
+        if mask is None:
+            out.append((np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)))
+            continue
+        position = _as_float(agent, "moving_position", _entry(row, agent, "moving_position"))
+        flags = _as_mask(agent, "moving_mask", mask, len(position), "row of 'moving_position'")
+        velocity = _as_float(agent, "moving_velocity", _entry(row, agent, "moving_velocity"))
+        radius = _as_float(agent, "moving_radius", _entry(row, agent, "moving_radius"))
+        p = len(flags)
+        for key, value, shape in (
+            ("moving_position", position, (p, 2)),
+            ("moving_velocity", velocity, (p, 2)),
+            ("moving_radius", radius, (p,)),
+        ):
+            if value.shape != shape:
+                raise ValueError(
+                    f"DMPCPolicy: infos[{agent!r}][{key!r}] must have shape {shape}, got "
+                    f"{value.shape}"
+                )
+            if not _all_finite(value[flags]):
+                raise ValueError(f"DMPCPolicy: infos[{agent!r}][{key!r}] is not finite")
+        if np.any(radius[flags] <= 0):
+            raise ValueError(f"DMPCPolicy: infos[{agent!r}]['moving_radius'] must be > 0")
+        out.append((position[flags], velocity[flags], radius[flags]))
+    return out

@@ -81,6 +81,7 @@ def _solve_sqp(
     neighbour_distance,
     all_obstacles,
     others,
+    others_radius,
     params,
     x_out,
 ):
@@ -113,6 +114,7 @@ def _solve_sqp(
             neighbour_distance,
             obstacles,
             others,
+            others_radius,
             params,
             not done,
             grad_out,

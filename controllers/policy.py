@@ -18,9 +18,10 @@ import numpy as np
 
 from controllers.config import DMPCConfig
 from controllers.dmpc import DMPCTeam, Solver, StepReport
-from controllers.infos import read_infos
+from controllers.infos import read_ages, read_infos, read_moving
 from controllers.local import solve_local, warm_up
 from controllers.stats import PolicyStats
+from vform_model.formation import reform
 
 __all__ = ["SHARED_WITH_ENV", "DMPCPolicy", "PolicyStats"]
 
@@ -35,27 +36,46 @@ SHARED_WITH_ENV = {
     "w_max": "<=",
     "obstacle_filter_radius": "<=",
     "max_obstacles": "<=",
+    "robot_radius": "==",
 }
 
 
 class DMPCPolicy:
     """The paper's hierarchical virtual-leader DMPC, driving every robot of an env.
 
+    Besides poses, cells, nearby robots and the reference, it reads from ``infos`` what the
+    env's scenario conditions give every policy alike: the sensed moving obstacles
+    (``moving_*``, predicted at constant velocity), and, when the env's channel delays or
+    loses messages (``channel``), each link's ``neighbour_age``, which drives its message
+    bus. When agents leave the infos (robots failed) it re-forms the V of the others by the
+    env's rule (:func:`vform_model.formation.reform`, checked against the infos' ``parent``)
+    and goes on without a restart.
+
     Args:
         agents: Agent names, robot ``i`` first to last.
         team: The :class:`DMPCTeam` to run.
+        channel: Whether the env's channel can delay or lose messages (then ages are read).
     """
 
-    def __init__(self, agents: list[str], team: DMPCTeam) -> None:
+    def __init__(self, agents: list[str], team: DMPCTeam, channel: bool = False) -> None:
         if len(agents) != team.formation.num_robots:
             raise ValueError(f"{len(agents)} agents for a team of {team.formation.num_robots}")
         if len(set(agents)) != len(agents):
             raise ValueError(f"agent names must be distinct, got {list(agents)}")
         self.agents = list(agents)
         self.index = {agent: i for i, agent in enumerate(self.agents)}
-        self.team = team
+        self.channel = bool(channel)
+        self._full_team = self.team = team
+        self._use(team, list(range(len(self.agents))))
         self.stats = PolicyStats()
         self.last_report: StepReport | None = None
+
+    def _use(self, team: DMPCTeam, members: list[int]) -> None:
+        """Drives ``team``, whose robot ``k`` is robot ``members[k]`` of the env."""
+        self.team, self.members = team, members
+        self.active = [self.agents[i] for i in members]
+        self._local = {i: k for k, i in enumerate(members)}
+        self._local_index = {a: k for k, a in enumerate(self.active)}
 
     @classmethod
     def from_env(
@@ -68,7 +88,8 @@ class DMPCPolicy:
         """A policy for ``env`` (a :class:`vform_env.VFormationEnv`, or a wrapper of one).
 
         Checks that the controller's model matches the env (control period, input bounds,
-        reference horizon) and compiles the solver's kernels unless ``warm`` is False.
+        robot radius, reference horizon) and compiles the solver's kernels unless ``warm``
+        is False. The bus keeps as many messages as the env's channel delay needs.
         """
         base = getattr(env, "unwrapped", env)
         cfg = DMPCConfig() if config is None else config
@@ -88,13 +109,42 @@ class DMPCPolicy:
             )
         if warm:
             warm_up(cfg)
-        return cls(list(base.possible_agents), DMPCTeam(base.formation, cfg, solver))
+        channel = env_cfg.comm_delay > 0 or env_cfg.comm_loss > 0
+        team = DMPCTeam(base.formation, cfg, solver, history=env_cfg.comm_delay + 2)
+        return cls(list(base.possible_agents), team, channel)
 
     def reset(self) -> None:
         """Forgets plans, messages and statistics: call at every episode start."""
+        self._use(self._full_team, list(range(len(self.agents))))
         self.team.reset()
         self.stats = PolicyStats()
         self.last_report = None
+
+    def _reform(self, infos: dict) -> None:
+        """Re-forms the team of the agents still in ``infos`` (the others failed)."""
+        unknown = [a for a in infos if a not in self.index]
+        if unknown:
+            raise ValueError(
+                f"DMPCPolicy: infos name agent(s) {unknown} this policy does not drive"
+            )
+        alive = [self.index[a] for a in self.active if a in infos]
+        if len(alive) < 2:
+            raise ValueError(f"DMPCPolicy: infos hold {len(alive)} of the team's agents")
+        formation, members = reform(self._full_team.formation.spec, alive)
+        members = [int(i) for i in members]
+        for k, i in enumerate(members):
+            parent = formation.parent[k]
+            expected = -1 if parent < 0 else members[parent]
+            given = infos[self.agents[i]].get("parent", expected)
+            if int(given) != expected:
+                missing = [a for a in self.active if a not in infos]
+                raise ValueError(
+                    f"DMPCPolicy: infos lack agent(s) {missing}, but they are not robots that "
+                    f"failed: infos[{self.agents[i]!r}]['parent'] is {int(given)}, where the V "
+                    f"the others re-form (vform_model.formation.reform) gives {expected}"
+                )
+        where = {self._local[i]: k for k, i in enumerate(members)}
+        self._use(self.team.reformed(formation, where), members)
 
     def act(self, observations: dict, infos: dict) -> dict[str, np.ndarray]:
         """Commands for every agent, from their ``infos`` (``observations`` are not read).
@@ -105,10 +155,38 @@ class DMPCPolicy:
                 nearby robot indices or their mask, or a reference that are malformed or not
                 finite (nothing is solved).
         """
+        shrunk = isinstance(infos, dict) and 2 <= len(infos) < len(self.active)
+        if shrunk and all(a in self._local_index for a in infos):
+            self._reform(infos)
+        team, members = self.team, self.members
         poses, obstacles, reference, nearby = read_infos(
-            infos, self.agents, self.index, self.team.formation.leader, self.team.config.horizon
+            infos,
+            self.active,
+            self._local_index,
+            team.formation.leader,
+            team.config.horizon,
+            indices=members,
+            num_indices=len(self.agents),
         )
-        report = self.team.step(poses, obstacles, reference, nearby)
+        rows = [infos[a] for a in self.active]
+        fixed = None
+        if len(members) < len(self.agents):
+            nearby, fixed = self._split_nearby(rows, nearby)
+        ages = read_ages(rows, self.active, self._local) if self.channel else None
+        moving = read_moving(rows, self.active)
+        report = team.step(poses, obstacles, reference, nearby, ages, moving, fixed)
         self.last_report = report
         self.stats.record(report)
-        return {a: report.commands[i].astype(np.float32) for i, a in enumerate(self.agents)}
+        return {a: report.commands[k].astype(np.float32) for k, a in enumerate(self.active)}
+
+    def _split_nearby(self, rows: list, nearby: list[list[int]]):
+        """Nearby robots in the team's indices, and the poses of those out of it (failed)."""
+        local, inside, fixed = self._local, [], []
+        for row, seen in zip(rows, nearby, strict=True):
+            inside.append([local[j] for j in seen if j in local])
+            index = np.asarray(row["nearby_index"])
+            poses = np.asarray(row.get("nearby_poses", np.zeros((len(index), 3))), dtype=float)
+            fixed.append(
+                [poses[s] for s in range(len(index)) if index[s] in seen and index[s] not in local]
+            )
+        return inside, fixed

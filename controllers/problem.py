@@ -34,8 +34,10 @@ class LocalProblem:
         neighbours: ``(K, H+1, 3)`` predicted states of the consensus neighbours (K >= 0).
         neighbour_distance: ``(K,)`` desired distances ``d_ref,ij`` [map units].
         obstacles: ``(M, 2)`` centres of the nearest obstacle cells, ``M <= max_obstacles``.
-        others: ``(R, H+1, 3)`` positions of other nearby robots over the horizon, for the
-            separation term (R >= 0).
+        others: ``(R, H+1, 3)`` positions of other nearby robots (and moving obstacles) over
+            the horizon, for the separation term (R >= 0).
+        others_radius: ``(R,)`` how much larger than a robot each of ``others`` is [map
+            units]: 0 for a robot (the default), a moving disc's radius minus the robot's.
     """
 
     config: DMPCConfig
@@ -47,6 +49,7 @@ class LocalProblem:
     neighbour_distance: np.ndarray | None = None
     obstacles: np.ndarray | None = None
     others: np.ndarray | None = None
+    others_radius: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         H = self.config.horizon
@@ -56,6 +59,7 @@ class LocalProblem:
             "neighbour_distance": np.zeros(0),
             "obstacles": np.zeros((0, 2)),
             "others": np.zeros((0, H + 1, 3)),
+            "others_radius": None,
         }
         names = (
             "z0",
@@ -65,9 +69,12 @@ class LocalProblem:
             "neighbour_distance",
             "obstacles",
             "others",
+            "others_radius",
         )
         for name in names:
             value = getattr(self, name)
+            if name == "others_radius" and value is None:
+                value = np.zeros(len(self.others))
             value = defaults[name] if value is None else value
             arr = np.ascontiguousarray(value, dtype=np.float64)
             # One reduction: NaN and inf survive a sum (inf - inf is NaN); the exact test only
@@ -84,6 +91,7 @@ class LocalProblem:
             "neighbour_distance": (K,),
             "obstacles": (self.obstacles.shape[0] if self.obstacles.ndim else -1, 2),
             "others": (self.others.shape[0] if self.others.ndim == 3 else -1, H + 1, 3),
+            "others_radius": (self.others.shape[0] if self.others.ndim == 3 else -1,),
         }
         for name, shape in expected.items():
             if getattr(self, name).shape != shape:
@@ -116,6 +124,7 @@ class LocalProblem:
             self.neighbour_distance,
             self.obstacles,
             self.others,
+            self.others_radius,
             self.config._packed_parameters,
         )
 

@@ -12,13 +12,21 @@ import sys
 import warnings
 from collections.abc import Sequence
 
-from vform_cli import compare_cmd, plan_cmd, report_cmd, run_cmd, scenarios_cmd, train_cmd
+from vform_cli import (
+    compare_cmd,
+    plan_cmd,
+    report_cmd,
+    run_cmd,
+    scenarios_cmd,
+    sweep_cmd,
+    train_cmd,
+)
 from vform_cli.errors import UsageError, one_line
 from vform_env.suites import ScenarioChangedError
 
 __all__ = ["build_parser", "main"]
 
-_SUBCOMMANDS = (run_cmd, report_cmd, plan_cmd, scenarios_cmd, train_cmd, compare_cmd)
+_SUBCOMMANDS = (run_cmd, report_cmd, plan_cmd, scenarios_cmd, train_cmd, compare_cmd, sweep_cmd)
 
 
 class _Parser(argparse.ArgumentParser):

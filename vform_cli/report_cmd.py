@@ -1,4 +1,6 @@
-"""``vform report RUN_DIR``: recompute metrics.json, the tables and figures from run.npz."""
+"""``vform report RUN_DIR``: recompute metrics.json, the tables and figures from run.npz
+(moving obstacles' centres and robot failures included; an older run.npz without them loads
+as a run with neither)."""
 
 from __future__ import annotations
 
@@ -18,13 +20,15 @@ def add_parser(commands) -> None:
 
 def run(args: argparse.Namespace) -> int:
     metrics = write_report(args.run_dir, figures=not args.no_figures)
-    print(
-        json.dumps(
-            {
-                "run_dir": str(args.run_dir),
-                "goal_reached": metrics["goal_reached"],
-                "collisions": metrics["collisions"],
-            }
-        )
-    )
+    summary = {
+        "run_dir": str(args.run_dir),
+        "goal_reached": metrics["goal_reached"],
+        "collisions": metrics["collisions"],
+        "min_clearance": metrics["min_clearance"],
+    }
+    if metrics["moving_obstacles"]:
+        summary["min_moving_clearance"] = metrics["min_moving_clearance"]
+    if metrics["failures"]:
+        summary["failures"] = [f["agent"] for f in metrics["failures"]]
+    print(json.dumps(summary))
     return 0

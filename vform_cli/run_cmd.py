@@ -3,6 +3,7 @@
 vform run --scenario paper --policy dmpc --out runs/paper
 vform run --scenario paper --dmpc separation_weight=0 --out runs/paper_literal
 vform run --map my_map.png --start 5,5 --goal 90,40 --policy dmpc --out runs/mine
+vform run --scenario paper --moving people.yaml --set failures=robot_1@40:stop --out runs/busy
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import vform_env
 from vform_cli.args import add_dmpc, add_env_overrides, add_solver, dmpc_options, unique_pairs
 from vform_cli.errors import UsageError
 from vform_env import scenarios
+from vform_env.moving import load_moving
 from vform_eval.policies import POLICY_NAMES, PolicySpec, make_policy
 from vform_eval.rollout import record_episode
 from vform_eval.run_folder import save_run
@@ -58,6 +60,14 @@ def add_parser(commands) -> None:
     )
     parser.add_argument("--start", type=_point, default=None, help="leader start X,Y (--map)")
     parser.add_argument("--goal", type=_point, default=None, help="leader goal X,Y (--map)")
+    parser.add_argument(
+        "--moving",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="add the moving obstacles of a YAML/JSON file (moving_obstacles: [{radius, speed, "
+        "waypoints, mode, start_delay}]) to the scenario",
+    )
     add_env_overrides(
         parser,
         "any other env option (vform_env.EnvConfig field), e.g. the ones a model was trained with",
@@ -91,6 +101,11 @@ def env_overrides(args: argparse.Namespace) -> dict:
     return overrides
 
 
+def _json_value(value):
+    """A ``--set`` value as ``meta.json`` holds it (a tuple as a list)."""
+    return [_json_value(v) for v in value] if isinstance(value, tuple | list) else value
+
+
 def formation_spec(overrides: dict) -> FormationSpec:
     """The V the env will fly: the scenario is built for it (``open`` sizes its map to it),
     so ``--robots 30`` and ``--set num_robots=30`` are one and the same."""
@@ -99,7 +114,12 @@ def formation_spec(overrides: dict) -> FormationSpec:
 
 
 def build_env(args: argparse.Namespace):
+    """The env of ``args``: the scenario (``--scenario`` or ``--map``) with ``--moving``'s
+    obstacles added, under the env options given; a bad option or file fails here, before
+    any episode."""
     overrides = env_overrides(args)
+    # The file first: a malformed one is reported before a scenario is planned.
+    moving = load_moving(args.moving) if args.moving is not None else ()
     formation = formation_spec(overrides)
     if args.map is not None:
         if args.scenario is not None:
@@ -113,6 +133,8 @@ def build_env(args: argparse.Namespace):
         if args.start is not None or args.goal is not None:
             raise UsageError("--start/--goal go with --map")
         scenario = scenarios.get_scenario(args.scenario or "paper", args.seed, formation)
+    if moving:
+        scenario = scenario.with_moving(moving)
     return vform_env.parallel_env(scenario, **overrides)
 
 
@@ -142,6 +164,13 @@ def run(args: argparse.Namespace) -> int:
     if dmpc:
         # Only the fields given, and only then: a default run's meta.json stays as it was.
         record.meta["dmpc"] = dmpc
+    # What the command line gave (record_episode's env_options is what the env ran under,
+    # the moving_obstacles it flew among); likewise only when given.
+    given = env_overrides(args)
+    if given:
+        record.meta["env_overrides"] = {k: _json_value(v) for k, v in given.items()}
+    if args.moving is not None:
+        record.meta["moving_file"] = str(args.moving)
     metrics = save_run(record, args.out, video=args.video, overwrite=args.overwrite)
     summary = {
         "out": str(args.out),
@@ -151,6 +180,12 @@ def run(args: argparse.Namespace) -> int:
         "min_clearance": metrics["min_clearance"],
         "avg_pos_error": {k: round(v["pos_error"]["avg"], 4) for k, v in metrics["robots"].items()},
     }
+    if metrics["moving_obstacles"]:
+        summary["min_moving_clearance"] = metrics["min_moving_clearance"]
+    if metrics["failures"]:
+        summary["failures"] = [
+            f"{f['agent']}@{f['time_s']:g}:{f['mode']}" for f in metrics["failures"]
+        ]
     if "solver" in metrics:
         summary["mean_solve_s"] = metrics["solver"]["mean_solve_s"]
     print(json.dumps(summary))

@@ -12,16 +12,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from vform_model.formation import MAX_ROBOTS
-from vform_model.validation import check_keys, is_int, is_real, require
+from vform_model.validation import check_keys, is_int, is_real, require, shown
 
 __all__ = [
+    "FAILURE_MODES",
+    "MAX_COMM_DELAY",
     "MAX_DT",
+    "MAX_MOVING_SLOTS",
     "MAX_NEARBY",
     "MAX_OBSTACLE_SLOTS",
     "MAX_PHYSICS_SUBSTEPS",
@@ -30,6 +34,8 @@ __all__ = [
     "MAX_STEPS",
     "MIN_DT",
     "EnvConfig",
+    "failure_strings",
+    "parse_failure",
     "with_max_cycles",
 ]
 
@@ -48,6 +54,61 @@ MAX_REFERENCE_HORIZON = 1000
 MAX_OBSTACLE_SLOTS = 10_000
 # Nearby slots are (robots, slots, 3) per step; no robot can see more than the others.
 MAX_NEARBY = MAX_ROBOTS - 1
+# Moving-obstacle slots are (robots, slots, 5) per step.
+MAX_MOVING_SLOTS = 1000
+# The channel keeps every message in flight: (delay + 1, robots, 3) per robot's sends.
+MAX_COMM_DELAY = 1000
+_FAILURE = re.compile(r"^(robot_\d+)@([^:]+):(\w+)$")
+FAILURE_MODES = ("stop", "remove")
+
+
+def failure_strings(value: Any) -> tuple[str, ...]:
+    """``failures`` as a tuple of ``"robot_I@T:MODE"`` strings, each checked for its form.
+
+    Accepts a tuple or list of strings, or one string of them separated by commas.
+
+    Raises:
+        ValueError: Naming the entry at fault.
+    """
+    if isinstance(value, str):
+        value = [part for part in value.split(",") if part.strip()]
+    if not isinstance(value, list | tuple):
+        raise ValueError(f"failures must be a list of 'robot_I@T:MODE' strings, got {shown(value)}")
+    out = []
+    for entry in value:
+        text = entry.strip() if isinstance(entry, str) else entry
+        match = _FAILURE.match(text) if isinstance(text, str) else None
+        if match is None:
+            raise ValueError(
+                f"failures entry {shown(entry)} must be 'robot_I@T:MODE', e.g. 'robot_1@40.0:stop'"
+            )
+        agent, time, mode = match.groups()
+        try:
+            seconds = float(time)
+        except ValueError:
+            seconds = math.nan
+        if not (math.isfinite(seconds) and seconds >= 0):
+            raise ValueError(
+                f"failures entry {text!r}: time must be a number >= 0 [s], got {time!r}"
+            )
+        if mode not in FAILURE_MODES:
+            raise ValueError(
+                f"failures entry {text!r}: mode must be one of {', '.join(FAILURE_MODES)}, "
+                f"got {mode!r}"
+            )
+        out.append(text)
+    agents = [entry.split("@")[0] for entry in out]
+    twice = sorted({a for a in agents if agents.count(a) > 1})
+    if twice:
+        raise ValueError(f"failures: {twice[0]} fails more than once")
+    return tuple(out)
+
+
+def parse_failure(entry: str) -> tuple[int, float, str]:
+    """``(robot index, time [s], mode)`` of a checked ``"robot_I@T:MODE"`` string."""
+    agent, rest = entry.split("@")
+    time, mode = rest.split(":")
+    return int(agent[len("robot_") :]), float(time), mode
 
 
 @dataclass(frozen=True)
@@ -125,6 +186,28 @@ class EnvConfig:
             ``nearby_*`` entries have ``K = min(max_nearby, N - 1)`` slots, padded and
             masked (a fixed shape any client can stack); the default 8 reports everyone in
             range for up to 9 robots.
+        max_moving: Moving obstacles in ``infos[agent]["moving_*"]``: the nearest
+            ``max_moving`` of those whose disc comes within ``sensing_radius`` of the robot's
+            measured position, padded and masked (``0 .. MAX_MOVING_SLOTS`` = 1000).
+        obs_moving: Moving-obstacle slots in each observation (the nearest sensed ones, at
+            most ``max_moving``); 0 (the default) keeps the observation layout of envs
+            without moving obstacles (``0 .. max_moving``).
+        obs_ages: Whether observations end (before the role) with the age of each neighbour
+            slot's latest message, ``M`` entries [steps] clipped to ``[-1, MAX_COMM_DELAY]``
+            (``-1``: nothing received yet; 0 for empty slots); False (the default) keeps the
+            layout of envs without a channel.
+        comm_delay: Control steps every message between robots takes to arrive
+            (``0 .. MAX_COMM_DELAY`` = 1000; *Communication* in :mod:`vform_env.env`) [steps].
+        comm_loss: Long-run fraction of messages lost, per directed link, in ``[0, 1]``
+            (1: nothing ever arrives after the reset) [probability].
+        comm_burst: How much longer runs of lost messages last than with independent losses,
+            ``>= 1`` (a Gilbert-Elliott channel whose mean run of consecutive losses is
+            ``comm_burst / (1 - comm_loss)``; 1: each message lost independently).
+        failures: Robot failures, each ``"robot_I@T:MODE"`` (a tuple or list of them, or one
+            string with them separated by commas): at time ``T`` [s] robot ``I`` stops
+            (``stop``: frozen where it is, an obstacle the others must avoid) or leaves the
+            world (``remove``); it terminates and the others re-form the V
+            (:func:`vform_model.formation.reform`). Checked against the V at construction.
         goal_tolerance: The leader must be this close to the goal to terminate [map units].
         slot_tolerance: Every follower must be this close to its slot to terminate [map units].
         formation: Reward weight of the formation term (squared distance to the target).
@@ -165,6 +248,13 @@ class EnvConfig:
     reference_horizon: int = 5
     sensing_radius: float = 3.0
     max_nearby: int = 8
+    max_moving: int = 4
+    obs_moving: int = 0
+    obs_ages: bool = False
+    comm_delay: int = 0
+    comm_loss: float = 0.0
+    comm_burst: float = 1.0
+    failures: tuple[str, ...] = ()
     goal_tolerance: float = 0.5
     slot_tolerance: float = 0.5
     formation: float = 1.0
@@ -190,6 +280,9 @@ class EnvConfig:
         for name in ("spacing", "half_angle_deg"):
             value = getattr(self, name)
             require(name, value is None or (is_real(value) and value > 0), "None or > 0", value)
+        require(
+            "obs_ages", isinstance(self.obs_ages, bool | np.bool_), "True or False", self.obs_ages
+        )
         noise = self.noise
         require(
             "noise",
@@ -244,12 +337,34 @@ class EnvConfig:
             "obs_obstacles": (0, MAX_OBSTACLE_SLOTS),
             "max_obstacles": (0, MAX_OBSTACLE_SLOTS),
             "max_nearby": (0, MAX_NEARBY),
+            "max_moving": (0, MAX_MOVING_SLOTS),
+            "obs_moving": (0, MAX_MOVING_SLOTS),
+            "comm_delay": (0, MAX_COMM_DELAY),
         }
         for name, (low, high) in bounded_int.items():
             value = getattr(self, name)
             require(
                 name, is_int(value) and low <= value <= high, f"an int in [{low}, {high}]", value
             )
+        require(
+            "obs_moving",
+            self.obs_moving <= self.max_moving,
+            f"<= max_moving ({self.max_moving}): observations show sensed moving obstacles",
+            self.obs_moving,
+        )
+        require(
+            "comm_loss",
+            is_real(self.comm_loss) and 0 <= self.comm_loss <= 1,
+            "a probability in [0, 1]",
+            self.comm_loss,
+        )
+        require(
+            "comm_burst",
+            is_real(self.comm_burst) and self.comm_burst >= 1,
+            "finite and >= 1 (1: independent losses)",
+            self.comm_burst,
+        )
+        object.__setattr__(self, "failures", failure_strings(self.failures))
         require("dt", MIN_DT <= self.dt <= MAX_DT, f"in [{MIN_DT}, {MAX_DT}] s", self.dt)
         require(
             "extra_time",

@@ -8,7 +8,8 @@
 | Agents             | ``robot_0 ... robot_{N-1}`` (N = 5 by default, leader ``robot_2``)      |
 | Action shape       | ``(3,)``                                                                |
 | Action values      | ``Box([-v_max, -v_max, -w_max], [v_max, v_max, w_max])``               |
-| Observation shape  | ``(9 + 4 M + 3 K + 3,)`` = ``(44,)`` by default (M = 2, K = 8)           |
+| Observation shape  | ``(9 + 4 M + 3 K + 6 P + A + 3,)`` = ``(44,)`` by default (M = 2,      |
+|                    | K = 8, P = ``obs_moving`` = 0, A = M if ``obs_ages`` else 0)            |
 | Observation values | finite, entry by entry (table below), float32                           |
 | State shape        | ``(6 N,)``: true poses then targets, finite bounds, float32              |
 
@@ -46,6 +47,14 @@ entries                     meaning                                     bound
                             ``obs_radius``, nearest first:
                             ``[dx, dy]`` body frame                     ``+-obs_radius``
                             ``mask`` (zeros and mask 0 as padding)      ``[0, 1]``
+``[.. : .. + 6P]``          the P = ``obs_moving`` nearest sensed
+                            moving obstacles (none by default):
+                            ``[dx, dy]`` centre, body frame             ``+-obs_reach``
+                            ``[vx, vy]`` velocity, body frame           ``+-obs_reach``
+                            ``radius``                                  ``[0, obs_reach]``
+                            ``mask`` (zeros and mask 0 as padding)      ``[0, 1]``
+``[.. : .. + M]``           with ``obs_ages``: each neighbour slot's    ``[-1, 1000]``
+                            message age [steps] (*Communication*)
 last 3                      role: ``is_leader``, ``branch`` (+1 left,   ``[0, 1]``, ``[-1, 1]``,
                             -1 right, 0 leader), ``layer / max_layer``  ``[0, 1]``
 ==========================  ==========================================  =====================
@@ -60,36 +69,47 @@ every observation is inside ``observation_space``.
 
 A robot's *target* is what its errors are measured against: the reference pose at the
 current time for the leader; for a follower, its parent's pose composed with the follower's
-offset in the parent's frame, with the parent's heading.
+offset in the parent's frame, with the parent's heading. In the observation, the parent's
+pose and command (``[3:9]``) and the neighbours' poses are what the robot last *received*
+(*Communication* below); the reward and the metrics use the true targets.
 
 Measurements and sensor faults
 ------------------------------
-Each robot measures its own pose once per step (and at the reset); that one ``(N, 3)``
-array (``env.measured_poses``) is all any policy learns of where the robots are: its
-observation, ``infos`` ``pose``, the obstacle cells looked up around it, and, for the other
-robots, their ``neighbour_poses`` and ``nearby_poses`` (and the nearby search itself), which
-are what each of those robots measured of itself. The DMPC reads the same infos and gets
-nothing more. A measurement is, per robot:
+Each robot measures its own pose once per step (and at the reset): true pose plus Gaussian
+noise (``noise``, ``sigma_pos``, ``sigma_theta_deg``), plus a per-robot constant bias drawn
+at the reset (``sensor_bias_pos``, ``sensor_bias_theta_deg``); with probability
+``measurement_dropout`` a measurement is missing and the last one is kept
+(``infos[agent]["measurement_age"]`` counts the steps). That ``(N, 3)`` array
+(``env.measured_poses``) is all any policy learns of where the robots are.
+:mod:`vform_env.sensors` documents the model and the order of the seeded draws.
 
-* ``true pose + noise + bias``, where the noise is Gaussian, drawn afresh for every robot
-  and step when ``noise`` is on (``sigma_pos`` [map units], ``sigma_theta_deg`` [deg]:
-  Table 1's 0.01 and 0.1 by default, any value ``>= 0``, up to 100x in the fault
-  conditions), and the bias is a per-robot constant ``[bx, by, btheta]`` drawn at every
-  reset from ``N(0, sensor_bias_pos^2)`` and ``N(0, sensor_bias_theta_deg^2)`` (zero when
-  both are 0, the default; applied whether or not ``noise`` is on);
-* or, with probability ``measurement_dropout`` per robot and step after the reset (the
-  reset's measurement is always there), *missing*: the robot keeps its last measured pose
-  (so do its observation, infos and what the others get of it), and
-  ``infos[agent]["measurement_age"]`` is the number of steps since its last fresh
-  measurement (0 when fresh). The age is in the infos for every policy; the observation
-  vector's layout is unchanged.
+Moving obstacles
+----------------
+A scenario may hold discs moving along waypoint paths (``Scenario.moving_obstacles``,
+:mod:`vform_env.moving`): pymunk kinematic bodies that push robots (a new contact counts as
+a collision) and are not pushed. A robot senses those whose disc comes within
+``sensing_radius``, nearest disc first: ``max_moving`` slots in ``infos``, ``obs_moving``
+in its observation. ``env.moving_obstacle_positions`` / ``moving_obstacle_radius`` give the
+truth (for metrics).
 
-Everything is drawn from the env's one generator, seeded by ``reset(seed=...)``, in a fixed
-order: at the reset the bias ``(N, 3)`` (only if a bias is set), then at every measurement
-the noise ``(N, 3)`` (only if ``noise``), then after a step the missing flags ``(N,)``
-(only if ``measurement_dropout > 0``). Faults left at 0 draw nothing, so a run without them
-is bit-identical to one before they existed, and a seed gives the same faults in every
-process.
+Communication
+-------------
+Everything a robot learns *from another robot* passes through a channel that can delay
+(``comm_delay``) and lose (``comm_loss``, ``comm_burst``) messages
+(:mod:`vform_env.channel`): its ``neighbour_poses``, the parent and neighbour entries of its
+observation (its target is built from its parent's pose as last received) are the latest
+messages it holds, ``infos[agent]["neighbour_age"]`` their age (``obs_ages``: also in the
+observation). The range sensor's ``nearby_*`` robots are not communication. By default
+every message arrives at once, as before the channel existed. Controllers that send more
+than a pose (the DMPC sends its predicted horizon) read their own messages by these ages:
+the same links, the same losses.
+
+Robot failures
+--------------
+``failures=("robot_1@40.0:stop", "robot_2@90.0:remove")``: a robot stops dead (an obstacle
+the others must avoid) or leaves the world at its time, terminates alone, and the others
+re-form the V of ``N - 1`` (their infos describe the new V from that step on; shapes do not
+change). ``env.failed_at`` says when. :mod:`vform_env.failures` documents the rule.
 
 State
 -----
@@ -126,7 +146,10 @@ key                     shape       dtype    meaning
 ``formation_offset``    ``(2,)``    float64  slot in the leader's frame
 ``neighbour_index``     ``(M,)``    int64    topology neighbours, parent first, ``-1`` padding
 ``neighbour_mask``      ``(M,)``    bool     ``True`` where ``neighbour_index`` holds one
-``neighbour_poses``     ``(M, 3)``  float64  their measured poses, zeros as padding
+``neighbour_poses``     ``(M, 3)``  float64  their poses as last received (*Communication*),
+                                             zeros as padding
+``neighbour_age``       ``(M,)``    int64    steps since each was sent; ``-1`` nothing yet,
+                                             0 as padding
 ``nearby_index``        ``(K,)``    int64    the K nearest other robots within
                                              ``sensing_radius`` of the measured position,
                                              nearest first (ties by index), ``-1`` padding
@@ -136,6 +159,12 @@ key                     shape       dtype    meaning
                                              within ``obstacle_filter_radius`` of the
                                              measured position, nearest first, zeros padding
 ``obstacle_mask``       ``(O,)``    bool     ``True`` where ``obstacles`` holds a cell
+``moving_position``     ``(P, 2)``  float64  centres of the sensed moving obstacles, nearest
+                                             disc first, zeros as padding (P =
+                                             ``max_moving``)
+``moving_velocity``     ``(P, 2)``  float64  their velocities [map units / s]
+``moving_radius``       ``(P,)``    float64  their radii
+``moving_mask``         ``(P,)``    bool     ``True`` where a slot holds one
 ``reference``           ``(H+1,3)`` float64  the leader's reference poses at ``t, t + dt,
                                              ..., t + H dt``
 ``reference_velocity``  ``(H+1,3)`` float64  its body-frame ``[v, 0, w]``
@@ -233,7 +262,12 @@ Version history
   (*Measurements* above) — ``sensor_bias_pos`` / ``sensor_bias_theta_deg``, a per-robot
   constant bias drawn at reset, ``measurement_dropout``, a missing measurement holding the
   last one, with the new infos key ``measurement_age``; ``sigma_pos`` / ``sigma_theta_deg``
-  documented for the stronger noise of the fault conditions (up to 100x Table 1).
+  documented for the stronger noise of the fault conditions (up to 100x Table 1). Then, still
+  v1 as the defaults change nothing (the same runs, bit for bit; the observation layout
+  unchanged while ``obs_moving`` is 0): moving obstacles (new infos keys ``moving_*``, the
+  options ``max_moving`` and ``obs_moving``), the channel (``comm_delay``, ``comm_loss``,
+  ``comm_burst``, the new infos key ``neighbour_age``, the option ``obs_ages``), robot
+  failures (``failures``).
 """
 
 from __future__ import annotations
@@ -248,21 +282,27 @@ from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
 from vform_env.actions import action_matrix
-from vform_env.agents import AgentTopology, check_start_poses
+from vform_env.agents import AgentTopology, Lineup, check_start_poses
+from vform_env.channel import Channel
 from vform_env.config import EnvConfig, with_max_cycles
+from vform_env.failures import FailureSchedule
 from vform_env.infos import InfoBuilder
-from vform_env.observation import fill_observations
+from vform_env.moving import MovingSet
+from vform_env.perception import Perception
 from vform_env.render import Renderer
-from vform_env.rewards import TERM_NAMES, stage_terms
+from vform_env.rewards import TERM_NAMES
 from vform_env.scenario import Scenario
 from vform_env.scenarios import get_scenario
+from vform_env.sensors import Sensors
 from vform_env.spaces import build_spaces
 from vform_env.world import World
 from vform_model.formation import Formation, FormationSpec
 from vform_model.geometry import wrap_to_pi
-from vform_model.rules import formation_at_goal
 
 __all__ = ["VFormationEnv"]
+
+# The channel's generator is seeded with [seed, this]: a stream of its own.
+_CHANNEL_STREAM = 1
 
 # Built at construction and never written after (frozen dataclasses, read-only arrays, and
 # the info builder's read-only tables): a deep copy shares them. (Not the spaces: each has
@@ -274,14 +314,16 @@ _SHARED_ATTRIBUTES = (
     "formation",
     "grid",
     "reference",
-    "topology",
-    "_info_builder",
+    "moving",
+    "_full_lineup",
+    "_full_topology",
+    "_full_info_builder",
     "_reference_table",
     "_reference_velocity_table",
 )
 
 
-class VFormationEnv(ParallelEnv, EzPickle):
+class VFormationEnv(Perception, ParallelEnv, EzPickle):
     """The parallel env; see the module docstring for its documentation."""
 
     metadata: ClassVar[dict[str, Any]] = {
@@ -338,9 +380,12 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self._agent_set = frozenset(self.possible_agents)
         self.start_poses = self.formation.slot_poses(self.reference.sample(0.0))
         check_start_poses(self.grid, self.start_poses, config.robot_radius)
-        self.topology = AgentTopology.from_formation(self.formation)
-        self.max_neighbours = self.topology.max_neighbours
+        self._full_lineup = Lineup.of(self.formation_spec)
+        self._full_topology = AgentTopology.from_lineup(self._full_lineup)
+        self.max_neighbours = self._full_topology.max_neighbours
         self.max_nearby = min(config.max_nearby, n - 1)
+        self.moving = MovingSet(self.scenario.moving_obstacles)
+        self._failures = FailureSchedule(config.failures, n)
 
         # The reference is only ever read at multiples of dt: tabulate it once, up to a
         # horizon past its end, after which it stands still and the last rows repeat.
@@ -359,35 +404,26 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self.obs_size = built.observation.shape[0]
         self.observation_spaces = {a: self._observation_space for a in self.possible_agents}
         self.action_spaces = {a: self._action_space for a in self.possible_agents}
-        self._sigma = np.array(
-            [config.sigma_pos, config.sigma_pos, np.deg2rad(config.sigma_theta_deg)]
-        )
-        # Sensor faults (the module docstring's *Measurements*). Off, they draw nothing, so
-        # the noise stream, and every run without them, is what it was before they existed.
-        self._bias_sigma = np.array(
-            [
-                config.sensor_bias_pos,
-                config.sensor_bias_pos,
-                np.deg2rad(config.sensor_bias_theta_deg),
-            ]
-        )
-        self._biased = bool(self._bias_sigma.any())
-        self._bias = np.zeros((n, 3))
-        self._dropout = float(config.measurement_dropout)
-        self._measurement_age = np.zeros(n, dtype=np.int64)
+        self._sensors = Sensors(config, n, self.noise)
         self._weights = np.array([getattr(config, name) for name in TERM_NAMES])
         self._obs_buffer = np.zeros((n, self.obs_size), dtype=np.float32)
         self._terms_buffer = np.zeros((n, len(TERM_NAMES)))
         self._cells_buffer = np.zeros((n, max(config.max_obstacles, config.obs_obstacles), 2))
         self._cells_count = np.zeros(n, dtype=np.int64)
-        self._info_builder = InfoBuilder(
-            self.topology,
-            self.formation,
+        self._full_info_builder = InfoBuilder(
+            self._full_topology,
+            self._full_lineup,
             self.max_nearby,
             config.max_obstacles,
+            config.max_moving,
             config.reference_horizon,
         )
+        self._set_lineup(self._full_lineup)
+        self._channel = Channel(
+            n, self.max_neighbours, config.comm_delay, config.comm_loss, config.comm_burst
+        )
         self._rng = np.random.default_rng()
+        self._channel_rng = np.random.default_rng()
         self.agents: list[str] = []
         self.world: World | None = None
         self._renderer = None
@@ -411,10 +447,10 @@ class VFormationEnv(ParallelEnv, EzPickle):
         """
         if seed is not None:
             self._rng = np.random.default_rng(seed)
+            # Its own stream (module docstring, *Communication*): losses do not shift the noise.
+            self._channel_rng = np.random.default_rng([seed, _CHANNEL_STREAM])
         n = self.formation.num_robots
-        if self._biased:
-            # Drawn first, before the reset's measurement: one (N, 3) standard normal draw.
-            self._bias = self._rng.standard_normal((n, 3)) * self._bias_sigma
+        self._sensors.reset(self._rng)
         self.agents = list(self.possible_agents)
         self.world = World(
             self.grid,
@@ -422,7 +458,12 @@ class VFormationEnv(ParallelEnv, EzPickle):
             self.config.robot_radius,
             self.config.dt,
             self.config.physics_substeps,
+            moving=self.moving,
         )
+        self._set_lineup(self._full_lineup)
+        self._failures.reset()
+        self.failed_at = np.full(n, -1, dtype=np.int64)
+        self._failed_names: frozenset[str] = frozenset()
         self.steps = 0
         self.time = 0.0
         self._true_poses = self.start_poses.copy()
@@ -436,7 +477,16 @@ class VFormationEnv(ParallelEnv, EzPickle):
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
-        commands = action_matrix(actions, self.possible_agents, self._agent_set, self.agents)
+        if len(self.agents) == len(self.possible_agents):
+            commands = action_matrix(actions, self.possible_agents, self._agent_set, self.agents)
+        else:  # robots have failed: only the others act; a failed one's action is ignored
+            commands = np.zeros((len(self.possible_agents), 3))
+            live = [self.agent_name_mapping[a] for a in self.agents]
+            if isinstance(actions, dict):
+                actions = {a: v for a, v in actions.items() if a not in self._failed_names}
+            commands[live] = action_matrix(
+                actions, self.agents, frozenset(self.agents), self.agents
+            )
         clipped = np.minimum(
             np.maximum(commands, self._spaces.action_low), self._spaces.action_high
         )
@@ -447,150 +497,83 @@ class VFormationEnv(ParallelEnv, EzPickle):
         self._commands = clipped
         self.steps += 1
         self.time = self.steps * self.config.dt
-        new = contacts.obstacle + contacts.robot
+        new = contacts.obstacle + contacts.robot + contacts.moving
         self.collisions_total += new
+        # A robot failing now moved under this step's command; from the next on it is sent 0.
+        failed_now = self._fail_due()
         observations, infos, terms = self._observe(new, was_clipped)
         reward = -(terms @ self._weights)
         done = self._at_goal()
         truncated = self.steps >= self.max_steps
         agents = self.agents
-        rewards = dict(zip(agents, reward.tolist(), strict=True))
+        if len(agents) == len(self.possible_agents):
+            rewards = dict(zip(agents, reward.tolist(), strict=True))
+        else:  # this step's agents only: those alive when it began
+            index = self.agent_name_mapping
+            rewards = {a: float(reward[index[a]]) for a in agents}
+            observations = {a: observations[a] for a in agents}
+            infos = {a: infos[a] for a in agents}
         terminations = dict.fromkeys(agents, done)
         truncations = dict.fromkeys(agents, truncated and not done)
+        if failed_now:
+            gone = {self.possible_agents[i] for i in failed_now}
+            self._failed_names = self._failed_names | gone
+            for agent in gone:
+                terminations[agent], truncations[agent] = True, False
+            self.agents = [a for a in agents if a not in gone]
         if done or truncated:
             self.agents = []
         if self.render_mode == "human":
             self.render()
         return observations, rewards, terminations, truncations, infos
 
-    # -- observations, reward terms, infos -----------------------------------------------
-    def _measure(self) -> np.ndarray:
-        """Every robot's measured pose now, and its age (``self._measurement_age``).
-
-        Draws, in this order: the noise ``(N, 3)`` (if ``noise``), then, after a step (not at
-        a reset), which robots' measurements are missing ``(N,)`` (if
-        ``measurement_dropout``). The bias was drawn at the reset.
-        """
-        if not self.noise:
-            measured = self._true_poses.copy()
-        else:
-            noise = self._rng.standard_normal(self._true_poses.shape) * self._sigma
-            measured = self._true_poses + noise
-        if self._biased:
-            measured += self._bias
-        age = self._measurement_age
-        if self.steps == 0:  # the reset's measurement is always there
-            age[:] = 0
-        elif self._dropout > 0.0:
-            missing = self._rng.random(len(measured)) < self._dropout
-            measured[missing] = self._measured[missing]
-            age += 1
-            age[~missing] = 0
-        return measured
-
-    def _observe(
-        self, new_collisions: np.ndarray, was_clipped: np.ndarray
-    ) -> tuple[dict, dict, np.ndarray]:
-        """Senses the state just reached (by a reset or a step): the targets, then from them
-        the observations, the reward terms and the infos."""
+    # -- failures -------------------------------------------------------------------------
+    def _set_lineup(self, lineup: Lineup) -> None:
+        """Flies ``lineup`` from now on: its topology, and infos in its terms."""
+        self.lineup = lineup
+        if lineup is self._full_lineup:
+            self.topology, self._info_builder = self._full_topology, self._full_info_builder
+            return
+        self.topology = AgentTopology.from_lineup(lineup, self.max_neighbours)
         cfg = self.config
-        measured = self._measured = self._measure()
-        k = min(self.steps, len(self._reference_table) - cfg.reference_horizon - 1)
-        reference = self._reference_table[k : k + cfg.reference_horizon + 1]
-        reference_velocity = self._reference_velocity_table[k : k + cfg.reference_horizon + 1]
-        self._targets = self.formation.virtual_leader_targets(self._true_poses, reference[0])
-        cells, counts = self._cells_buffer, self._cells_count
-        cells[:] = 0.0  # the padding infos hand out after each robot's cells
-        self.grid.nearest_cells_into(measured[:, :2], cfg.obstacle_filter_radius, cells, counts)
-        cells = cells.copy()  # infos hand out rows of it: each step gets its own
-        observations = self._observations(measured, reference[0], reference_velocity[0], cells)
-        terms = self._reward_terms(cells, new_collisions)
-        infos = self._info_builder.build(
-            self.possible_agents,
-            measured,
-            cfg.sensing_radius,
-            cells,
-            counts,
-            reference,
-            reference_velocity,
-            self.time,
-            self._measurement_age,
-            terms,
-            new_collisions,
-            self.collisions_total,
-            was_clipped,
-            self.clipped_total,
+        self._info_builder = InfoBuilder(
+            self.topology,
+            lineup,
+            self.max_nearby,
+            cfg.max_obstacles,
+            cfg.max_moving,
+            cfg.reference_horizon,
         )
-        return observations, infos, terms
 
-    def _observations(
-        self,
-        measured: np.ndarray,
-        reference_pose: np.ndarray,
-        reference_velocity: np.ndarray,
-        cells: np.ndarray,
-    ) -> dict[str, np.ndarray]:
-        """Every agent's observation vector, from what it measures (targets included)."""
-        cfg, f, topology = self.config, self.formation, self.topology
-        fill_observations(
-            measured,
-            f.virtual_leader_targets(measured, reference_pose),
-            self._commands,
-            f.leader,
-            f.parent,
-            reference_pose,
-            reference_velocity,
-            topology.slot_owner,
-            cells,
-            self._cells_count,
-            cfg.obs_obstacles,
-            cfg.obs_radius,
-            topology.role,
-            self._spaces.observation_low,
-            self._spaces.observation_high,
-            self._obs_buffer,
-        )
-        return dict(zip(self.possible_agents, self._obs_buffer.copy(), strict=True))
-
-    def _reward_terms(self, cells: np.ndarray, new_collisions: np.ndarray) -> np.ndarray:
-        """``(N, len(TERM_NAMES))`` the reward's terms, evaluated on the true state.
-
-        The cells are the ones found around the measured position (what the robot knows),
-        but their distances are measured from the true one.
-        """
-        cfg, topology = self.config, self.topology
-        stage_terms(
-            self._true_poses,
-            self._targets,
-            topology.edges,
-            topology.edge_distance,
-            cells,
-            self._cells_count,
-            self._commands,
-            new_collisions,
-            cfg.obstacle_radius,
-            cfg.safety_radius,
-            self._terms_buffer,
-        )
-        return self._terms_buffer
-
-    def _at_goal(self) -> bool:
-        """The termination rule (:func:`vform_model.rules.formation_at_goal`) now."""
-        cfg, reference = self.config, self.reference
-        return bool(
-            formation_at_goal(
-                self._true_poses,
-                self._targets,
-                self.time,
-                self.formation.leader,
-                reference.poses[-1, :2],
-                reference.duration,
-                cfg.goal_tolerance,
-                cfg.slot_tolerance,
-            )
-        )
+    def _fail_due(self) -> list[int]:
+        """Fails the robots whose time has come (at the end of the step that reaches it) and
+        re-forms the V of the others; returns their indices."""
+        failed = []
+        for robot, mode in self._failures.due(self.time):
+            self.world.fail(robot, mode)
+            self.failed_at[robot] = self.steps
+            failed.append(robot)
+        if failed:
+            self._set_lineup(Lineup.of(self.formation_spec, ~self.world.failed))
+            self._channel.relink(self.topology.slot_owner)
+        return failed
 
     # -- true state for metrics -------------------------------------------------------------
+    @property
+    def moving_obstacle_positions(self) -> np.ndarray:
+        """``(M, 2)`` every moving obstacle's centre now (a copy)."""
+        return self.moving.state(self.time)[0]
+
+    @property
+    def moving_obstacle_radius(self) -> np.ndarray:
+        """``(M,)`` their radii (a copy)."""
+        return self.moving.radius.copy()
+
+    @property
+    def neighbour_age(self) -> np.ndarray:
+        """``(N, M)`` the age of what each robot holds of each neighbour slot (a copy)."""
+        return self._neighbour_age.copy()
+
     @property
     def true_poses(self) -> np.ndarray:
         """``(N, 3)`` true poses now (a copy)."""
@@ -632,7 +615,15 @@ class VFormationEnv(ParallelEnv, EzPickle):
             return None
         if self._renderer is None:
             self._renderer = Renderer(self.grid, self.reference.poses[:, :2])
-        frame = self._renderer.frame(self._true_poses, self._targets, self.config.robot_radius)
+        frame = self._renderer.frame(
+            self._true_poses,
+            self._targets,
+            self.config.robot_radius,
+            moving=self.moving_obstacle_positions,
+            moving_radius=self.moving.radius,
+            failed=self.world.failed,
+            hidden=~self.world.visible,
+        )
         if self.render_mode == "human":
             self._renderer.show(frame, self.metadata["render_fps"])
             return None

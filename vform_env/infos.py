@@ -18,17 +18,17 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from vform_env.agents import AgentTopology
+from vform_env.agents import AgentTopology, Lineup
 from vform_env.rewards import TERM_NAMES
-from vform_model.formation import Formation
 
-__all__ = ["INFO_KEYS", "REWARD_KEYS", "InfoBuilder", "fill_neighbourhood"]
+__all__ = ["INFO_KEYS", "REWARD_KEYS", "InfoBuilder", "fill_nearby", "sense_moving"]
 
 # The info key of each reward term, in TERM_NAMES order.
 REWARD_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
 
 # Every key, in the order an agent's info dict lists them. Shapes use N (robots), M
-# (neighbour slots), K (nearby slots), O (max_obstacles) and H (reference_horizon).
+# (neighbour slots), K (nearby slots), O (max_obstacles), P (max_moving) and H
+# (reference_horizon).
 INFO_KEYS = (
     "agent_index",
     "pose",
@@ -40,11 +40,16 @@ INFO_KEYS = (
     "neighbour_index",
     "neighbour_mask",
     "neighbour_poses",
+    "neighbour_age",
     "nearby_index",
     "nearby_mask",
     "nearby_poses",
     "obstacles",
     "obstacle_mask",
+    "moving_position",
+    "moving_velocity",
+    "moving_radius",
+    "moving_mask",
     "reference",
     "reference_velocity",
     "time",
@@ -57,38 +62,32 @@ INFO_KEYS = (
 
 
 @numba.njit(cache=True)
-def fill_neighbourhood(
+def fill_nearby(
     measured: np.ndarray,
-    slot_owner: np.ndarray,
+    visible: np.ndarray,
     radius: float,
-    neighbour_poses: np.ndarray,
     nearby_index: np.ndarray,
     nearby_mask: np.ndarray,
     nearby_poses: np.ndarray,
 ) -> None:
-    """Every robot's topology neighbours' poses and the robots its range sensor sees.
+    """The robots every robot's range sensor sees.
 
     Args:
         measured: ``(N, 3)`` measured poses.
-        slot_owner: ``(N, M)`` each robot's neighbours, parent first, ``-1`` for an empty slot.
+        visible: ``(N,)`` bool, the robots there are to see (a removed one is not).
         radius: Sensing radius [map units].
-        neighbour_poses: ``(N, M, 3)`` output: the slot's measured pose, zeros if empty.
         nearby_index: ``(N, K)`` output: the other robots within ``radius``, nearest first
             (ties by index), at most K of them (the K nearest); ``-1`` after the last.
         nearby_mask: ``(N, K)`` output: ``True`` where ``nearby_index`` holds a robot.
         nearby_poses: ``(N, K, 3)`` output: their measured poses, zeros after the last.
     """
-    n, m = slot_owner.shape
+    n = measured.shape[0]
     k = nearby_index.shape[1]
     distance = np.empty(max(k, 1))
     for i in range(n):
-        for s in range(m):
-            j = slot_owner[i, s]
-            for c in range(3):
-                neighbour_poses[i, s, c] = 0.0 if j < 0 else measured[j, c]
         found = 0
         for j in range(n):
-            if j == i or k == 0:
+            if j == i or k == 0 or not visible[j]:
                 continue
             d = np.hypot(measured[j, 0] - measured[i, 0], measured[j, 1] - measured[i, 1])
             # A tie with the K-th keeps the robot already there (the lower index).
@@ -115,6 +114,59 @@ def fill_neighbourhood(
                     nearby_poses[i, s, c] = 0.0
 
 
+@numba.njit(cache=True)
+def sense_moving(
+    measured: np.ndarray,
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    radius: np.ndarray,
+    sensing_radius: float,
+    out_position: np.ndarray,
+    out_velocity: np.ndarray,
+    out_radius: np.ndarray,
+    out_mask: np.ndarray,
+) -> None:
+    """The moving obstacles every robot senses: those whose disc comes within
+    ``sensing_radius`` of its measured position, nearest disc first (ties by index), at
+    most ``P`` of them; zeros and mask ``False`` after the last.
+
+    Args:
+        measured: ``(N, 3)`` measured poses.
+        positions, velocities: ``(Q, 2)`` every obstacle's centre and velocity.
+        radius: ``(Q,)`` their radii.
+        sensing_radius: [map units].
+        out_position, out_velocity: ``(N, P, 2)`` outputs.
+        out_radius: ``(N, P)`` output.
+        out_mask: ``(N, P)`` bool output.
+    """
+    n, p = out_mask.shape
+    gap = np.empty(max(p, 1))
+    which = np.empty(max(p, 1), dtype=np.int64)
+    for i in range(n):
+        found = 0
+        for q in range(positions.shape[0] if p > 0 else 0):
+            d = np.hypot(positions[q, 0] - measured[i, 0], positions[q, 1] - measured[i, 1])
+            g = d - radius[q]
+            if g > sensing_radius or (found == p and g >= gap[p - 1]):
+                continue
+            slot = min(found, p - 1)
+            while slot > 0 and gap[slot - 1] > g:
+                gap[slot] = gap[slot - 1]
+                which[slot] = which[slot - 1]
+                slot -= 1
+            gap[slot] = g
+            which[slot] = q
+            found = min(found + 1, p)
+        for s in range(p):
+            ok = s < found
+            q = which[s] if ok else 0
+            out_mask[i, s] = ok
+            out_radius[i, s] = radius[q] if ok else 0.0
+            for c in range(2):
+                out_position[i, s, c] = positions[q, c] if ok else 0.0
+                out_velocity[i, s, c] = velocities[q, c] if ok else 0.0
+
+
 def _read_only(array: np.ndarray, dtype: type) -> np.ndarray:
     out = np.array(array, dtype=dtype)
     out.setflags(write=False)
@@ -129,32 +181,33 @@ class InfoBuilder:
 
     Args:
         topology: The agents' topology tables.
-        formation: The V (slots, offsets to parents, layers, parents).
+        lineup: Who follows whom (slots, offsets to parents, layers, parents).
         max_nearby: Nearby slots K.
         max_obstacles: Obstacle slots O.
+        max_moving: Moving-obstacle slots P.
         horizon: Reference rows are ``H + 1``.
     """
 
     def __init__(
         self,
         topology: AgentTopology,
-        formation: Formation,
+        lineup: Lineup,
         max_nearby: int,
         max_obstacles: int,
+        max_moving: int,
         horizon: int,
     ) -> None:
         n, m = topology.slot_owner.shape
-        self.max_nearby, self.max_obstacles = max_nearby, max_obstacles
-        relative = [formation.relative_offset(i) for i in range(n)]
-        self._offset = _read_only(np.reshape(relative, (n, 2)), np.float64)
-        self._formation_offset = _read_only(formation.offsets, np.float64)
+        self.max_nearby, self.max_obstacles, self.max_moving = max_nearby, max_obstacles, max_moving
+        self._offset = _read_only(lineup.relative, np.float64)
+        self._formation_offset = _read_only(lineup.offsets, np.float64)
         self._neighbour_index = topology.slot_owner
         self._neighbour_mask = _read_only(topology.slot_owner >= 0, np.bool_)
         self._slots = _read_only(np.arange(max_obstacles), np.int64)
         # numpy scalars are immutable: the same ones can be handed out every step.
         self._agent_index = tuple(np.int64(i) for i in range(n))
-        self._parent = tuple(np.int64(p) for p in formation.parent)
-        self._layer = tuple(np.int64(layer) for layer in formation.layer)
+        self._parent = tuple(np.int64(p) for p in lineup.parent)
+        self._layer = tuple(np.int64(layer) for layer in lineup.layer)
         h = horizon + 1
         f8, i8, b1 = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
         shapes = {
@@ -168,11 +221,16 @@ class InfoBuilder:
             "neighbour_index": ((m,), i8),
             "neighbour_mask": ((m,), b1),
             "neighbour_poses": ((m, 3), f8),
+            "neighbour_age": ((m,), i8),
             "nearby_index": ((max_nearby,), i8),
             "nearby_mask": ((max_nearby,), b1),
             "nearby_poses": ((max_nearby, 3), f8),
             "obstacles": ((max_obstacles, 2), f8),
             "obstacle_mask": ((max_obstacles,), b1),
+            "moving_position": ((max_moving, 2), f8),
+            "moving_velocity": ((max_moving, 2), f8),
+            "moving_radius": ((max_moving,), f8),
+            "moving_mask": ((max_moving,), b1),
             "reference": ((h, 3), f8),
             "reference_velocity": ((h, 3), f8),
             "time": ((), f8),
@@ -189,9 +247,13 @@ class InfoBuilder:
         self,
         names: list[str],
         measured: np.ndarray,
+        visible: np.ndarray,
+        neighbour_poses: np.ndarray,
+        neighbour_age: np.ndarray,
         sensing_radius: float,
         cells: np.ndarray,
         cell_counts: np.ndarray,
+        moving: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
         reference: np.ndarray,
         reference_velocity: np.ndarray,
         time: float,
@@ -207,10 +269,17 @@ class InfoBuilder:
         Args:
             names: Agent names.
             measured: ``(N, 3)`` measured poses.
+            visible: ``(N,)`` bool, the robots the range sensor can see.
+            neighbour_poses: ``(N, M, 3)`` each neighbour slot's pose as last received
+                (zeros for an empty slot; handed out: a fresh array).
+            neighbour_age: ``(N, M)`` steps since it was sent (handed out: a fresh array).
             sensing_radius: Range of the nearby-robot sensor [map units].
             cells: ``(N, >= O, 2)`` nearest obstacle-cell centres, nearest first, zeros
                 after each row's count (this array's rows are handed out: a fresh one).
             cell_counts: ``(N,)`` cells found per robot.
+            moving: The sensed moving obstacles: positions ``(N, P, 2)``, velocities
+                ``(N, P, 2)``, radii ``(N, P)``, mask ``(N, P)`` (:func:`sense_moving`; handed
+                out: fresh arrays).
             reference: ``(H + 1, 3)`` the leader's reference from now on.
             reference_velocity: ``(H + 1, 3)`` its body-frame velocity.
             time: Env time [s].
@@ -221,21 +290,12 @@ class InfoBuilder:
             was_clipped: ``(N,)`` bool, whether the action was clipped this step.
             clipped_total: ``(N,)`` clipped actions so far.
         """
-        n, m = self._neighbour_index.shape
+        n = self._neighbour_index.shape[0]
         k, o = self.max_nearby, self.max_obstacles
-        neighbour_poses = np.empty((n, m, 3))
         nearby_index = np.empty((n, k), dtype=np.int64)
         nearby_mask = np.empty((n, k), dtype=np.bool_)
         nearby_poses = np.empty((n, k, 3))
-        fill_neighbourhood(
-            measured,
-            self._neighbour_index,
-            sensing_radius,
-            neighbour_poses,
-            nearby_index,
-            nearby_mask,
-            nearby_poses,
-        )
+        fill_nearby(measured, visible, sensing_radius, nearby_index, nearby_mask, nearby_poses)
         rows = reference.shape[0]
         # Every agent gets its own writable copy of the leader's reference: the rows of one
         # fresh (N, H + 1, 3) array (a broadcasting assignment costs a fifth of np.tile).
@@ -255,11 +315,13 @@ class InfoBuilder:
             self._neighbour_index.copy(),
             self._neighbour_mask.copy(),
             neighbour_poses,
+            neighbour_age,
             nearby_index,
             nearby_mask,
             nearby_poses,
             cells[:, :o],
             self._slots < cell_counts[:, None],  # counts above O leave every slot filled
+            *moving,
             references,
             velocities,
             (np.float64(time),) * n,

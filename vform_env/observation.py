@@ -12,9 +12,35 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from vform_model.geometry import wrap_to_pi
+from vform_model.geometry import offset_point, wrap_to_pi
 
-__all__ = ["fill_observations"]
+__all__ = ["fill_observations", "targets_from_parents"]
+
+
+@numba.njit(cache=True)
+def targets_from_parents(
+    parent_poses: np.ndarray,
+    parent: np.ndarray,
+    relative: np.ndarray,
+    leader: int,
+    leader_target: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """Each robot's target from the pose it has of its parent (``out`` ``(N, 3)``).
+
+    The leader's is ``leader_target``; follower ``i``'s is ``parent_poses[i]`` composed with
+    its slot in the parent's frame, ``relative[i]``, heading the parent's; a robot without a
+    parent that is not the leader (a failed one) keeps whatever ``out`` held.
+    """
+    for i in range(parent.shape[0]):
+        if parent[i] < 0:
+            continue
+        x, y, theta = parent_poses[i, 0], parent_poses[i, 1], parent_poses[i, 2]
+        out[i, 0], out[i, 1] = offset_point(x, y, theta, relative[i, 0], relative[i, 1])
+        out[i, 2] = theta
+    out[leader, 0] = leader_target[0]
+    out[leader, 1] = leader_target[1]
+    out[leader, 2] = leader_target[2]
 
 
 @numba.njit(cache=True)
@@ -22,15 +48,24 @@ def fill_observations(
     measured: np.ndarray,
     targets: np.ndarray,
     commands: np.ndarray,
-    leader: int,
+    parent_poses: np.ndarray,
+    parent_commands: np.ndarray,
     parent: np.ndarray,
     reference_pose: np.ndarray,
     reference_velocity: np.ndarray,
     slots: np.ndarray,
+    neighbour_poses: np.ndarray,
     cells: np.ndarray,
     cell_count: np.ndarray,
     obs_obstacles: int,
     obs_radius: float,
+    moving_position: np.ndarray,
+    moving_velocity: np.ndarray,
+    moving_radius: np.ndarray,
+    moving_mask: np.ndarray,
+    obs_moving: int,
+    ages: np.ndarray,
+    obs_ages: bool,
     role: np.ndarray,
     low: np.ndarray,
     high: np.ndarray,
@@ -41,17 +76,27 @@ def fill_observations(
 
     Args:
         measured: ``(N, 3)`` measured poses.
-        targets: ``(N, 3)`` targets computed from the measured poses.
+        targets: ``(N, 3)`` targets computed from what each robot has of its parent
+            (:func:`targets_from_parents`).
         commands: ``(N, 3)`` last applied body-frame commands.
-        leader: Leader index.
-        parent: ``(N,)`` parent indices, -1 for the leader.
+        parent_poses: ``(N, 3)`` each follower's parent's pose as last received.
+        parent_commands: ``(N, 3)`` the parent's last command, received with that pose.
+        parent: ``(N,)`` parent indices, -1 for the leader (and failed robots).
         reference_pose: ``(3,)`` the reference now.
         reference_velocity: ``(3,)`` body-frame ``[v, 0, w]`` of the reference now.
         slots: ``(N, M)`` neighbour index per slot, -1 for an empty slot.
+        neighbour_poses: ``(N, M, 3)`` each slot's pose as last received.
         cells: ``(N, K, 2)`` nearest obstacle-cell centres, nearest first.
         cell_count: ``(N,)`` valid entries of ``cells``.
         obs_obstacles: Obstacle slots in the observation.
         obs_radius: Cells farther than this are left out [map units].
+        moving_position, moving_velocity: ``(N, P, 2)`` sensed moving obstacles, nearest
+            first (:func:`vform_env.infos.sense_moving`).
+        moving_radius: ``(N, P)`` their radii.
+        moving_mask: ``(N, P)`` bool, which slots hold one.
+        obs_moving: Moving-obstacle slots in the observation (``<= P``).
+        ages: ``(N, M)`` the age of each neighbour slot's latest message [steps].
+        obs_ages: Whether the ages follow the moving-obstacle slots.
         role: ``(N, 3)`` role features.
         low: ``(D,)`` lower bounds (float32 values, as float64).
         high: ``(D,)`` upper bounds (float32 values, as float64).
@@ -78,10 +123,10 @@ def fill_observations(
             my = rs * reference_velocity[0] + rc * reference_velocity[1]
             mw = reference_velocity[2]
         else:
-            pc, ps = np.cos(measured[p, 2]), np.sin(measured[p, 2])
-            mx = pc * commands[p, 0] - ps * commands[p, 1]
-            my = ps * commands[p, 0] + pc * commands[p, 1]
-            mw = commands[p, 2]
+            pc, ps = np.cos(parent_poses[i, 2]), np.sin(parent_poses[i, 2])
+            mx = pc * parent_commands[i, 0] - ps * parent_commands[i, 1]
+            my = ps * parent_commands[i, 0] + pc * parent_commands[i, 1]
+            mw = parent_commands[i, 2]
         out[i, 6] = c * mx + s * my
         out[i, 7] = -s * mx + c * my
         out[i, 8] = mw
@@ -89,11 +134,11 @@ def fill_observations(
             j = slots[i, k]
             if j < 0:
                 continue
-            dx, dy = measured[j, 0] - x, measured[j, 1] - y
+            dx, dy = neighbour_poses[i, k, 0] - x, neighbour_poses[i, k, 1] - y
             base = 9 + 4 * k
             out[i, base] = c * dx + s * dy
             out[i, base + 1] = -s * dx + c * dy
-            out[i, base + 2] = wrap_to_pi(measured[j, 2] - theta)
+            out[i, base + 2] = wrap_to_pi(neighbour_poses[i, k, 2] - theta)
             out[i, base + 3] = 1.0
         start = 9 + 4 * m
         for k in range(min(obs_obstacles, cell_count[i])):
@@ -104,6 +149,23 @@ def fill_observations(
             out[i, base] = c * dx + s * dy
             out[i, base + 1] = -s * dx + c * dy
             out[i, base + 2] = 1.0
+        start += 3 * obs_obstacles
+        for k in range(obs_moving):
+            if not moving_mask[i, k]:
+                break
+            dx, dy = moving_position[i, k, 0] - x, moving_position[i, k, 1] - y
+            vx, vy = moving_velocity[i, k, 0], moving_velocity[i, k, 1]
+            base = start + 6 * k
+            out[i, base] = c * dx + s * dy
+            out[i, base + 1] = -s * dx + c * dy
+            out[i, base + 2] = c * vx + s * vy
+            out[i, base + 3] = -s * vx + c * vy
+            out[i, base + 4] = moving_radius[i, k]
+            out[i, base + 5] = 1.0
+        start += 6 * obs_moving
+        if obs_ages:
+            for k in range(m):
+                out[i, start + k] = ages[i, k]
         d = out.shape[1]
         out[i, d - 3] = role[i, 0]
         out[i, d - 2] = role[i, 1]

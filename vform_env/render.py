@@ -20,6 +20,8 @@ _REFERENCE_COLOUR = np.array([70, 130, 230], dtype=np.uint8)
 _TARGET_COLOUR = np.array([120, 200, 120], dtype=np.uint8)
 _ROBOT_COLOUR = np.array([220, 60, 50], dtype=np.uint8)
 _HEADING_COLOUR = np.array([255, 255, 255], dtype=np.uint8)
+_MOVING_COLOUR = np.array([150, 80, 190], dtype=np.uint8)
+_FAILED_COLOUR = np.array([140, 140, 140], dtype=np.uint8)
 # Every colour a frame holds: a GIF of these frames needs no per-frame palette.
 PALETTE = (
     _FREE_COLOUR,
@@ -28,6 +30,8 @@ PALETTE = (
     _TARGET_COLOUR,
     _ROBOT_COLOUR,
     _HEADING_COLOUR,
+    _MOVING_COLOUR,
+    _FAILED_COLOUR,
 )
 
 
@@ -75,15 +79,44 @@ class Renderer:
         inside = (xx + 0.5 - px) ** 2 + (yy + 0.5 - py) ** 2 <= radius**2
         image[y0:y1, x0:x1][inside] = colour
 
-    def frame(self, poses: np.ndarray, targets: np.ndarray, robot_radius: float) -> np.ndarray:
-        """An ``(H, W, 3)`` uint8 picture: map, reference, targets, robots with headings."""
+    def frame(
+        self,
+        poses: np.ndarray,
+        targets: np.ndarray,
+        robot_radius: float,
+        moving: np.ndarray | None = None,
+        moving_radius: np.ndarray | None = None,
+        failed: np.ndarray | None = None,
+        hidden: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """An ``(H, W, 3)`` uint8 picture: map, reference, targets, moving obstacles, robots
+        with headings.
+
+        Args:
+            poses: ``(N, 3)`` robot poses.
+            targets: ``(N, 3)`` their targets.
+            robot_radius: Disc radius [map units].
+            moving: ``(M, 2)`` moving obstacle centres now (``None``: none).
+            moving_radius: ``(M,)`` their radii [map units].
+            failed: ``(N,)`` bool, robots that failed: drawn grey, without a target.
+            hidden: ``(N,)`` bool, robots not drawn at all (removed from the world).
+        """
         image = self._background.copy()
+        n = len(poses)
+        failed = np.zeros(n, bool) if failed is None else np.asarray(failed, dtype=bool)
+        hidden = np.zeros(n, bool) if hidden is None else np.asarray(hidden, dtype=bool)
         radius = max(2.0, robot_radius * self.pixels_per_unit)
-        for px, py in self._to_pixels(targets[:, :2]):
+        for px, py in self._to_pixels(np.asarray(targets)[~failed, :2]):
             self._dot(image, px, py, max(1.5, radius / 3), _TARGET_COLOUR)
+        if moving is not None and len(moving):
+            sizes = np.asarray(moving_radius, dtype=float) * self.pixels_per_unit
+            for (px, py), size in zip(self._to_pixels(moving), sizes, strict=True):
+                self._dot(image, px, py, max(2.0, size), _MOVING_COLOUR)
         pixels = self._to_pixels(poses[:, :2])
-        for (px, py), theta in zip(pixels, poses[:, 2], strict=True):
-            self._dot(image, px, py, radius, _ROBOT_COLOUR)
+        for i, ((px, py), theta) in enumerate(zip(pixels, poses[:, 2], strict=True)):
+            if hidden[i]:
+                continue
+            self._dot(image, px, py, radius, _FAILED_COLOUR if failed[i] else _ROBOT_COLOUR)
             tip_x = px + 0.7 * radius * np.cos(theta)
             tip_y = py - 0.7 * radius * np.sin(theta)
             self._dot(image, tip_x, tip_y, max(1.0, radius / 4), _HEADING_COLOUR)

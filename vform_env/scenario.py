@@ -8,6 +8,7 @@ curves), so it is computed by :meth:`Scenario.reference` for the formation actua
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -15,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vform_env.gridmap import GridMap
+from vform_env.moving import MovingObstacle
 from vform_env.trajectory import ReferenceTrajectory, resample_polyline, time_parameterize
 from vform_model.formation import FormationSpec
 from vform_model.validation import is_real, require
@@ -37,6 +39,8 @@ class Scenario:
         raw_path: ``(K', 2)`` the unsmoothed planner path (A* cells), for plots, or ``None``.
         extra_obstacles: ``(row0, col0, row1, col1)`` cell rectangles added after planning
             (already occupied in ``grid``), for plots.
+        moving_obstacles: Discs moving along waypoint paths (:mod:`vform_env.moving`),
+            simulated and sensed by the env; ``()`` for none.
     """
 
     name: str
@@ -48,6 +52,7 @@ class Scenario:
     seed: int = 0
     raw_path: np.ndarray | None = None
     extra_obstacles: tuple[tuple[int, int, int, int], ...] = ()
+    moving_obstacles: tuple[MovingObstacle, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, GridMap):
@@ -105,6 +110,20 @@ class Scenario:
         object.__setattr__(
             self, "extra_obstacles", tuple(tuple(int(v) for v in r) for r in self.extra_obstacles)
         )
+        moving = tuple(self.moving_obstacles)
+        for index, obstacle in enumerate(moving):
+            if not isinstance(obstacle, MovingObstacle):
+                raise ValueError(
+                    f"scenario {self.name!r}: moving_obstacles[{index}] must be a MovingObstacle "
+                    f"(vform_env.moving.parse_moving builds them from dicts), "
+                    f"got {type(obstacle).__name__}"
+                )
+        object.__setattr__(self, "moving_obstacles", moving)
+
+    def with_moving(self, obstacles) -> Scenario:
+        """This scenario with ``obstacles`` added to its moving obstacles (``vform run
+        --moving FILE``)."""
+        return dataclasses.replace(self, moving_obstacles=self.moving_obstacles + tuple(obstacles))
 
     @classmethod
     def from_waypoints(
@@ -168,5 +187,8 @@ class Scenario:
             "nominal_speed": self.nominal_speed,
             "noise": self.noise,
         }
+        if self.moving_obstacles:
+            # Only when there are some, so that every hash frozen before they existed holds.
+            meta["moving_obstacles"] = [o.as_dict() for o in self.moving_obstacles]
         digest.update(json.dumps(meta, sort_keys=True).encode())
         return digest.hexdigest()

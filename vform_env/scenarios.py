@@ -17,7 +17,15 @@ Families:
   formation must squeeze through;
 * ``forest`` — seeded random blocks; the path is planned through them;
 * ``maze`` — walls with alternating gaps, forcing sharp turns;
-* ``cluttered`` — a small fixed map with a hand-drawn S route (no planner), quick for tests.
+* ``cluttered`` — a small fixed map with a hand-drawn S route (no planner), quick for tests;
+* ``field`` — seeded random blocks on a map that grows with the formation (like ``open``),
+  so a V of any size starts on the map and meets clutter: the ``hard`` suite's 21-robot V.
+
+With moving obstacles (:mod:`vform_env.moving_scenarios`, speeds up to half ``v_max``):
+
+* ``paper-crossing`` — ``paper`` with people walking back and forth across the path;
+* ``corridor-patrol`` — ``corridor`` with guards pacing across its mouths and along it;
+* ``forest-moving`` — ``forest`` with discs looping through it.
 
 ``from_grid(grid, start, goal)`` plans a scenario on any user map (``GridMap`` or a path to
 ``.npy`` / PNG / ROS YAML, see :meth:`GridMap.load`).
@@ -32,6 +40,7 @@ from types import MappingProxyType
 import numpy as np
 
 from vform_env.gridmap import MAX_MAP_CELLS, GridMap
+from vform_env.moving_scenarios import with_crossings, with_patrols, with_wanderers
 from vform_env.planning import NoPathError, plan_path
 from vform_env.scenario import Scenario
 from vform_env.trajectory import resample_polyline
@@ -165,20 +174,52 @@ def _paper(seed: int, formation: FormationSpec) -> Scenario:
     )
 
 
+def _margin(name: str, formation: FormationSpec, shape: tuple[int, int]) -> int:
+    """Cells to add on every side of a ``shape`` map so that ``formation`` fits at its start,
+    refusing a V so wide that the map would pass the size limit (before allocating it)."""
+    margin = int(np.ceil(np.abs(formation.build().offsets).max()))
+    rows, cols = shape[0] + 2 * margin, shape[1] + 2 * margin
+    if rows * cols > MAX_MAP_CELLS:
+        raise ValueError(
+            f"scenario {name!r}: a V this wide (spacing {formation.spacing}) needs a "
+            f"{rows} x {cols} map, over the map size limit of {MAX_MAP_CELLS:,} cells"
+        )
+    return margin
+
+
+def _field(seed: int, formation: FormationSpec) -> Scenario:
+    """Seeded blocks between a start and a goal area, the map grown by the V's size."""
+    margin = _margin("field", formation, (90, 140))
+    for attempt in range(100):
+        rng = np.random.default_rng([seed, 9100, attempt])
+        grid = np.zeros((90 + 2 * margin, 140 + 2 * margin), dtype=bool)
+        for _ in range(26):
+            h, w = rng.integers(2, 7, size=2)
+            row = margin + rng.integers(0, 90 - h)
+            col = margin + rng.integers(30, 110 - w)
+            grid[row : row + h, col : col + w] = True
+        try:
+            return from_grid(
+                grid,
+                (margin + 12.0, margin + 45.0),
+                (margin + 128.0, margin + 45.0),
+                name="field",
+                seed=seed,
+                formation=formation,
+            )
+        except NoPathError:
+            continue
+    raise RuntimeError(f"field seed {seed}: no passable map in 100 attempts")
+
+
 def _open(seed: int, formation: FormationSpec) -> Scenario:
     """No obstacles: a straight run, then a wide left curve and a right curve.
 
     The 100x60 map gains a margin of the V's size on every side, so the whole formation
     starts and stays inside it for any number of robots.
     """
-    offsets = formation.build().offsets
-    margin = int(np.ceil(np.abs(offsets).max()))
+    margin = _margin("open", formation, (60, 100))
     shape = (60 + 2 * margin, 100 + 2 * margin)
-    if shape[0] * shape[1] > MAX_MAP_CELLS:  # before allocating it: a huge V is a typo
-        raise ValueError(
-            f"scenario 'open': a V this wide (spacing {formation.spacing}) needs a "
-            f"{shape[0]} x {shape[1]} map, over the map size limit of {MAX_MAP_CELLS:,} cells"
-        )
     grid = GridMap(np.zeros(shape, dtype=bool))
     waypoints = np.array([[8.0, 20.0], [40.0, 20.0], [60.0, 35.0], [80.0, 35.0], [92.0, 25.0]])
     return Scenario.from_waypoints(
@@ -251,6 +292,10 @@ _BUILDERS: Mapping[str, Builder] = MappingProxyType(
         "forest": _forest,
         "maze": _maze,
         "cluttered": _cluttered,
+        "field": _field,
+        "paper-crossing": lambda seed, formation: with_crossings(_paper(seed, formation), seed),
+        "corridor-patrol": lambda seed, formation: with_patrols(_corridor(seed, formation), seed),
+        "forest-moving": lambda seed, formation: with_wanderers(_forest(seed, formation), seed),
     }
 )
 

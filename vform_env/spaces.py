@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
-from vform_env.config import EnvConfig
+from vform_env.config import MAX_COMM_DELAY, EnvConfig
 from vform_env.gridmap import GridMap
 from vform_model.formation import Formation
 
@@ -75,6 +75,8 @@ def build_spaces(
         config.w_max,
         config.obs_reach,
         config.obs_radius,
+        config.obs_moving,
+        config.obs_ages,
     )
     xmin, xmax, ymin, ymax = grid.extent
     pad = float(np.hypot(*f.offsets.T).max()) + spacing
@@ -107,6 +109,8 @@ def observation_bounds(
     motion_rate: float,
     reach: float,
     obs_radius: float,
+    obs_moving: int = 0,
+    obs_ages: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(low, high)`` float32 bounds of the observation vector (table: :mod:`vform_env.env`).
 
@@ -121,15 +125,26 @@ def observation_bounds(
         reach: Bound on each component of the error to the target and of a neighbour's
             relative position [map units].
         obs_radius: Obstacle cells are within this radius [map units].
+        obs_moving: Moving-obstacle slots ``[dx, dy, vx, vy, radius, mask]``: positions,
+            velocities and radii capped at ``reach`` (map units, map units / s).
+        obs_ages: Whether M neighbour message ages follow, in ``[-1, MAX_COMM_DELAY]``
+            [steps].
     """
     pi = np.pi
     high = [v_max, v_max, w_max, reach, reach, pi, motion_speed, motion_speed, motion_rate]
     high += [reach, reach, pi, 1.0] * max_neighbours
     high += [obs_radius, obs_radius, 1.0] * obs_obstacles
+    high += [reach, reach, reach, reach, reach, 1.0] * obs_moving
+    ages = len(high)
+    high += [float(MAX_COMM_DELAY)] * (max_neighbours if obs_ages else 0)
     high += [1.0, 1.0, 1.0]  # is_leader, branch, layer / max_layer
     low = [-v for v in high]
     masks = [9 + 4 * k + 3 for k in range(max_neighbours)]
     masks += [9 + 4 * max_neighbours + 3 * k + 2 for k in range(obs_obstacles)]
+    start = 9 + 4 * max_neighbours + 3 * obs_obstacles
+    masks += [start + 6 * k + q for k in range(obs_moving) for q in (4, 5)]  # radius, mask
     for q in (*masks, len(low) - 3, len(low) - 1):  # masks, is_leader, layer: from 0
         low[q] = 0.0
+    for q in range(ages, len(low) - 3):  # ages: -1 is "nothing received yet"
+        low[q] = -1.0
     return np.array(low, dtype=np.float32), np.array(high, dtype=np.float32)

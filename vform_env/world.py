@@ -12,8 +12,15 @@ This is the only module that touches pymunk. Each episode gets a fresh :class:`W
   friction and no bounce. Every physics substep the body-frame command is rotated by the
   body's *current* heading and written to the body's velocity, so free motion follows the
   continuous omni kinematics (eq. 3) and contacts stop the robot at the obstacle surface;
+* moving obstacles (:mod:`vform_env.moving`) are kinematic discs: their centre is set to its
+  path's position at the start of every control step and moves at the chord velocity to the
+  next one, so it is exactly on its path at every control step; they push robots and are not
+  pushed (infinite mass), and pass through walls and each other;
+* a robot that *fails* (:meth:`World.fail`) either stops, becoming a kinematic body at rest
+  (an obstacle the others must avoid, not pushed by them), or is removed (its disc leaves the
+  space; its body stays, at rest, so the batch tables keep their rows);
 * collisions are counted through collision handlers: a collision is a *new* contact (its
-  ``begin`` event) between a robot and an obstacle, or between two robots.
+  ``begin`` event) between a robot and an obstacle, a moving obstacle, or another robot.
 
 Copying
 -------
@@ -22,9 +29,10 @@ original. pymunk's own ``Space.copy()`` cannot do that: a body's bias velocity (
 penetration correction Chipmunk applies at the start of the next substep) is not in pymunk's
 pickle state, and a fresh space visits contact pairs in another order than one whose
 bounding-box tree grew with the motion, which changes the solver's rounding; a copy made
-mid-contact drifts by 1e-4 map units within a step. So a World keeps a *checkpoint* (poses
-and velocities) and the log of the ``(commands, headings)`` it was stepped with since, and a
-copy rebuilds the space from the checkpoint and replays the log. To bound the log (an episode
+mid-contact drifts by 1e-4 map units within a step. So a World keeps a *checkpoint* (poses,
+velocities, step count, failed robots) and the log of the ``(commands, headings)`` it was
+stepped with since (and of the failures in between), and a copy rebuilds the space from the
+checkpoint and replays the log. To bound the log (an episode
 may run for ever), once it holds ``rebase_after`` steps the World rebuilds *itself* from its
 current state at the next quiet moment: no robot touching anything and no contact cached by
 pymunk, so no bias velocity or warm-start impulse is pending and the rebuild changes no
@@ -47,12 +55,17 @@ import numpy as np
 import pymunk
 import pymunk.batch
 
+from vform_env.config import FAILURE_MODES
 from vform_env.gridmap import GridMap
+from vform_env.moving import MovingSet
 
-__all__ = ["StepContacts", "World", "merge_cells"]
+__all__ = ["FAILURE_MODES", "StepContacts", "World", "merge_cells"]
 
 _ROBOT_COLLISION_TYPE = 1
 _OBSTACLE_COLLISION_TYPE = 2
+_MOVING_COLLISION_TYPE = 3
+# A robot's state in the world: 0 alive, then the failure modes by code (1 stop, 2 remove).
+_ALIVE, _STOPPED, _REMOVED = 0, 1, 2
 _VELOCITY_FIELDS = pymunk.batch.BodyFields.VELOCITY | pymunk.batch.BodyFields.ANGULAR_VELOCITY
 _POSE_FIELDS = pymunk.batch.BodyFields.POSITION | pymunk.batch.BodyFields.ANGLE
 
@@ -117,11 +130,13 @@ class StepContacts:
         obstacle: ``(N,)`` new robot-obstacle contacts per robot.
         robot: ``(N,)`` new robot-robot contacts per robot (each pair counts for both).
         touching: ``(N,)`` whether the robot touches anything at the end of the step.
+        moving: ``(N,)`` new robot-moving-obstacle contacts per robot.
     """
 
     obstacle: np.ndarray
     robot: np.ndarray
     touching: np.ndarray
+    moving: np.ndarray
 
 
 class World:
@@ -136,6 +151,8 @@ class World:
         rebase_after: Logged steps after which the World restarts its replay log at the next
             quiet moment (see the module docstring): bounds memory and the cost of a copy.
             ``None``: 1024, or the number of obstacle boxes where that is larger.
+        moving: The moving obstacles (``None``: none); step ``k`` of the World puts them
+            where their paths are at time ``k dt``.
     """
 
     def __init__(
@@ -146,6 +163,7 @@ class World:
         dt: float,
         substeps: int,
         rebase_after: int | None = None,
+        moving: MovingSet | None = None,
     ) -> None:
         self.dt = float(dt)
         self.substeps = int(substeps)
@@ -157,6 +175,7 @@ class World:
         if poses.ndim != 2 or poses.shape[1] != 3:
             raise ValueError(f"poses must have shape (N, 3), got {poses.shape}")
         self.num_robots = len(poses)
+        self.moving = MovingSet(()) if moving is None else moving
         self._boxes = grid.derived("world.obstacle_boxes", lambda: self._obstacle_boxes(grid))
         self.num_obstacle_shapes = len(self._boxes)
         self.rebase_after = (
@@ -167,10 +186,14 @@ class World:
         capacity = min(64, self.rebase_after)
         self._log_commands = np.zeros((capacity, self.num_robots, 3))
         self._log_headings = np.zeros((capacity, self.num_robots))
+        self._log_failures: list[tuple[int, int, int]] = []  # (logged step, robot, state)
+        self.steps = 0
+        self._state = np.zeros(self.num_robots, dtype=np.int64)
         self._build(poses, np.zeros_like(poses))
 
     def _build(self, poses: np.ndarray, velocities: np.ndarray) -> None:
-        """(Re)creates the space with the robots at ``poses`` moving at ``velocities``.
+        """(Re)creates the space with the robots at ``poses`` moving at ``velocities``, the
+        failed ones as :meth:`fail` left them and the moving obstacles at step ``steps``.
 
         Also the checkpoint a copy starts from: the log of steps since is emptied.
         """
@@ -196,10 +219,24 @@ class World:
             shape.elasticity = 0.0
             shape.collision_type = _ROBOT_COLLISION_TYPE
             shape.robot_index = index
-            self.space.add(body, shape)
+            state = self._state[index]
+            if state == _STOPPED:
+                body.body_type = pymunk.Body.KINEMATIC
+                body.velocity, body.angular_velocity = (0.0, 0.0), 0.0
+            self.space.add(body, *(() if state == _REMOVED else (shape,)))
             self.bodies.append(body)
+        # After the robots, so that a world without moving obstacles is built as it always was.
+        self.moving_bodies: list[pymunk.Body] = []
+        for index, radius in enumerate(self.moving.radius):
+            body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+            shape = pymunk.Circle(body, float(radius))
+            shape.collision_type = _MOVING_COLLISION_TYPE
+            shape.moving_index = index
+            self.space.add(body, shape)
+            self.moving_bodies.append(body)
         self._obstacle_hits = np.zeros(self.num_robots, dtype=np.int64)
         self._robot_hits = np.zeros(self.num_robots, dtype=np.int64)
+        self._moving_hits = np.zeros(self.num_robots, dtype=np.int64)
         self._open_contacts = np.zeros(self.num_robots, dtype=np.int64)
         # Substeps run since the checkpoint (counted at the end of each step), and that count
         # at the end of the step in which a contact last ended: pymunk keeps an ended contact
@@ -218,6 +255,13 @@ class World:
             begin=self._on_robot,
             separate=self._on_separate,
         )
+        if self.moving_bodies:
+            self.space.on_collision(
+                _ROBOT_COLLISION_TYPE,
+                _MOVING_COLLISION_TYPE,
+                begin=self._on_moving,
+                separate=self._on_separate,
+            )
         self._buffer = pymunk.batch.Buffer()
         self._rows = self._batch_rows()
         # One record per body the batch API iterates (the static body included). The write
@@ -228,8 +272,10 @@ class World:
         self._write_buffer.set_float_buf(self._velocity)
         self._plan = np.zeros((self.substeps, self._num_records, 3))
         self._pose_index = (self._rows[:, None] * 3 + np.array([1, 2, 0])).ravel()
-        self._checkpoint = (poses.copy(), velocities.copy())
+        self._moving_rows = self._record_rows(self.moving_bodies)
+        self._checkpoint = (poses.copy(), velocities.copy(), self.steps, self._state.copy())
         self._logged = 0
+        self._log_failures = []
 
     @staticmethod
     def _obstacle_shapes(boxes) -> tuple[pymunk.Body, list[pymunk.Poly]]:
@@ -259,11 +305,16 @@ class World:
 
     def _batch_rows(self) -> np.ndarray:
         """Where each robot's record sits in pymunk's batch iteration order."""
+        return self._record_rows(self.bodies)
+
+    def _record_rows(self, bodies: list[pymunk.Body]) -> np.ndarray:
+        """Where each of ``bodies``' records sits in pymunk's batch iteration order."""
         self._buffer.clear()
         pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.BODY_ID, self._buffer)
         ids = np.frombuffer(self._buffer.int_buf(), dtype=np.int64).tolist()
         self._num_records = len(ids)
-        return np.array([ids.index(body.id) for body in self.bodies], dtype=np.int64)
+        where = {body_id: row for row, body_id in enumerate(ids)}
+        return np.array([where[body.id] for body in bodies], dtype=np.int64)
 
     def _on_obstacle(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
         for shape in arbiter.shapes:
@@ -275,6 +326,12 @@ class World:
         for shape in arbiter.shapes:
             self._robot_hits[shape.robot_index] += 1
             self._open_contacts[shape.robot_index] += 1
+
+    def _on_moving(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
+        for shape in arbiter.shapes:
+            if shape.collision_type == _ROBOT_COLLISION_TYPE:
+                self._moving_hits[shape.robot_index] += 1
+                self._open_contacts[shape.robot_index] += 1
 
     def _on_separate(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
         self._last_separate = self._substep
@@ -298,6 +355,41 @@ class World:
         pymunk.batch.get_space_bodies(self.space, _VELOCITY_FIELDS, self._buffer)
         raw = np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 3)
         return raw[self._rows]
+
+    @property
+    def moving_positions(self) -> np.ndarray:
+        """``(M, 2)`` the moving obstacles' centres now (their paths' at ``steps * dt``)."""
+        return self.moving.state(self.steps * self.dt)[0]
+
+    @property
+    def visible(self) -> np.ndarray:
+        """``(N,)`` bool, whether each robot is in the world (not removed)."""
+        return self._state != _REMOVED
+
+    @property
+    def failed(self) -> np.ndarray:
+        """``(N,)`` bool, whether each robot has failed (stopped or removed)."""
+        return self._state != _ALIVE
+
+    def fail(self, robot: int, mode: str) -> None:
+        """Robot ``robot`` fails now: ``"stop"`` freezes it where it is (an immovable obstacle),
+        ``"remove"`` takes its disc out of the world. Its later commands are ignored."""
+        if mode not in FAILURE_MODES:
+            raise ValueError(f"failure mode must be one of {FAILURE_MODES}, got {mode!r}")
+        if not 0 <= robot < self.num_robots or self._state[robot] != _ALIVE:
+            raise ValueError(f"robot {robot} cannot fail: it does not exist or already failed")
+        self._apply_failure(robot, FAILURE_MODES.index(mode) + 1)
+        self._log_failures.append((self._logged, robot, int(self._state[robot])))
+
+    def _apply_failure(self, robot: int, state: int) -> None:
+        body = self.bodies[robot]
+        self._state[robot] = state
+        body.velocity, body.angular_velocity = (0.0, 0.0), 0.0
+        if state == _STOPPED:
+            body.body_type = pymunk.Body.KINEMATIC
+        else:
+            for shape in list(body.shapes):
+                self.space.remove(shape)
 
     @property
     def touching(self) -> np.ndarray:
@@ -332,6 +424,8 @@ class World:
             The contacts that began during the period.
         """
         commands = np.asarray(commands, dtype=float)
+        if self._state.any():  # a failed robot moves no more, whatever it is sent
+            commands = np.where((self._state != _ALIVE)[:, None], 0.0, commands)
         headings = np.asarray(headings, dtype=float)
         if self._logged >= self.rebase_after and self._quiet():
             self._build(self.poses, self.velocities)
@@ -343,16 +437,28 @@ class World:
         self._logged = logged + 1
         self._obstacle_hits[:] = 0
         self._robot_hits[:] = 0
+        self._moving_hits[:] = 0
         h = self.dt / self.substeps
         plan = self._plan
         _velocity_plan(headings, commands, h, self._rows, plan)
+        if self.moving_bodies:
+            # On the path at this step, then the chord to where it is at the next one.
+            now = self.moving.state(self.steps * self.dt)[0]
+            chord = (self.moving.state((self.steps + 1) * self.dt)[0] - now) / self.dt
+            for body, (x, y) in zip(self.moving_bodies, now, strict=True):
+                body.position = (float(x), float(y))
+            plan[:, self._moving_rows, :2] = chord
+        self.steps += 1
         self._substep += self.substeps
         for k in range(self.substeps):
             self._velocity[...] = plan[k]
             pymunk.batch.set_space_bodies(self.space, _VELOCITY_FIELDS, self._write_buffer)
             self.space.step(h)
         return StepContacts(
-            self._obstacle_hits.copy(), self._robot_hits.copy(), self._open_contacts > 0
+            self._obstacle_hits.copy(),
+            self._robot_hits.copy(),
+            self._open_contacts > 0,
+            self._moving_hits.copy(),
         )
 
     def __deepcopy__(self, memo: dict) -> World:
@@ -368,7 +474,7 @@ class World:
         """
         clone = object.__new__(type(self))
         memo[id(self)] = clone
-        for name in ("dt", "substeps", "robot_radius", "rebase_after", "num_robots"):
+        for name in ("dt", "substeps", "robot_radius", "rebase_after", "num_robots", "moving"):
             setattr(clone, name, getattr(self, name))
         # Immutable: the map (a frozen GridMap) and the box corners built from it are shared;
         # the pymunk shapes are not (a shape belongs to one space).
@@ -378,11 +484,19 @@ class World:
         clone.space = None
         clone._log_commands = np.zeros_like(self._log_commands)
         clone._log_headings = np.zeros_like(self._log_headings)
-        clone._build(*self._checkpoint)
-        for commands, headings in zip(
-            self._log_commands[: self._logged], self._log_headings[: self._logged], strict=True
+        poses, velocities, clone.steps, state = self._checkpoint
+        clone._state = state.copy()
+        clone._build(poses, velocities)
+        failures = list(self._log_failures)
+        for step, (commands, headings) in enumerate(
+            zip(self._log_commands[: self._logged], self._log_headings[: self._logged], strict=True)
         ):
+            while failures and failures[0][0] == step:
+                _, robot, code = failures.pop(0)
+                clone.fail(robot, FAILURE_MODES[code - 1])
             clone.step(commands, headings)
+        for _, robot, code in failures:  # failed after the last step
+            clone.fail(robot, FAILURE_MODES[code - 1])
         same = (
             clone._logged == self._logged
             and np.array_equal(clone.poses, self.poses)

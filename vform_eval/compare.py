@@ -10,7 +10,7 @@ way), recorded by :func:`vform_eval.rollout.record_episode` and scored by
   hashes, the settings and the exact command;
 * ``comparison.md`` — the same as tables;
 * ``bars_<metric>.png`` — a bar per policy with its confidence interval;
-* ``trajectories_<scenario>-<seed>.png`` — the map with each policy's paths (episode 0).
+* ``trajectories_<entry>-<seed>.png`` — the map with each policy's paths (episode 0).
 
 ``out`` is a *comparison folder*, created or replaced whole like a run folder
 (:mod:`vform_eval.safe_output`): checked before the first episode (never ``.``, a parent of
@@ -40,7 +40,6 @@ import os
 import re
 import shutil
 from collections.abc import Sequence
-from dataclasses import asdict
 from pathlib import Path
 
 from tqdm import tqdm
@@ -73,8 +72,9 @@ _RAY_RUNNER = "vform_eval.ray_backend:run_episodes"
 def entry_env(entry: SuiteEntry, max_steps: int | None, overrides: dict | None = None):
     """The env of a suite entry under the comparison's cap and env overrides."""
     caps = [m for m in (entry.max_steps, max_steps) if m is not None]
+    options = suites.env_options(entry, overrides)  # the entry's own, e.g. its channel
     return vform_env.parallel_env(
-        suites.build(entry), **{**(overrides or {}), "max_steps": min(caps) if caps else None}
+        suites.build(entry), **{**options, "max_steps": min(caps) if caps else None}
     )
 
 
@@ -105,7 +105,7 @@ _COMPARISON_KEYS = frozenset(
 # What `vform compare` writes into its folder: comparison.json, comparison.md, a bar chart
 # per metric, an overlay per (scenario, seed).
 _COMPARISON_FILES = re.compile(
-    r"^(?:comparison\.json|comparison\.md|bars_[a-z0-9_]+\.png|trajectories_[A-Za-z0-9_]+--?\d+\.png)$"
+    r"^(?:comparison\.json|comparison\.md|bars_[a-z0-9_]+\.png|trajectories_[A-Za-z0-9_-]+-\d+\.png)$"
 )
 
 
@@ -155,7 +155,7 @@ def _write_folder(out: Path, result: dict, overlays: list, plots: bool, overwrit
                 plot_bars(staging / f"bars_{key}.png", result, key, label, names)
             for entry, env, paths in overlays:
                 plot_overlay(
-                    staging / f"trajectories_{entry.scenario}-{entry.seed}.png",
+                    staging / f"trajectories_{entry.name or entry.scenario}-{entry.seed}.png",
                     f"{entry.label}: leader (thick) and robot paths, episode 0",
                     env.reference.poses,
                     paths,
@@ -306,7 +306,7 @@ def compare(
     ]
     result = {
         "suite": name,
-        "entries": [asdict(entry) for entry in entries],
+        "entries": [entry.as_dict() for entry in entries],
         "policies": policies,
         "episodes_per_entry": episodes,
         "max_steps": max_steps,

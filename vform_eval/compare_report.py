@@ -30,6 +30,11 @@ def _cell(stat: dict, digits: int = 3) -> str:
     return text if stat["ci95"] is None else f"{text} ± {stat['ci95']:.2g}"
 
 
+def _label(entry: dict) -> str:
+    """An entry's label; comparison.json files written before entries had names lack it."""
+    return entry.get("label", f"{entry['scenario']}/{entry['seed']}")
+
+
 def comparison_markdown(result: dict) -> str:
     """``comparison.md``: the overall table, then the main metrics per entry."""
     policies = result["policies"]
@@ -61,7 +66,7 @@ def comparison_markdown(result: dict) -> str:
     lines += ["| entry | policy | " + " | ".join(labels[k] for k in main) + " |"]
     lines += ["|---" * (len(main) + 2) + "|"]
     for entry in result["entries"]:
-        label = f"{entry['scenario']}/{entry['seed']}"
+        label = _label(entry)
         for p in policies:
             agg = result["per_entry"][p][label]
             cells = " | ".join(_cell(agg[k]) for k in main)
@@ -69,7 +74,7 @@ def comparison_markdown(result: dict) -> str:
     lines += ["", "## Entries", "", "| entry | content hash | max steps |", "|---|---|---|"]
     for entry in result["entries"]:
         lines.append(
-            f"| {entry['scenario']}/{entry['seed']} | `{entry['content_hash'][:16]}` | "
+            f"| {_label(entry)} | `{entry['content_hash'][:16]}` | "
             f"{entry['max_steps'] or 'scenario'} |"
         )
     return "\n".join(lines) + "\n"

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import matplotlib
 import numpy as np
+from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
@@ -80,6 +81,56 @@ def plot_plan(
     return Path(path)
 
 
+# Above this many robots a figure names none of them in its legend (one entry each would
+# bury the plot): the leader and one "robots" entry stand for them.
+_LEGEND_ROBOTS = 10
+_MOVING_COLOUR = "tab:purple"
+# Moving obstacles drawn at every V snapshot only up to this many (each is a patch).
+_SNAPSHOT_MOVING = 50
+
+
+def _lengths(failed_at: np.ndarray | None, n: int, steps: int, extra: int) -> np.ndarray:
+    """``(n,)`` how many saved indices of each robot to draw: all ``steps + 1``, or up to
+    its failure (``failed_at + extra``: 1 includes the failure pose, 0 stops before it)."""
+    if failed_at is None:
+        return np.full(n, steps + 1)
+    failed_at = np.asarray(failed_at)
+    return np.where(failed_at >= 0, failed_at + extra, steps + 1)
+
+
+def _robot_lines(
+    ax, xs: np.ndarray, ys: np.ndarray, lengths: np.ndarray, lw: float, autolim: bool = False
+) -> None:
+    """Every robot's curve (columns of ``xs``/``ys``, each cut at its length) as one
+    collection, coloured as its robot (one artist, however many robots)."""
+    segments = [
+        np.column_stack((xs[:length, i], ys[:length, i])) for i, length in enumerate(lengths)
+    ]
+    colours = [_ROBOT_COLOURS(i % 10) for i in range(len(segments))]
+    ax.add_collection(LineCollection(segments, colors=colours, linewidths=lw), autolim=autolim)
+
+
+def _draw_moving(ax, centres: np.ndarray, radius: np.ndarray, k: int, alpha: float) -> None:
+    """The moving obstacles' discs at saved index ``k``."""
+    discs = [Circle((x, y), r) for (x, y), r in zip(centres[k], radius, strict=True)]
+    ax.add_collection(
+        PatchCollection(
+            discs, facecolor=_MOVING_COLOUR, edgecolor=_MOVING_COLOUR, alpha=alpha, zorder=3
+        ),
+        autolim=False,
+    )
+
+
+def _draw_trails(ax, centres: np.ndarray, lo: int = 0, hi: int | None = None) -> None:
+    """Thin lines through each moving obstacle's centres over saved indices ``lo..hi``."""
+    part = centres[lo:hi]
+    segments = [part[:, m] for m in range(part.shape[1])]
+    ax.add_collection(
+        LineCollection(segments, colors=_MOVING_COLOUR, linewidths=0.7, alpha=0.6, zorder=2),
+        autolim=False,
+    )
+
+
 def plot_trajectories(
     path: Path,
     grid: GridMap,
@@ -91,30 +142,68 @@ def plot_trajectories(
     extra_obstacles: Sequence[Sequence[int]] = (),
     snapshots: int = 8,
     insets: int = 2,
+    *,
+    moving: np.ndarray | None = None,
+    moving_radius: np.ndarray | None = None,
+    failed_at: np.ndarray | None = None,
+    leaders: np.ndarray | None = None,
 ) -> Path:
     """Figure 3: map, reference, every robot's path, V snapshots, zoomed insets B1, B2.
 
     The insets zoom on the moments of largest formation distortion (largest spread of the
-    robots around their mean), the paper's B1/B2 views.
+    robots around their mean), the paper's B1/B2 views. Moving obstacles (``moving``:
+    ``(T + 1, M, 2)`` centres, ``moving_radius`` ``(M,)``) are drawn as thin trails with
+    their disc at the end (and faintly at each snapshot); a robot that failed
+    (``failed_at``, ``(N,)``, ``-1``: never) has its path end at an X and leaves the V
+    snapshots after it; ``leaders`` ``(T + 1,)`` is the V's leader at each index (``None``:
+    ``leader`` throughout). With more than ten robots the legend names only the leader.
     """
+    poses = np.asarray(poses)
+    steps, n = len(poses) - 1, poses.shape[1]
+    lengths = _lengths(failed_at, n, steps, 1)
+    flying = np.arange(steps + 1)[:, None] < _lengths(failed_at, n, steps, 0)
+    has_moving = moving is not None and np.shape(moving)[1] > 0
     fig = Figure(figsize=(11, 11 * grid.shape[0] / max(grid.shape[1], 1) + 0.8))
     ax = fig.subplots()
     plot_map(ax, grid, extra_obstacles)
     ax.plot(reference[:, 0], reference[:, 1], "--", color="black", lw=1, label="reference")
-    for i, name in enumerate(agents):
+    if n <= _LEGEND_ROBOTS:
+        for i, name in enumerate(agents):
+            ax.plot(
+                poses[: lengths[i], i, 0],
+                poses[: lengths[i], i, 1],
+                color=_ROBOT_COLOURS(i % 10),
+                lw=1.2,
+                label=f"{name}{' (leader)' if i == leader else ''}",
+            )
+    else:
+        _robot_lines(ax, poses[..., 0], poses[..., 1], lengths, 0.6)
+        ax.plot([], [], color="grey", lw=0.6, label=f"{n} robots")
         ax.plot(
-            poses[:, i, 0],
-            poses[:, i, 1],
-            color=_ROBOT_COLOURS(i % 10),
-            lw=1.2,
-            label=f"{name}{' (leader)' if i == leader else ''}",
+            poses[: lengths[leader], leader, 0],
+            poses[: lengths[leader], leader, 1],
+            color="black",
+            lw=1.4,
+            label=f"{agents[leader]} (leader)",
         )
-    steps = np.linspace(0, len(poses) - 1, snapshots).astype(int)
-    for k in steps:
-        _draw_v(ax, poses[k], leader, robot_radius)
-    spread = np.linalg.norm(
-        poses[:, :, :2] - poses[:, :, :2].mean(axis=1, keepdims=True), axis=-1
-    ).std(axis=1)
+    failed = [] if failed_at is None else np.flatnonzero(np.asarray(failed_at) >= 0)
+    if len(failed):
+        ends = poses[np.asarray(failed_at)[failed], failed, :2]
+        ax.plot(*ends.T, "x", color="tab:red", ms=9, mew=2.2, zorder=7, label="robot failed")
+    if has_moving:
+        moving = np.asarray(moving)
+        _draw_trails(ax, moving)
+        _draw_moving(ax, moving, moving_radius, steps, 0.55)
+        ax.add_patch(Circle((0, 0), 0, color=_MOVING_COLOUR, label="moving obstacle"))
+    leaders = np.full(steps + 1, leader) if leaders is None else np.asarray(leaders)
+    picks_snap = np.linspace(0, steps, snapshots).astype(int)
+    for k in picks_snap:
+        _draw_v(ax, poses[k], int(leaders[k]), robot_radius, flying[k], lengths > k)
+        if has_moving and k != steps and moving.shape[1] <= _SNAPSHOT_MOVING:
+            _draw_moving(ax, moving, moving_radius, k, 0.18)
+    points = np.where(flying[..., None], poses[:, :, :2], np.nan)
+    centre_of = np.nanmean(points, axis=1, keepdims=True)
+    spread = np.nanstd(np.linalg.norm(points - centre_of, axis=-1), axis=1)
     picks: list[int] = []
     for k in np.argsort(spread)[::-1]:
         if all(abs(k - p) > len(poses) // 10 for p in picks):
@@ -122,18 +211,21 @@ def plot_trajectories(
         if len(picks) == insets:
             break
     for number, k in enumerate(sorted(picks), start=1):
-        centre = poses[k, :, :2].mean(axis=0)
+        centre = centre_of[k, 0]
         inset = ax.inset_axes([0.02 + 0.26 * (number - 1), 0.70, 0.25, 0.28])
         plot_map(inset, grid, extra_obstacles)
         inset.plot(reference[:, 0], reference[:, 1], "--", color="black", lw=0.8)
-        for i in range(poses.shape[1]):
-            lo = max(0, k - 60)
-            inset.plot(
-                poses[lo : k + 1, i, 0], poses[lo : k + 1, i, 1], color=_ROBOT_COLOURS(i % 10), lw=1
-            )
-        _draw_v(inset, poses[k], leader, robot_radius)
-        inset.set_xlim(centre[0] - 6, centre[0] + 6)
-        inset.set_ylim(centre[1] - 6, centre[1] + 6)
+        lo = max(0, k - 60)
+        shown = np.clip(lengths, lo, k + 1) - lo
+        _robot_lines(inset, poses[lo:, :, 0], poses[lo:, :, 1], shown, 1.0)
+        _draw_v(inset, poses[k], int(leaders[k]), robot_radius, flying[k], lengths > k)
+        if has_moving:
+            _draw_trails(inset, moving, lo, k + 1)
+            _draw_moving(inset, moving, moving_radius, k, 0.55)
+        # 12 map units across, or the whole V where it is wider (a large formation).
+        half = max(6.0, 1.15 * float(np.nanmax(np.linalg.norm(points[k] - centre, axis=-1))))
+        inset.set_xlim(centre[0] - half, centre[0] + half)
+        inset.set_ylim(centre[1] - half, centre[1] + half)
         inset.set_xticks([])
         inset.set_yticks([])
         inset.set_xlabel("")
@@ -147,35 +239,82 @@ def plot_trajectories(
     return Path(path)
 
 
-def _draw_v(ax, poses: np.ndarray, leader: int, robot_radius: float) -> None:
+def _draw_v(
+    ax,
+    poses: np.ndarray,
+    leader: int,
+    robot_radius: float,
+    flying: np.ndarray | None = None,
+    shown: np.ndarray | None = None,
+) -> None:
+    """One V snapshot: the robots ``shown`` (all by default) as discs with their heading,
+    the line through the ``flying`` ones and the leader's marker."""
+    n = len(poses)
+    flying = np.ones(n, bool) if flying is None else np.asarray(flying)
+    shown = np.ones(n, bool) if shown is None else np.asarray(shown)
     # Index order traces the V: the left branch, the leader at the apex, the right branch
-    # (vform_model.formation numbers the robots so).
-    ax.plot(poses[:, 0], poses[:, 1], "-", color="grey", lw=0.6, alpha=0.8)
-    for i, (x, y, theta) in enumerate(poses):
-        ax.add_patch(Circle((x, y), robot_radius, color=_ROBOT_COLOURS(i % 10), zorder=4))
-        ax.plot(
-            [x, x + 2 * robot_radius * np.cos(theta)],
-            [y, y + 2 * robot_radius * np.sin(theta)],
-            color="black",
-            lw=0.6,
-            zorder=5,
-        )
-    ax.plot(*poses[leader, :2], "k^", ms=4, zorder=6)
+    # (vform_model.formation numbers the robots so, and a re-formed V keeps the order).
+    ax.plot(poses[flying, 0], poses[flying, 1], "-", color="grey", lw=0.6, alpha=0.8)
+    index = np.flatnonzero(shown)
+    x, y, theta = poses[index].T
+    discs = [Circle((a, b), robot_radius) for a, b in zip(x, y, strict=True)]
+    ax.add_collection(
+        PatchCollection(discs, facecolor=[_ROBOT_COLOURS(i % 10) for i in index], zorder=4),
+        autolim=False,
+    )
+    tips = np.stack(
+        (
+            np.column_stack((x, y)),
+            np.column_stack(
+                (x + 2 * robot_radius * np.cos(theta), y + 2 * robot_radius * np.sin(theta))
+            ),
+        ),
+        axis=1,
+    )
+    ax.add_collection(LineCollection(tips, colors="black", linewidths=0.6, zorder=5), autolim=False)
+    if flying[leader]:
+        ax.plot(*poses[leader, :2], "k^", ms=4, zorder=6)
 
 
 def plot_errors(
-    path: Path, t: np.ndarray, errors: np.ndarray, agents: Sequence[str], ylabel: str, title: str
+    path: Path,
+    t: np.ndarray,
+    errors: np.ndarray,
+    agents: Sequence[str],
+    ylabel: str,
+    title: str,
+    *,
+    failed_at: np.ndarray | None = None,
 ) -> Path:
-    """Figures 4 / 5: one error curve per robot over time."""
+    """Figures 4 / 5: one error curve per robot over time (a failed robot's ends where it
+    failed, ``failed_at``); with more than ten robots, thin unlabelled curves and their mean
+    over the robots flying (the legend names none)."""
+    errors = np.asarray(errors)
+    steps, n = len(t) - 1, errors.shape[1]
+    lengths = _lengths(failed_at, n, steps, 0)
     fig = Figure(figsize=(10, 4))
     ax = fig.subplots()
-    for i, name in enumerate(agents):
-        ax.plot(t, errors[:, i], color=_ROBOT_COLOURS(i % 10), lw=1, label=name)
+    if n <= _LEGEND_ROBOTS:
+        for i, name in enumerate(agents):
+            ax.plot(
+                t[: lengths[i]],
+                errors[: lengths[i], i],
+                color=_ROBOT_COLOURS(i % 10),
+                lw=1,
+                label=name,
+            )
+        ax.legend(fontsize=8, ncol=min(len(agents), 6))
+    else:
+        _robot_lines(ax, np.broadcast_to(t[:, None], errors.shape), errors, lengths, 0.4, True)
+        flying = np.arange(steps + 1)[:, None] < lengths
+        mean = np.where(flying, errors, 0.0).sum(axis=1) / np.maximum(flying.sum(axis=1), 1)
+        ax.plot(t, mean, color="black", lw=1.5, label=f"mean over the robots ({n})")
+        ax.autoscale_view()
+        ax.legend(fontsize=8)
     ax.set_xlabel("t [s]")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncol=min(len(agents), 6))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     return Path(path)
@@ -212,26 +351,35 @@ def plot_overlay(
     names: dict[str, str],
 ) -> Path:
     """The map and the ``(K, 3)`` reference path with each record's leader (thick) and robot
-    paths, labelled by ``names``; every record is of the same scenario."""
+    paths, labelled by ``names`` (a robot that failed ends at an X), and the first record's
+    moving obstacle trails; every record is of the same scenario."""
     first = next(iter(records.values()))
     grid = first.grid
     fig = Figure(figsize=(9, 9 * grid.shape[0] / max(grid.shape[1], 1) + 0.8))
     ax = fig.subplots()
     plot_map(ax, grid, first.extra_obstacles)
     ax.plot(reference[:, 0], reference[:, 1], "--", color="black", lw=1, label="reference")
+    if first.moving_obstacle_radius is not None and len(first.moving_obstacle_radius):
+        _draw_trails(ax, first.moving_obstacles)
     for i, (spec, record) in enumerate(records.items()):
         colour = _ROBOT_COLOURS(i % 10)
+        steps = len(record.poses) - 1
+        lengths = _lengths(record.failed_at, record.poses.shape[1], steps, 1)
         for j in range(record.poses.shape[1]):
             leader = j == record.leader
             ax.plot(
-                record.poses[:, j, 0],
-                record.poses[:, j, 1],
+                record.poses[: lengths[j], j, 0],
+                record.poses[: lengths[j], j, 1],
                 color=colour,
                 lw=2.0 if leader else 0.8,
                 alpha=1.0 if leader else 0.6,
                 label=names[spec] if leader else None,
             )
-        ax.plot(*record.poses[-1, :, :2].T, "o", color=colour, ms=3)
+        ends = record.poses[np.minimum(lengths, steps + 1) - 1, np.arange(len(lengths)), :2]
+        failed = lengths <= steps
+        ax.plot(*ends[~failed].T, "o", color=colour, ms=3)
+        if failed.any():
+            ax.plot(*ends[failed].T, "x", color=colour, ms=6, mew=1.8)
     # Short (capped) episodes cover a corner of the map: zoom on where the robots went.
     visited = np.concatenate([r.poses[:, :, :2].reshape(-1, 2) for r in records.values()])
     if len(visited):

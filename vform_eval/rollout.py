@@ -12,16 +12,18 @@ the wrapped model's). :func:`record_episode` drives one episode and returns an
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Protocol
 
 import numpy as np
 from tqdm import tqdm
 
+from vform_env.config import EnvConfig, parse_failure
 from vform_env.env import VFormationEnv
 from vform_eval.record import EpisodeRecord
 
-__all__ = ["Policy", "record_episode"]
+__all__ = ["Policy", "env_options", "failure_modes", "record_episode"]
 
 
 class Policy(Protocol):
@@ -35,6 +37,54 @@ class Policy(Protocol):
     def act(self, observations: dict, infos: dict) -> dict: ...
 
 
+def _per_robot(name: str, values, live: np.ndarray, n: int, fill: float, dtype: type) -> np.ndarray:
+    """A policy report's per-robot ``values`` as ``(n,)``: given for every robot or for the
+    ``live`` ones only (in their order); the others (failed robots, which did not act) get
+    ``fill``."""
+    values = np.asarray(values)
+    out = np.full(n, fill, dtype=dtype)
+    if values.shape == (n,):
+        out[live] = values[live]
+    elif values.shape == (len(live),):
+        out[live] = values
+    else:
+        raise ValueError(
+            f"policy report: {name} has shape {values.shape}, expected ({n},) for every robot "
+            f"or ({len(live)},) for the robots acting"
+        )
+    return out
+
+
+def _json_safe(value):
+    """A config value as JSON holds it (tuples as lists, numpy scalars as numbers)."""
+    if isinstance(value, tuple | list):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def env_options(env: VFormationEnv) -> dict:
+    """The env's options that differ from :class:`vform_env.EnvConfig`'s defaults: with the
+    scenario, what the episode ran under (``meta.json``'s ``env_options``)."""
+    default = EnvConfig()
+    return {
+        f.name: _json_safe(getattr(env.config, f.name))
+        for f in dataclasses.fields(env.config)
+        if getattr(env.config, f.name) != getattr(default, f.name)
+    }
+
+
+def failure_modes(env: VFormationEnv) -> np.ndarray:
+    """``(N,)`` how each robot failed (``"stop"`` / ``"remove"``), ``""`` if it did not."""
+    modes = np.full(len(env.possible_agents), "", dtype="<U6")
+    for entry in env.config.failures:
+        robot, _, mode = parse_failure(entry)
+        if env.failed_at[robot] >= 0:
+            modes[robot] = mode
+    return modes
+
+
 def record_episode(
     env: VFormationEnv,
     policy: Policy,
@@ -44,17 +94,30 @@ def record_episode(
 ) -> EpisodeRecord:
     """Runs ``policy`` on ``env`` for one episode and records it.
 
+    The policy is given the observations and infos of the agents that act next
+    (``env.agents``): after a robot fails, the env's step still reports it once (its
+    termination), and from then on it is not asked for an action. Per-robot rows of a
+    failed robot are padded from then on (:class:`EpisodeRecord`: rewards, collisions and
+    iterations 0, solve times NaN; poses, targets and commands are the env's). The moving
+    obstacles' centres are recorded after the reset and after each step.
+
     Args:
         env: A :class:`VFormationEnv` (not a wrapper: the true state is read from it).
         policy: Anything with ``reset()`` and ``act(observations, infos)``.
         seed: Passed to ``env.reset``.
         progress: Show a tqdm progress bar.
         description: The progress bar's label.
+
+    Raises:
+        ValueError: The policy reports per-robot solve times or iterations of neither
+            ``N`` nor the acting robots' count.
     """
     n = len(env.possible_agents)
+    index = env.agent_name_mapping
     observations, infos = env.reset(seed=seed)
     policy.reset()
     poses, measured, targets = [env.true_poses], [env.measured_poses], [env.targets]
+    moving = [env.moving_obstacle_positions]
     reference = [env.reference.sample(0.0)]
     commands, collisions, rewards, act_time = [], [], [], []
     solve_time, cycle_time, iterations = [], [], []
@@ -64,23 +127,38 @@ def record_episode(
         bar = tqdm(total=env.max_steps, desc=description or "episode", unit="step")
     try:
         while env.agents:
+            agents = list(env.agents)
+            if len(observations) != len(agents):  # a robot failed last step: it acts no more
+                observations = {a: observations[a] for a in agents}
+                infos = {a: infos[a] for a in agents}
+            live = np.array([index[a] for a in agents], dtype=np.int64)
             start = time.perf_counter()
             actions = policy.act(observations, infos)
             elapsed = time.perf_counter() - start
             observations, reward, terminations, _, infos = env.step(actions)
             report = getattr(policy, "last_report", None)
             commands.append(env.commands)
-            collisions.append([infos[a]["collisions"] for a in env.possible_agents])
-            rewards.append([reward[a] for a in env.possible_agents])
+            collisions.append(
+                [infos[a]["collisions"] if a in infos else 0 for a in env.possible_agents]
+            )
+            rewards.append([reward.get(a, 0.0) for a in env.possible_agents])
             act_time.append(elapsed)
-            solve_time.append(np.full(n, np.nan) if report is None else report.solve_time)
-            iterations.append(np.zeros(n, dtype=np.int64) if report is None else report.iterations)
+            if report is None:
+                solve_time.append(np.full(n, np.nan))
+                iterations.append(np.zeros(n, dtype=np.int64))
+            else:
+                solve_time.append(
+                    _per_robot("solve_time", report.solve_time, live, n, np.nan, float)
+                )
+                iterations.append(_per_robot("iterations", report.iterations, live, n, 0, np.int64))
             cycle_time.append(elapsed if report is None else report.cycle_time)
             poses.append(env.true_poses)
             measured.append(env.measured_poses)
             targets.append(env.targets)
+            moving.append(env.moving_obstacle_positions)
             reference.append(env.reference.sample(env.time))
-            terminated = any(terminations.values())
+            # The goal ends the episode for everyone; a failure only for the robot that failed.
+            terminated = bool(terminations) and all(terminations.values())
             if bar is not None:
                 bar.update(1)
     finally:
@@ -96,7 +174,12 @@ def record_episode(
         "noise": env.noise,
         "steps": env.steps,
         "fallbacks": dict(fallbacks) if fallbacks is not None else None,
+        "env_options": env_options(env),
     }
+    if env.scenario.moving_obstacles:
+        meta["moving_obstacles"] = [o.as_dict() for o in env.scenario.moving_obstacles]
+    m = len(env.moving)
+    spec = env.formation_spec
     return EpisodeRecord(
         t=env.config.dt * np.arange(env.steps + 1),
         poses=np.array(poses),
@@ -122,5 +205,11 @@ def record_episode(
         slot_tolerance=env.config.slot_tolerance,
         terminated=terminated,
         extra_obstacles=np.asarray(env.scenario.extra_obstacles, dtype=np.int64).reshape(-1, 4),
+        moving_obstacles=np.array(moving, dtype=float).reshape(len(moving), m, 2),
+        moving_obstacle_radius=env.moving_obstacle_radius,
+        failed_at=env.failed_at.copy(),
+        failure_mode=failure_modes(env),
+        formation_spacing=float(spec.spacing),
+        formation_half_angle_deg=float(spec.half_angle_deg),
         meta=meta,
     )

@@ -56,6 +56,10 @@ def _write_figures(folder: Path, record: EpisodeRecord) -> None:
         record.leader,
         record.robot_radius,
         record.extra_obstacles,
+        moving=record.moving_obstacles,
+        moving_radius=record.moving_obstacle_radius,
+        failed_at=record.failed_at,
+        leaders=record.leaders(),
     )
     plot_errors(
         folder / "position_error.png",
@@ -64,6 +68,7 @@ def _write_figures(folder: Path, record: EpisodeRecord) -> None:
         record.agents,
         "position error [map units]",
         "Position error of each robot",
+        failed_at=record.failed_at,
     )
     plot_errors(
         folder / "heading_error.png",
@@ -72,6 +77,7 @@ def _write_figures(folder: Path, record: EpisodeRecord) -> None:
         record.agents,
         "heading error [deg]",
         "Heading error of each robot",
+        failed_at=record.failed_at,
     )
 
 

@@ -53,7 +53,10 @@ def episode_row(record: EpisodeRecord, policy: str, entry, episode: int) -> dict
         "time_to_goal_s": m["time_to_goal_s"],
         "control_effort": m.get("control_effort", 0.0),
         "compute_time_per_step_s": m["compute_time_per_step_s"],
-        "mean_reward": float(record.rewards.mean()) if record.rewards.size else 0.0,
+        # Over the robots flying at each step: a failed robot's padded zeros are not rewards.
+        "mean_reward": float(record.rewards[record.flying()[:-1]].mean())
+        if record.rewards.size
+        else 0.0,
     }
 
 

@@ -109,7 +109,9 @@ def _write_gif(frames: Iterable[np.ndarray], path: Path, fps: int) -> None:
     # encoded and written as it comes (Pillow's save(append_images=...) keeps them all);
     # like Pillow, only the box that changed since the previous frame is stored.
     palette = Image.new("P", (1, 1))
-    palette.putpalette([int(c) for colour in PALETTE for c in colour] + [0] * (768 - 18))
+    palette.putpalette(
+        [int(c) for colour in PALETTE for c in colour] + [0] * (768 - 3 * len(PALETTE))
+    )
     duration = round(1000 / fps)
     shape, previous = None, None
     with open(path, "wb") as handle:
@@ -163,10 +165,23 @@ def write_video(frames: Iterable[np.ndarray], stem: str | Path, fps: int = 20) -
 
 
 def run_frames(record: EpisodeRecord, every: int = 5) -> Iterator[np.ndarray]:
-    """The frames of a recorded run, every ``every``-th step, rendered one at a time."""
+    """The frames of a recorded run, every ``every``-th step, rendered one at a time: the
+    moving obstacles where they were, a failed robot grey from its failure on (not drawn
+    once it was removed from the world)."""
     renderer = Renderer(record.grid, record.reference[:, :2], max_pixels=600)
+    failed_at = np.asarray(record.failed_at)
+    removed = np.asarray(record.failure_mode) == "remove"
     for k in range(0, len(record.poses), every):
-        yield renderer.frame(record.poses[k], record.targets[k], record.robot_radius)
+        failed = (failed_at >= 0) & (failed_at <= k)
+        yield renderer.frame(
+            record.poses[k],
+            record.targets[k],
+            record.robot_radius,
+            moving=record.moving_obstacles[k],
+            moving_radius=record.moving_obstacle_radius,
+            failed=failed,
+            hidden=failed & removed,
+        )
 
 
 def write_run_video(stem: str | Path, record: EpisodeRecord, every: int = 5) -> Path:

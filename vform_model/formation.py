@@ -22,6 +22,7 @@ these edges.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -31,7 +32,7 @@ import numpy as np
 from vform_model.geometry import offset_point
 from vform_model.validation import is_int, is_real, require
 
-__all__ = ["MAX_ROBOTS", "Formation", "FormationSpec"]
+__all__ = ["MAX_ROBOTS", "Formation", "FormationSpec", "reform"]
 
 # The env keeps (N, N) pairwise arrays (200 MB of float64 at this size) and the DMPC one
 # problem per robot; 5000 leaves room for the 1,001-robot scaling runs.
@@ -238,3 +239,42 @@ class Formation:
             targets,
         )
         return targets
+
+
+def reform(spec: FormationSpec, alive: Sequence[int]) -> tuple[Formation, np.ndarray]:
+    """The V that the robots ``alive`` (indices into ``spec``'s V) re-form after failures.
+
+    One rule, shared by the env (which re-assigns slots and topology) and the controllers
+    (which must agree with it without being told): the survivors keep their order along
+    the V (robot ``0`` is the left wing tip, ``N - 1`` the right one) and fly a V of
+    ``len(alive)`` robots with the same spacing and branch angle. The leader stays the
+    leader while alive; otherwise the survivor of the lowest layer takes over, the left one
+    on a tie (the lower index). So a first-layer robot lost on one side shortens that
+    branch by one, the robots behind it moving up a layer.
+
+    Args:
+        spec: The V before the failures.
+        alive: The surviving robots, at least two.
+
+    Returns:
+        ``(formation, members)``: the survivors' V (robot ``k`` of it is ``members[k]`` of the
+        original one) and ``members``, ``alive`` sorted, as an int64 array.
+    """
+    members = np.array(sorted({int(i) for i in alive}), dtype=np.int64)
+    n = spec.num_robots
+    if len(members) < 2 or members[0] < 0 or members[-1] >= n:
+        raise ValueError(
+            f"a V needs at least two robots of the {n}: cannot re-form with {members.tolist()}"
+        )
+    old = spec.build()
+    if old.leader in members:
+        leader = old.leader
+    else:
+        leader = min(members.tolist(), key=lambda i: (int(old.layer[i]), i))
+    reformed = FormationSpec(
+        num_robots=len(members),
+        spacing=spec.spacing,
+        half_angle_deg=spec.half_angle_deg,
+        leader_index=int(np.flatnonzero(members == leader)[0]),
+    )
+    return reformed.build(), members

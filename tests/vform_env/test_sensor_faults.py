@@ -258,10 +258,10 @@ def test_deepcopy_mid_episode_branches_bit_identically_with_faults_on():
     env.reset(seed=13)
     for command in actions[:30]:
         env.step(command)
-    assert env._measurement_age.any()  # some measurement is being held at the copy
+    assert env._sensors.age.any()  # some measurement is being held at the copy
     clone = copy.deepcopy(env)
-    assert not np.shares_memory(clone._measurement_age, env._measurement_age)
-    assert not np.shares_memory(clone._bias, env._bias)
+    assert not np.shares_memory(clone._sensors.age, env._sensors.age)
+    assert not np.shares_memory(clone._sensors._bias, env._sensors._bias)
     branch = [clone.step(command) for command in actions[30:]]
     original = [env.step(command) for command in actions[30:]]
     for (obs_a, rew_a, _, _, inf_a), (obs_b, rew_b, _, _, inf_b) in zip(

@@ -58,12 +58,33 @@ def test_ray_rows_equal_the_in_process_rows(untrained_module, ray_session):
     assert ray.is_initialized()  # the caller's Ray is left to the caller
     assert len(here["rows"]) == len(entries) * len(policies)
     assert all(row["steps"] == 30 for row in here["rows"])
-    assert _without_timings(there["rows"]) == _without_timings(here["rows"])
+    # numpy policies give the same rows bit for bit. A torch network does not, across
+    # processes: a Ray worker runs torch on one thread (Ray sets OMP_NUM_THREADS=1), this
+    # process on every core, and a matrix product summed in another order rounds otherwise
+    # in the last float32 digits, which a closed loop carries into the metrics' 8th digit.
+    for a, b in zip(_without_timings(there["rows"]), _without_timings(here["rows"]), strict=True):
+        if a["policy"].startswith("rllib:"):
+            assert a.keys() == b.keys()
+            for key, value in b.items():
+                if isinstance(value, float):
+                    assert a[key] == pytest.approx(value, rel=1e-5, abs=1e-9), key
+                else:
+                    assert a[key] == value, key
+        else:
+            assert a == b
     assert there["backend"] == "ray" and here["backend"] == "inproc"
     for policy in policies:
+        exact = not policy.startswith("rllib:")
         for key, value in here["aggregates"][policy].items():
             if key not in TIMINGS:
-                assert there["aggregates"][policy][key] == value, (policy, key)
+                got = there["aggregates"][policy][key]
+                if exact:
+                    assert got == value, (policy, key)
+                    continue
+                assert got.keys() == value.keys(), key
+                for part, number in value.items():
+                    close = number is None or got[part] == pytest.approx(number, rel=1e-5, abs=1e-6)
+                    assert close, (key, part)
 
 
 def test_cli_ray_backend_starts_and_stops_its_own_ray(tmp_path, capsys, monkeypatch):

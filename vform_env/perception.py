@@ -1,0 +1,180 @@
+"""What the agents get of the state just reached: measurements, messages, sensed obstacles,
+observations, reward terms and infos.
+
+The half of :class:`vform_env.env.VFormationEnv` that senses; split off so that ``env.py``
+holds the API and the episode's bookkeeping. :class:`Perception` is a mixin of that class
+only: it reads the env's state (true poses, commands, lineup, channel, sensors, world) and
+writes what the docstring of :mod:`vform_env.env` documents.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vform_env.infos import sense_moving
+from vform_env.observation import fill_observations, targets_from_parents
+from vform_env.rewards import stage_terms
+from vform_model.rules import formation_at_goal
+
+__all__ = ["Perception"]
+
+
+class Perception:
+    """Sensing for :class:`vform_env.env.VFormationEnv` (see the module docstring)."""
+
+    def _observe(
+        self, new_collisions: np.ndarray, was_clipped: np.ndarray
+    ) -> tuple[dict, dict, np.ndarray]:
+        """Senses the state just reached (by a reset or a step): the targets, then from them
+        the observations, the reward terms and the infos."""
+        cfg, lineup = self.config, self.lineup
+        last = None if self.steps == 0 else self._measured
+        measured = self._measured = self._sensors.measure(self._true_poses, last, self._rng)
+        k = min(self.steps, len(self._reference_table) - cfg.reference_horizon - 1)
+        reference = self._reference_table[k : k + cfg.reference_horizon + 1]
+        reference_velocity = self._reference_velocity_table[k : k + cfg.reference_horizon + 1]
+        # A failed robot's target is where it is: no error, no pull.
+        self._targets = self._true_poses.copy()
+        targets_from_parents(
+            self._true_poses[lineup.parent],
+            lineup.parent,
+            lineup.relative,
+            lineup.leader,
+            reference[0],
+            self._targets,
+        )
+        if self.steps == 0:
+            received = self._channel.reset(self.topology.slot_owner, measured, self._channel_rng)
+        else:
+            received = self._channel.step(self.steps, measured, self._commands, self._channel_rng)
+        self._neighbour_age = received[2]
+        moving = self._sense_moving(measured)
+        cells, counts = self._cells_buffer, self._cells_count
+        cells[:] = 0.0  # the padding infos hand out after each robot's cells
+        self.grid.nearest_cells_into(measured[:, :2], cfg.obstacle_filter_radius, cells, counts)
+        cells = cells.copy()  # infos hand out rows of it: each step gets its own
+        observations = self._observations(
+            measured, received, reference[0], reference_velocity[0], cells, moving
+        )
+        terms = self._reward_terms(cells, new_collisions)
+        infos = self._info_builder.build(
+            self.possible_agents,
+            measured,
+            self.world.visible,
+            received[0],
+            received[2],
+            cfg.sensing_radius,
+            cells,
+            counts,
+            moving,
+            reference,
+            reference_velocity,
+            self.time,
+            self._sensors.age,
+            terms,
+            new_collisions,
+            self.collisions_total,
+            was_clipped,
+            self.clipped_total,
+        )
+        return observations, infos, terms
+
+    def _observations(
+        self,
+        measured: np.ndarray,
+        received: tuple[np.ndarray, np.ndarray, np.ndarray],
+        reference_pose: np.ndarray,
+        reference_velocity: np.ndarray,
+        cells: np.ndarray,
+        moving: tuple[np.ndarray, ...],
+    ) -> dict[str, np.ndarray]:
+        """Every agent's observation vector, from what it measures and receives (its target
+        from its parent's pose as last received)."""
+        cfg, lineup, topology = self.config, self.lineup, self.topology
+        poses, commands, _ = received
+        # Slot 0 is the parent's wherever there is one (AgentTopology: parent first).
+        targets = measured.copy()
+        targets_from_parents(
+            poses[:, 0], lineup.parent, lineup.relative, lineup.leader, reference_pose, targets
+        )
+        fill_observations(
+            measured,
+            targets,
+            self._commands,
+            poses[:, 0],
+            commands[:, 0],
+            lineup.parent,
+            reference_pose,
+            reference_velocity,
+            topology.slot_owner,
+            poses,
+            cells,
+            self._cells_count,
+            cfg.obs_obstacles,
+            cfg.obs_radius,
+            *moving,
+            cfg.obs_moving,
+            received[2],
+            cfg.obs_ages,
+            topology.role,
+            self._spaces.observation_low,
+            self._spaces.observation_high,
+            self._obs_buffer,
+        )
+        return dict(zip(self.possible_agents, self._obs_buffer.copy(), strict=True))
+
+    def _reward_terms(self, cells: np.ndarray, new_collisions: np.ndarray) -> np.ndarray:
+        """``(N, len(TERM_NAMES))`` the reward's terms, evaluated on the true state.
+
+        The cells are the ones found around the measured position (what the robot knows),
+        but their distances are measured from the true one.
+        """
+        cfg, topology = self.config, self.topology
+        stage_terms(
+            self._true_poses,
+            self._targets,
+            topology.edges,
+            topology.edge_distance,
+            cells,
+            self._cells_count,
+            self._commands,
+            new_collisions,
+            cfg.obstacle_radius,
+            cfg.safety_radius,
+            self._terms_buffer,
+        )
+        return self._terms_buffer
+
+    def _at_goal(self) -> bool:
+        """The termination rule (:func:`vform_model.rules.formation_at_goal`) now, on the
+        robots flying (a failed one is out of the V)."""
+        cfg, reference, lineup = self.config, self.reference, self.lineup
+        members = lineup.members
+        return bool(
+            formation_at_goal(
+                self._true_poses[members],
+                self._targets[members],
+                self.time,
+                lineup.formation.leader,
+                reference.poses[-1, :2],
+                reference.duration,
+                cfg.goal_tolerance,
+                cfg.slot_tolerance,
+            )
+        )
+
+    def _sense_moving(self, measured: np.ndarray) -> tuple[np.ndarray, ...]:
+        """What each robot senses of the moving obstacles now (fresh arrays, handed out)."""
+        n, p = len(measured), self.config.max_moving
+        out = (np.zeros((n, p, 2)), np.zeros((n, p, 2)), np.zeros((n, p)), np.zeros((n, p), bool))
+        if len(self.moving) and p:
+            positions, velocities = self.moving.state(self.time)
+            sense_moving(
+                measured,
+                positions,
+                velocities,
+                self.moving.radius,
+                self.config.sensing_radius,
+                *out,
+            )
+        return out

@@ -1,0 +1,307 @@
+"""Parameter sweeps (``vform sweep``): policies on a scenario over a grid of env options.
+
+A *grid* maps :class:`vform_env.EnvConfig` fields to the values to try; its *cells* are
+their cartesian product. Every (policy, cell, seed) is one episode
+(:func:`vform_eval.sweep_episode.run_cell`: the scenario built for the seed and the cell's
+V, the fixed options and the cell's, a row with every metric ``vform compare`` scores).
+
+Every finished episode is saved at once as its own file in the sweep folder
+(:mod:`vform_eval.sweep_folder`), so a sweep is resumable: a rerun loads the episodes
+already saved instead of running them, and refuses to mix in any saved under other
+settings (:class:`vform_eval.sweep_episode.SweepSettings`: scenario, fixed options, cap,
+DMPC options, gridded keys) or on a scenario whose content hash changed. ``sweep.json``,
+``sweep.md`` and the plots are rewritten at the end from every cell file in the folder
+(:mod:`vform_eval.sweep_report`, :mod:`vform_eval.sweep_plots`).
+
+Backends: ``"inproc"`` runs the episodes one after another here; ``"ray"``
+(:mod:`vform_eval.sweep_ray`, the ``rllib`` extra) as Ray tasks, each saved as it returns."""
+
+from __future__ import annotations
+
+import contextlib
+import difflib
+import importlib
+import itertools
+import json
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+import vform_env
+from vform_env import scenarios
+from vform_eval.policies import PolicyFactory, PolicySpec, dmpc_config
+from vform_eval.sweep_episode import Job, SweepSettings, episode_env, formation_of, run_cell
+from vform_eval.sweep_folder import (
+    canonical,
+    cell_file_name,
+    cell_label,
+    check_sweep_folder,
+    load_cells,
+    open_sweep_folder,
+    save_cell,
+)
+from vform_eval.sweep_report import summarise, write_outputs
+from vform_model.validation import is_int
+
+__all__ = ["BACKENDS", "SweepOutcome", "SweepSettings", "sweep"]
+
+BACKENDS = ("inproc", "ray")
+# Imported on use, as compare does: Ray is the optional rllib extra.
+_RAY_RUNNER = "vform_eval.sweep_ray:run_episodes"
+
+
+@dataclass(frozen=True)
+class SweepOutcome:
+    """What :func:`sweep` did.
+
+    Attributes:
+        result: The content of ``sweep.json``.
+        reused: Episodes loaded from the folder instead of run.
+        ran: Episodes run now.
+        out: The sweep folder (absolute).
+    """
+
+    result: dict
+    reused: int
+    ran: int
+    out: Path
+
+
+def _check_grid(grid: Mapping, fixed: Mapping, max_steps: int | None) -> dict[str, list]:
+    if not grid:
+        raise ValueError("the grid is empty: give at least one parameter to sweep")
+    names = vform_env.EnvConfig.field_names()
+    checked = {}
+    for key, values in grid.items():
+        if key not in names:
+            close = difflib.get_close_matches(str(key), names, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(
+                f"grid: {key!r} is not an env option{hint}; sweep vform_env.EnvConfig fields"
+            )
+        values = list(values)
+        if not values:
+            raise ValueError(f"grid {key}: no values")
+        seen = set()
+        for value in values:
+            try:
+                text = canonical(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"grid {key}: {value!r} is not a plain value") from None
+            if text in seen:
+                raise ValueError(f"grid {key}: the value {value!r} is given twice")
+            seen.add(text)
+        if key in fixed:
+            raise ValueError(f"{key} is both swept (grid) and fixed (an env override)")
+        if key == "max_steps" and max_steps is not None:
+            raise ValueError("max_steps is both swept (grid) and fixed (the episode cap)")
+        checked[key] = values
+    return checked
+
+
+def _check_inputs(policies, seeds, backend, address) -> tuple[list[PolicySpec], list[int]]:
+    specs = [PolicySpec.parse(p) for p in policies]
+    texts = [spec.text for spec in specs]
+    if not texts:
+        raise ValueError("give at least one policy")
+    if len(set(texts)) != len(texts):
+        raise ValueError(f"policy listed twice in {texts}")
+    seeds = list(seeds)
+    if not seeds:
+        raise ValueError("give at least one seed")
+    for seed in seeds:
+        if not is_int(seed) or seed < 0:
+            raise ValueError(f"seeds must be ints >= 0, got {seed!r}")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seed listed twice in {seeds}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise ValueError("address names a Ray cluster: it needs backend='ray'")
+    return specs, [int(s) for s in seeds]
+
+
+def _check_saved(settings: SweepSettings, saved, cache: dict, out: Path) -> None:
+    """Refuses saved episodes of other settings, or of a scenario that builds otherwise."""
+    advice = f"use another --out than {out}, or --overwrite to replace what vform sweep wrote"
+    for path, payload in saved:
+        expected = settings.recorded(PolicySpec.parse(payload["policy"]).kind)
+        there = payload["settings"]
+        if there != expected:
+            keys = sorted(set(expected) | set(there if isinstance(there, dict) else {}))
+            differ = [
+                k for k in keys if not isinstance(there, dict) or there.get(k) != expected.get(k)
+            ]
+            shown = "; ".join(
+                f"{k}: {json.dumps(expected.get(k))} now, "
+                f"{json.dumps(there.get(k) if isinstance(there, dict) else None)} there"
+                for k in differ[:2]
+            )
+            raise ValueError(
+                f"{path.name} in {out} was run with other settings ({shown}); {advice}"
+            )
+        seed, cell = payload["seed"], payload["cell"]
+        formation = formation_of(settings.options(cell))
+        if (seed, formation) not in cache:
+            cache[seed, formation] = scenarios.get_scenario(settings.scenario, seed, formation)
+        now = cache[seed, formation].content_hash()
+        if payload["row"].get("content_hash") != now:
+            raise ValueError(
+                f"{path.name} in {out} was run on scenario {settings.scenario}/{seed} with content "
+                f"hash {str(payload['row'].get('content_hash'))[:12]}, which now builds to "
+                f"{now[:12]} (the scenario code changed); {advice}"
+            )
+
+
+def _in_process(jobs: Sequence[Job], settings, factory) -> Iterator[tuple[int, dict]]:
+    for i, (policy, cell, seed) in enumerate(jobs):
+        yield i, run_cell(settings, policy, cell, seed, factory=factory)
+
+
+def _ray_runner():
+    module, _, attribute = _RAY_RUNNER.partition(":")
+    try:
+        return getattr(importlib.import_module(module), attribute)
+    except ModuleNotFoundError as exc:
+        if exc.name != "ray":
+            raise
+        raise ValueError("backend 'ray' needs Ray: pip install 'vform[rllib]'") from None
+
+
+def sweep(
+    out: str | Path,
+    grid: Mapping[str, Sequence],
+    policies: Sequence[str] = ("dmpc",),
+    scenario: str = "paper",
+    seeds: Sequence[int] = (0,),
+    overrides: Mapping | None = None,
+    max_steps: int | None = None,
+    solver: str = "sqp",
+    dmpc: Mapping | None = None,
+    command: str | None = None,
+    plots: bool = True,
+    progress: bool = False,
+    overwrite: bool = False,
+    allow_mismatch: bool = False,
+    backend: str = "inproc",
+    address: str | None = None,
+    log: Callable[[str], None] | None = None,
+) -> SweepOutcome:
+    """Runs every policy on every cell of ``grid`` with every seed, resumably, into ``out``.
+
+    Args:
+        out: The sweep folder: created if missing; an existing one must be empty or one
+            vform sweep wrote (:func:`vform_eval.sweep_folder.sweep_refusal`).
+        grid: EnvConfig field -> the values to try (the cells: their cartesian product).
+        policies: Policy specs (:class:`vform_eval.policies.PolicySpec`).
+        scenario: A registered scenario, built per seed.
+        seeds: Scenario build and reset seeds.
+        overrides: Fixed EnvConfig options of every episode (not gridded).
+        max_steps: Cap on every episode's length [control steps].
+        solver: The DMPC backend.
+        dmpc: Other :class:`controllers.DMPCConfig` fields for the DMPC.
+        command: The command line, recorded in ``sweep.json`` and ``sweep.md``.
+        plots: Write the figures.
+        progress: Show a progress bar.
+        overwrite: Clear what vform sweep wrote in ``out`` first (a swap) and run all.
+        allow_mismatch: Let saved models drive envs with other options than their
+            ``train.json`` records.
+        backend: ``"inproc"`` or ``"ray"``.
+        address: With ``"ray"``: a cluster to join; ``None`` starts Ray here.
+        log: Where the one-line notes go (episodes reused; an interruption).
+
+    Everything is checked before the first episode: the grid (every cell is a valid
+    EnvConfig and builds an env), the policies against every cell's env, the folder, and
+    every saved episode against these settings.
+
+    Raises:
+        ValueError: A bad grid, seed, policy, option or backend; a refused folder
+            (``OutputFolderError``); saved episodes of other settings or scenario hashes.
+    """
+    log = log or (lambda _text: None)
+    specs, seeds = _check_inputs(policies, seeds, backend, address)
+    fixed = dict(overrides or {})
+    if "max_steps" in fixed:
+        if max_steps is not None:
+            raise ValueError("max_steps is given twice (the cap and an env override)")
+        max_steps = fixed.pop("max_steps")
+    grid = _check_grid(grid, fixed, max_steps)
+    if scenario not in scenarios.names():
+        raise ValueError(
+            f"unknown scenario {scenario!r}; registered: {', '.join(scenarios.names())}"
+        )
+    settings = SweepSettings(scenario, fixed, max_steps, solver, dict(dmpc or {}), tuple(grid))
+    dmpc_config(solver, settings.dmpc)  # a bad DMPC option fails here
+    try:
+        vform_env.EnvConfig.from_overrides(settings.options({}))
+    except ValueError as exc:
+        raise ValueError(f"env option: {exc}") from None
+    cells = [dict(zip(grid, values, strict=True)) for values in itertools.product(*grid.values())]
+    for cell in cells:
+        try:
+            vform_env.EnvConfig.from_overrides(settings.options(cell))
+        except ValueError as exc:
+            raise ValueError(f"grid cell {cell_label(cell)}: {exc}") from None
+    out = check_sweep_folder(out, overwrite)
+    cache: dict = {}
+    envs = []
+    try:
+        for cell in cells:
+            try:
+                envs.append(episode_env(settings, cell, seeds[0], cache))
+            except ValueError as exc:
+                raise ValueError(f"grid cell {cell_label(cell)}: {exc}") from None
+        factory = PolicyFactory(specs, envs, solver, settings.dmpc, allow_mismatch)
+        for cell, env in zip(cells, envs, strict=True):
+            for spec in specs:
+                try:
+                    factory.make(spec, env, seeds[0])
+                except ValueError as exc:
+                    raise ValueError(f"grid cell {cell_label(cell)}, {spec.text}: {exc}") from None
+    finally:
+        for env in envs:
+            env.close()
+    saved = [] if overwrite else load_cells(out)
+    _check_saved(settings, saved, cache, out)
+    done = {path.name for path, _ in saved}
+    wanted = [(spec.text, cell, seed) for cell in cells for seed in seeds for spec in specs]
+    jobs = [job for job in wanted if cell_file_name(*job) not in done]
+    reused = len(wanted) - len(jobs)
+    log(f"{reused} of {len(wanted)} episodes already in {out} (reused), {len(jobs)} to run")
+    open_sweep_folder(out, overwrite)
+    if backend == "ray":
+        runner = _ray_runner()(jobs, settings, allow_mismatch=allow_mismatch, address=address)
+    else:
+        runner = _in_process(jobs, settings, factory)
+    ran = 0
+    bar = tqdm(total=len(jobs), disable=not progress, unit="ep")
+    try:
+        with contextlib.closing(runner):
+            for _i, payload in runner:
+                save_cell(out, payload)
+                ran += 1
+                bar.set_description(f"{payload['policy']} {cell_label(payload['cell'])}")
+                bar.update(1)
+    except KeyboardInterrupt:
+        bar.close()
+        log(
+            f"interrupted: {reused + ran} of {len(wanted)} episodes saved in {out}; "
+            "run the same command again to resume"
+        )
+        raise
+    bar.close()
+    everything = load_cells(out)
+    _check_saved(settings, everything, cache, out)
+    result = summarise(
+        settings,
+        [payload for _, payload in everything],
+        policies=[spec.text for spec in specs],
+        grid=grid,
+        seeds=seeds,
+        command=command,
+        backend=backend,
+    )
+    write_outputs(out, result, plots)
+    return SweepOutcome(result, reused, ran, out)
