@@ -76,10 +76,28 @@ PARAM_NAMES = (
     "separation_radius",
     "separation_safety_radius",
     "separation_weight",
+    "effort_turn_weight",
 )
 
-
 MAX_HORIZON = 1000
+
+# The length scale (``DMPCConfig.length_scale``): fields multiplied by S (lengths), by S
+# (speeds), by 1 / S^2 (weights of squared lengths), when left at the paper's value. Angles,
+# turn rates, the weights of dimensionless and angular terms, the horizon, dt and the solver
+# settings do not scale. The first two entries of terminal_weight (x, y) scale like the
+# squared-length weights, its third (theta) does not; effort_weight weighs |v|^2 and scales,
+# the turn rate keeps its weight (effort_turn_weight, set to the unscaled value).
+SCALED_LENGTHS = (
+    "obstacle_radius",
+    "safety_radius",
+    "obstacle_filter_radius",
+    "separation_radius",
+    "separation_safety_radius",
+    "robot_radius",
+    "moving_margin",
+)
+SCALED_SPEEDS = ("v_max",)
+SCALED_INVERSE_SQUARE = ("formation_weight", "consensus_distance_weight", "effort_weight")
 
 
 @dataclass(frozen=True)
@@ -111,7 +129,10 @@ class DMPCConfig:
             [1/m^2].
         consensus_heading_weight: ``lambda_theta`` of eq. (8), on the squared wrapped heading
             difference to each neighbour [1/rad^2].
-        effort_weight: ``lambda_v`` of eq. (10), on ``||v||^2`` [s^2/m^2].
+        effort_weight: ``lambda_v`` of eq. (10), on ``||v||^2`` [s^2/m^2] (the turn rate's
+            too unless ``effort_turn_weight`` is set).
+        effort_turn_weight: Weight on ``w^2`` in the effort term [s^2/rad^2]; ``None``: the
+            paper's single ``lambda_v`` for the three inputs.
         terminal_weight: Diagonal of ``Q_f`` in eq. (11), ``(x, y, theta)``
             [1/m^2, 1/m^2, 1/rad^2].
         obstacle_radius: ``r_obs``: inside it the barrier is the constant collision cost
@@ -159,6 +180,11 @@ class DMPCConfig:
             beyond the one it keeps to another robot's: a disc neither communicates nor
             yields, and its constant-velocity prediction is only as good as its path is
             straight [map units], ``>= 0``.
+        length_scale: Multiplies the paper's lengths and speeds, and divides the weights of
+            squared lengths by its square (:data:`SCALED_LENGTHS`, :data:`SCALED_SPEEDS`,
+            :data:`SCALED_INVERSE_SQUARE`), for every such field left at its default: the
+            paper's controller for robots ``S`` times the paper's size (``vform_env.config``
+            says how to pick S). 1: the paper's units.
         silence_timeout: A follower whose virtual leader's latest message is older than this
             stops tracking it and holds where it is (barriers kept: a safe stop) until a
             fresh message arrives; younger messages are used propagated by their age, so
@@ -172,6 +198,7 @@ class DMPCConfig:
     consensus_distance_weight: float = 50.0
     consensus_heading_weight: float = 30.0
     effort_weight: float = 0.1
+    effort_turn_weight: float | None = None
     terminal_weight: tuple[float, float, float] = (20.0, 20.0, 2.0)
     obstacle_radius: float = 2.5
     safety_radius: float = 4.0
@@ -196,8 +223,20 @@ class DMPCConfig:
     robot_radius: float = 0.3
     moving_margin: float = 0.5
     silence_timeout: int = 10
+    length_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        scale = self.length_scale
+        require("length_scale", is_real(scale) and 1e-6 <= scale <= 1e6, "in [1e-6, 1e6]", scale)
+        if scale != 1.0:
+            self._apply_length_scale(float(scale))
+        turn = self.effort_turn_weight
+        require(
+            "effort_turn_weight",
+            turn is None or (is_real(turn) and turn >= 0),
+            "None or a finite number >= 0",
+            turn,
+        )
         for name, minimum in (
             ("horizon", 1),
             ("max_iterations", 1),
@@ -258,6 +297,31 @@ class DMPCConfig:
             value = getattr(self, name)
             require(name, isinstance(value, str) and value in allowed, f"one of {allowed}", value)
 
+    def _apply_length_scale(self, scale: float) -> None:
+        """Scales every field left at the paper's value (see :data:`SCALED_LENGTHS`)."""
+        defaults = {f.name: f.default for f in dataclasses.fields(DMPCConfig)}
+
+        def scaled(name: str, factor: float) -> None:
+            value = getattr(self, name)
+            if is_real(value) and value == defaults[name]:
+                object.__setattr__(self, name, value * factor)
+
+        if self.effort_turn_weight is None and self.effort_weight == defaults["effort_weight"]:
+            object.__setattr__(self, "effort_turn_weight", self.effort_weight)
+        for name in (*SCALED_LENGTHS, *SCALED_SPEEDS):
+            scaled(name, scale)
+        for name in SCALED_INVERSE_SQUARE:
+            scaled(name, 1.0 / scale**2)
+        tw = self.terminal_weight
+        if isinstance(tw, tuple) and tw == defaults["terminal_weight"]:
+            factor = 1.0 / scale**2
+            object.__setattr__(self, "terminal_weight", (tw[0] * factor, tw[1] * factor, tw[2]))
+
+    @classmethod
+    def scaled(cls, length_scale: float, **overrides: Any) -> DMPCConfig:
+        """The paper's controller at ``length_scale``, explicit ``overrides`` winning."""
+        return cls.from_dict({**overrides, "length_scale": length_scale})
+
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> DMPCConfig:
         """Builds a config from a mapping of overrides on top of the defaults.
@@ -303,6 +367,8 @@ class DMPCConfig:
         values = {name: getattr(self, name, None) for name in PARAM_NAMES}
         values["terminal_weight_x"], values["terminal_weight_y"] = self.terminal_weight[:2]
         values["terminal_weight_theta"] = self.terminal_weight[2]
+        if self.effort_turn_weight is None:
+            values["effort_turn_weight"] = self.effort_weight
         return np.array([float(values[name]) for name in PARAM_NAMES], dtype=np.float64)
 
     @cached_property

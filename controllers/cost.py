@@ -22,7 +22,8 @@ slot composed once per problem in :attr:`controllers.problem.LocalProblem.target
   ``separation_weight = 0`` removes it). ``e_r`` (``others_radius``) is how much larger
   than a robot the other one is: 0 for a robot, a disc's radius minus the robot's for a
   moving obstacle, so the barrier keeps the same gap to a disc's surface as to a robot's;
-* effort: ``lambda_v sum_h ||v[h]||^2``;
+* effort: ``lambda_v sum_h (vx^2 + vy^2) + lambda_w sum_h w^2`` (``lambda_w`` is
+  ``effort_turn_weight``, by default ``lambda_v``: the paper's ``lambda_v ||v[h]||^2``);
 * terminal: ``(z[H] - z_ref)' Q_f (z[H] - z_ref)`` with ``z_ref = (T[H], theta_anchor[H])``
   and the heading component wrapped. It is kept when ``track`` is False: the paper gives
   second-layer followers "terminal stability" without a formation term, and the slot of
@@ -81,6 +82,7 @@ TERM_NAMES = ("formation", "consensus", "obstacle", "effort", "terminal", "separ
     _SEP_R,
     _SEP_SAFE,
     _SEP_MU,
+    _WW,
 ) = (
     PARAM_NAMES.index(name)
     for name in (
@@ -102,6 +104,7 @@ TERM_NAMES = ("formation", "consensus", "obstacle", "effort", "terminal", "separ
         "separation_radius",
         "separation_safety_radius",
         "separation_weight",
+        "effort_turn_weight",
     )
 )
 # Below this rho the separation barrier is continued quadratically: gentler than the
@@ -259,7 +262,9 @@ def cost_and_grad_numpy(
         terms["separation"] = float(np.sum(value))
         lam[1:, :2] += np.sum(slope[..., None] * unit, axis=0)
 
-    terms["effort"] = float(cfg.effort_weight * np.sum(V**2))
+    turn = cfg.effort_weight if cfg.effort_turn_weight is None else cfg.effort_turn_weight
+    weights = np.array([cfg.effort_weight, cfg.effort_weight, turn])
+    terms["effort"] = float(np.sum(weights * V**2))
     eH = z[H] - ref[H]
     eH[2] = wrap_to_pi(eH[2])
     qf = np.asarray(cfg.terminal_weight)
@@ -271,7 +276,7 @@ def cost_and_grad_numpy(
     # Adjoint sweep: mu = dJ/dz[h+1] including every later state's influence. Step h maps
     # (p, theta) to (p + dt R(theta) v, theta + dt w): dV gets dt (R' mu_p, mu_theta), and
     # theta also moves p through dR/dtheta v = R(theta) [-vy, vx].
-    grad = 2 * cfg.effort_weight * V
+    grad = 2 * weights * V
     mu = lam[H].copy()
     for h in range(H - 1, -1, -1):
         theta, (vx, vy, _) = z[h, 2], V[h]
@@ -404,7 +409,10 @@ def cost_and_grad(
         z[h + 1, 0] = z[h, 0] + dt * (c * vx - s * vy)
         z[h + 1, 1] = z[h, 1] + dt * (s * vx + c * vy)
         z[h + 1, 2] = z[h, 2] + dt * w
-        terms[3] += p[_WV] * (vx * vx + vy * vy + w * w)
+        if p[_WW] == p[_WV]:  # the paper's one weight: summed as it always was
+            terms[3] += p[_WV] * (vx * vx + vy * vy + w * w)
+        else:
+            terms[3] += p[_WV] * (vx * vx + vy * vy) + p[_WW] * w * w
     want_hess = hess.shape[0] > 0
     S = np.zeros((3, n if want_hess else 0))
     if want_hess:
@@ -491,14 +499,14 @@ def cost_and_grad(
         vx, vy = V[3 * h], V[3 * h + 1]
         grad[3 * h] = dt * (c * m0 + s * m1) + 2.0 * p[_WV] * vx
         grad[3 * h + 1] = dt * (-s * m0 + c * m1) + 2.0 * p[_WV] * vy
-        grad[3 * h + 2] = dt * m2 + 2.0 * p[_WV] * V[3 * h + 2]
+        grad[3 * h + 2] = dt * m2 + 2.0 * p[_WW] * V[3 * h + 2]
         if h >= 1:
             m2 += dt * (m0 * (-s * vx - c * vy) + m1 * (c * vx - s * vy)) + lam[h, 2]
             m0 += lam[h, 0]
             m1 += lam[h, 1]
     if want_hess:
         for a in range(n):
-            hess[a, a] += 2.0 * p[_WV] + 1e-9  # PD even when lambda_v = 0
+            hess[a, a] += 2.0 * (p[_WW] if a % 3 == 2 else p[_WV]) + 1e-9  # PD even at 0
             for b in range(a + 1, n):
                 hess[b, a] = hess[a, b]
     return terms[0] + terms[1] + terms[2] + terms[3] + terms[4] + terms[5]

@@ -92,7 +92,12 @@ class DMPCPolicy:
         is False. The bus keeps as many messages as the env's channel delay needs.
         """
         base = getattr(env, "unwrapped", env)
-        cfg = DMPCConfig() if config is None else config
+        # The paper's controller at the env's length scale, unless given one.
+        cfg = (
+            DMPCConfig(length_scale=getattr(base, "length_scale", 1.0))
+            if config is None
+            else config
+        )
         env_cfg = base.config
         for name, relation in SHARED_WITH_ENV.items():
             ours, theirs = getattr(cfg, name), getattr(env_cfg, name)

@@ -6,6 +6,24 @@ run. ``None`` in a scenario-backed field means "use the scenario's value".
 
 Upper limits (the ``MAX_*`` / ``MIN_DT`` constants below) keep a typo from allocating
 gigabytes or stalling a step; each field's doc says which limit applies and why.
+
+Length scale
+------------
+Every default is the paper's, in the paper's units: robots of radius 0.3 flying a V of
+spacing 2 at up to 1 unit/s, barriers at 2.5 and 4, sensing 3, tolerances 0.5. ``length_scale
+= S`` adapts that whole setup to robots ``S`` times the size, with one number: every length
+and speed field left at its default is multiplied by ``S`` (:data:`SCALED_LENGTHS`,
+:data:`SCALED_SPEEDS`; the V's spacing too, when the scenario's is the paper's 2), so that
+time, angles and turn rates, counts (slots, substeps, the horizon) and probabilities stay
+as they are, and a run on a map resampled by ``S`` is the paper's run scaled by ``S``.
+Explicit values win (a field set to anything but its default is kept; one set *to* the
+default is scaled like a default). Reward weights are not scaled: their terms mix squared
+lengths with squared angles. The DMPC scales alike (``controllers.config.DMPCConfig``:
+lengths and speeds by ``S``, weights of squared lengths by ``1 / S^2``), and the planning
+clearance of user maps is ``3 S`` (``vform_env.scenarios.from_grid``). To pick ``S`` for a
+robot of radius ``r`` [map units]: ``S = r / 0.3`` (a 0.09 m robot on a map in metres:
+``S = 0.3``); check that the V (spacing ``2 S``, about ``2.8 S`` wide for five robots, plus
+``2 x 2.5 S`` of barrier) fits the passages the path must take.
 """
 
 from __future__ import annotations
@@ -33,9 +51,13 @@ __all__ = [
     "MAX_ROBOTS",
     "MAX_STEPS",
     "MIN_DT",
+    "PAPER_SPACING",
+    "SCALED_LENGTHS",
+    "SCALED_SPEEDS",
     "EnvConfig",
     "failure_strings",
     "parse_failure",
+    "scaled_spacing",
     "with_max_cycles",
 ]
 
@@ -54,12 +76,39 @@ MAX_REFERENCE_HORIZON = 1000
 MAX_OBSTACLE_SLOTS = 10_000
 # Nearby slots are (robots, slots, 3) per step; no robot can see more than the others.
 MAX_NEARBY = MAX_ROBOTS - 1
+# Scaled by length_scale when left at their defaults (module docstring, *Length scale*).
+SCALED_LENGTHS = (
+    "robot_radius",
+    "obs_radius",
+    "obs_reach",
+    "obstacle_filter_radius",
+    "sensing_radius",
+    "goal_tolerance",
+    "slot_tolerance",
+    "obstacle_radius",
+    "safety_radius",
+    "sigma_pos",
+    "sensor_bias_pos",
+)
+SCALED_SPEEDS = ("v_max",)
 # Moving-obstacle slots are (robots, slots, 5) per step.
 MAX_MOVING_SLOTS = 1000
 # The channel keeps every message in flight: (delay + 1, robots, 3) per robot's sends.
 MAX_COMM_DELAY = 1000
 _FAILURE = re.compile(r"^(robot_\d+)@([^:]+):(\w+)$")
 FAILURE_MODES = ("stop", "remove")
+
+
+# The paper's V spacing [map units] (FormationSpec's default), the one length_scale scales.
+PAPER_SPACING = 2.0
+
+
+def scaled_spacing(spacing: float, scale: float | None) -> float:
+    """The V's spacing at ``scale``: the paper's spacing times it, any other kept (the
+    module docstring's *Length scale*)."""
+    if scale is not None and scale != 1.0 and spacing == PAPER_SPACING:
+        return spacing * scale
+    return spacing
 
 
 def failure_strings(value: Any) -> tuple[str, ...]:
@@ -208,6 +257,9 @@ class EnvConfig:
             (``stop``: frozen where it is, an obstacle the others must avoid) or leaves the
             world (``remove``); it terminates and the others re-form the V
             (:func:`vform_model.formation.reform`). Checked against the V at construction.
+        length_scale: Multiplies every length and speed default (module docstring, *Length
+            scale*), in ``[1e-6, 1e6]``; ``None``: the scenario's (``Scenario.length_scale``,
+            1 for the paper's units).
         goal_tolerance: The leader must be this close to the goal to terminate [map units].
         slot_tolerance: Every follower must be this close to its slot to terminate [map units].
         formation: Reward weight of the formation term (squared distance to the target).
@@ -255,6 +307,7 @@ class EnvConfig:
     comm_loss: float = 0.0
     comm_burst: float = 1.0
     failures: tuple[str, ...] = ()
+    length_scale: float | None = None
     goal_tolerance: float = 0.5
     slot_tolerance: float = 0.5
     formation: float = 1.0
@@ -266,6 +319,19 @@ class EnvConfig:
     safety_radius: float = 4.0
 
     def __post_init__(self) -> None:
+        scale = self.length_scale
+        require(
+            "length_scale",
+            scale is None or (is_real(scale) and 1e-6 <= scale <= 1e6),
+            "None or a number in [1e-6, 1e6]",
+            scale,
+        )
+        if scale is not None and scale != 1:
+            defaults = {f.name: f.default for f in dataclasses.fields(EnvConfig)}
+            for name in (*SCALED_LENGTHS, *SCALED_SPEEDS):
+                value = getattr(self, name)
+                if is_real(value) and value == defaults[name]:
+                    object.__setattr__(self, name, value * scale)
         # leader_index's upper bound is num_robots - 1, checked by FormationSpec.
         optional_int = {
             "num_robots": (2, MAX_ROBOTS),

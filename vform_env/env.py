@@ -273,6 +273,7 @@ Version history
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from typing import Any, ClassVar
 
@@ -284,7 +285,7 @@ from pettingzoo import ParallelEnv
 from vform_env.actions import action_matrix
 from vform_env.agents import AgentTopology, Lineup, check_start_poses
 from vform_env.channel import Channel
-from vform_env.config import EnvConfig, with_max_cycles
+from vform_env.config import EnvConfig, scaled_spacing, with_max_cycles
 from vform_env.failures import FailureSchedule
 from vform_env.infos import InfoBuilder
 from vform_env.moving import MovingSet
@@ -300,6 +301,21 @@ from vform_model.formation import Formation, FormationSpec
 from vform_model.geometry import wrap_to_pi
 
 __all__ = ["VFormationEnv"]
+
+
+def _formation(config: EnvConfig, base: FormationSpec, scale: float | None) -> FormationSpec:
+    """The V flown: the env options' fields where given, else ``base``'s, the paper's spacing
+    scaled by the length scale (config's *Length scale*)."""
+    spacing = scaled_spacing(base.spacing, scale)
+    return FormationSpec(
+        num_robots=base.num_robots if config.num_robots is None else config.num_robots,
+        spacing=spacing if config.spacing is None else config.spacing,
+        half_angle_deg=base.half_angle_deg
+        if config.half_angle_deg is None
+        else config.half_angle_deg,
+        leader_index=base.leader_index if config.leader_index is None else config.leader_index,
+    )
+
 
 # The channel's generator is seeded with [seed, this]: a stream of its own.
 _CHANNEL_STREAM = 1
@@ -350,25 +366,26 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         self.config = config = EnvConfig.from_overrides(with_max_cycles(overrides, max_cycles))
         if not isinstance(scenario, str | Scenario):
             raise ValueError(f"scenario must be a name or a Scenario, got {type(scenario)!r}")
-        base = FormationSpec() if isinstance(scenario, str) else scenario.formation
-        self.formation_spec = FormationSpec(
-            num_robots=base.num_robots if config.num_robots is None else config.num_robots,
-            spacing=base.spacing if config.spacing is None else config.spacing,
-            half_angle_deg=base.half_angle_deg
-            if config.half_angle_deg is None
-            else config.half_angle_deg,
-            leader_index=base.leader_index if config.leader_index is None else config.leader_index,
+        if isinstance(scenario, str):
+            # A named scenario is built for the formation flown (``open`` sizes its map to it).
+            scenario = get_scenario(
+                scenario, formation=_formation(config, FormationSpec(), config.length_scale)
+            )
+        self.scenario = scenario
+        # The length scale: the option's, else the scenario's (config's *Length scale*).
+        self.length_scale = scale = (
+            scenario.length_scale if config.length_scale is None else config.length_scale
         )
-        # A named scenario is built for the formation flown (``open`` sizes its map to it).
-        self.scenario = (
-            get_scenario(scenario, formation=self.formation_spec)
-            if isinstance(scenario, str)
-            else scenario
-        )
+        if config.length_scale is None and scale != 1.0:
+            self.config = config = dataclasses.replace(config, length_scale=scale)
+        self.formation_spec = _formation(config, scenario.formation, scale)
         self.formation: Formation = self.formation_spec.build()
         self.noise = self.scenario.noise if config.noise is None else config.noise
         self.grid = self.scenario.grid
-        self.reference = self.scenario.reference(self.formation_spec, config.v_max, config.w_max)
+        # The V's end pose fitted for the V flown and its r_obs (vform_env.goal_fit).
+        self.reference = self.scenario.reference(
+            self.formation_spec, config.v_max, config.w_max, obstacle_radius=config.obstacle_radius
+        )
         self.max_steps = (
             config.max_steps
             if config.max_steps is not None

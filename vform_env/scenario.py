@@ -4,6 +4,14 @@ A scenario is plain, frozen data — a map, the leader's path, the formation to 
 default noise — with a content hash, so that two evaluations can prove they ran the same
 task. The reference's *timing* depends on the formation (outer followers limit the speed in
 curves), so it is computed by :meth:`Scenario.reference` for the formation actually flown.
+
+**The end pose is fitted** (:mod:`vform_env.goal_fit`): where a slot of the V at the goal
+would lie within ``r_obs`` of an obstacle cell, the V's end pose is turned
+(up to 90 deg) and / or moved back along the path (up to one V length), the smallest change
+first, so that every slot is free — otherwise the episode could never end. The path itself
+stays as planned; :meth:`Scenario.reference` ends where the fit says, and
+:attr:`Scenario.goal_fit` (:meth:`Scenario.fit_for` for another V) says which slots moved
+and by how much. A scenario whose V fits nowhere is refused at construction.
 """
 
 from __future__ import annotations
@@ -15,13 +23,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vform_env.config import EnvConfig, scaled_spacing
+from vform_env.goal_fit import GoalFit, fit_goal, leader_path
 from vform_env.gridmap import GridMap
 from vform_env.moving import MovingObstacle
-from vform_env.trajectory import ReferenceTrajectory, resample_polyline, time_parameterize
+from vform_env.trajectory import ReferenceTrajectory, time_parameterize
 from vform_model.formation import FormationSpec
 from vform_model.validation import is_real, require
 
 __all__ = ["Scenario"]
+
+# The reference follows the path resampled every this many map units (times length_scale),
+# and accelerates along it at most this much [map units / s^2] (times length_scale).
+_REFERENCE_SPACING = 0.1
+_REFERENCE_ACCEL = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,6 +56,16 @@ class Scenario:
             (already occupied in ``grid``), for plots.
         moving_obstacles: Discs moving along waypoint paths (:mod:`vform_env.moving`),
             simulated and sensed by the env; ``()`` for none.
+        length_scale: The length scale the task is made for (``vform_env.config``'s
+            *Length scale*: robot size, speeds, radii and spacing of the paper's setup times
+            this); the env uses it unless its own ``length_scale`` option is given. 1 for
+            the paper's units. The reference's resampling step and acceleration limit scale
+            with it, and so does the default ``r_obs`` of the end-pose fit.
+        goal_heading: The heading the V should end facing [deg, counter-clockwise from +x],
+            or ``None`` for the path's own final direction. The end-pose fit searches
+            around it; the reference ends with a turn in place to it.
+        goal_fit: (A property, not an argument.) The end-pose fit of :attr:`flown_formation`
+            at the env's default ``r_obs`` (:meth:`fit_for`), computed at construction.
     """
 
     name: str
@@ -53,6 +78,10 @@ class Scenario:
     raw_path: np.ndarray | None = None
     extra_obstacles: tuple[tuple[int, int, int, int], ...] = ()
     moving_obstacles: tuple[MovingObstacle, ...] = ()
+    length_scale: float = 1.0
+    goal_heading: float | None = None
+    # Fits by (formation, r_obs), the scenario's own computed at construction.
+    _fits: dict = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, GridMap):
@@ -110,6 +139,14 @@ class Scenario:
         object.__setattr__(
             self, "extra_obstacles", tuple(tuple(int(v) for v in r) for r in self.extra_obstacles)
         )
+        scale = self.length_scale
+        require(
+            f"scenario {self.name!r}: length_scale",
+            is_real(scale) and 1e-6 <= scale <= 1e6,
+            "a number in [1e-6, 1e6]",
+            scale,
+        )
+        object.__setattr__(self, "length_scale", float(scale))
         moving = tuple(self.moving_obstacles)
         for index, obstacle in enumerate(moving):
             if not isinstance(obstacle, MovingObstacle):
@@ -119,6 +156,81 @@ class Scenario:
                     f"got {type(obstacle).__name__}"
                 )
         object.__setattr__(self, "moving_obstacles", moving)
+        heading = self.goal_heading
+        if heading is not None:
+            require(
+                f"scenario {self.name!r}: goal_heading",
+                is_real(heading) and abs(heading) <= 1e6,
+                "None or a finite number of degrees",
+                heading,
+            )
+            object.__setattr__(self, "goal_heading", float(heading))
+        object.__setattr__(self, "_fits", {})
+        # Last: a V that can never settle at the goal is refused before any episode.
+        self.fit_for()
+
+    def __getstate__(self) -> dict:
+        # The fits are rebuilt on load rather than trusted from the pickle.
+        return {k: v for k, v in self.__dict__.items() if k != "_fits"}
+
+    def __setstate__(self, state: dict) -> None:
+        for key, value in state.items():
+            object.__setattr__(self, key, value)
+        object.__setattr__(self, "_fits", {})
+
+    @property
+    def goal_fit(self) -> GoalFit:
+        """The end-pose fit of the V this scenario flies by default (:attr:`flown_formation`,
+        :meth:`fit_for`)."""
+        return self.fit_for()
+
+    @property
+    def flown_formation(self) -> FormationSpec:
+        """The V an env flies on this scenario without formation options: :attr:`formation`,
+        its spacing times ``length_scale`` where it is the paper's default spacing (the
+        env's rule, ``vform_env.config``'s *Length scale*)."""
+        spacing = scaled_spacing(self.formation.spacing, self.length_scale)
+        if spacing != self.formation.spacing:
+            return dataclasses.replace(self.formation, spacing=spacing)
+        return self.formation
+
+    def default_obstacle_radius(self) -> float:
+        """``r_obs`` of the env's defaults at this scenario's ``length_scale`` [map units]."""
+        return EnvConfig(length_scale=self.length_scale).obstacle_radius
+
+    def fit_for(
+        self, formation: FormationSpec | None = None, obstacle_radius: float | None = None
+    ) -> GoalFit:
+        """Where ``formation`` ends on this scenario (:mod:`vform_env.goal_fit`'s rule).
+
+        Args:
+            formation: The V flown (default: :attr:`flown_formation`).
+            obstacle_radius: ``r_obs`` its slots must keep from obstacle cells [map units]
+                (default: :meth:`default_obstacle_radius`).
+
+        Raises:
+            ValueError: No end pose within the fit's limits frees every slot.
+        """
+        formation = formation or self.flown_formation
+        radius = self.default_obstacle_radius() if obstacle_radius is None else obstacle_radius
+        require(
+            f"scenario {self.name!r}: obstacle_radius",
+            is_real(radius) and radius >= 0,
+            "a finite number >= 0",
+            radius,
+        )
+        key = (formation, float(radius))
+        if key not in self._fits:
+            self._fits[key] = fit_goal(
+                self.grid,
+                self.path,
+                formation,
+                float(radius),
+                _REFERENCE_SPACING * self.length_scale,
+                self.goal_heading,
+                self.name,
+            )
+        return self._fits[key]
 
     def with_moving(self, obstacles) -> Scenario:
         """This scenario with ``obstacles`` added to its moving obstacles (``vform run
@@ -145,27 +257,42 @@ class Scenario:
 
     @property
     def goal(self) -> np.ndarray:
-        """``(2,)`` the leader's goal position."""
-        return self.path[-1].copy()
+        """``(2,)`` the leader's goal position: the end of the path, moved back along it
+        where the end-pose fit of :attr:`formation` shifted it."""
+        return np.array(self.goal_fit.end_pose[:2])
 
     def reference(
-        self, formation: FormationSpec | None = None, v_max: float = 1.0, w_max: float = np.pi / 4
+        self,
+        formation: FormationSpec | None = None,
+        v_max: float = 1.0,
+        w_max: float = np.pi / 4,
+        obstacle_radius: float | None = None,
     ) -> ReferenceTrajectory:
-        """The leader's reference, timed so that ``formation`` can keep up.
+        """The leader's reference, timed so that ``formation`` can keep up, ending at the end
+        pose fitted for it (:meth:`fit_for`).
 
         Args:
-            formation: The V actually flown (default: the scenario's).
+            formation: The V actually flown (default: :attr:`flown_formation`).
             v_max: Speed bound of each robot [map units / s].
             w_max: Yaw-rate bound [rad / s].
+            obstacle_radius: ``r_obs`` of the end-pose fit [map units] (default:
+                :meth:`default_obstacle_radius`).
+
+        Raises:
+            ValueError: ``formation`` fits nowhere at the goal.
         """
-        built = (formation or self.formation).build()
+        formation = formation or self.flown_formation
+        fit = self.fit_for(formation, obstacle_radius)
+        built = formation.build()
         followers = np.flatnonzero(built.parent >= 0)
         return time_parameterize(
-            resample_polyline(self.path, 0.1),
+            leader_path(self.path, fit.shift, _REFERENCE_SPACING * self.length_scale),
             nominal_speed=self.nominal_speed,
             max_speed=v_max,
             max_yaw_rate=w_max,
+            max_accel=_REFERENCE_ACCEL * self.length_scale,
             follower_offsets=built.offsets[followers],
+            final_heading=fit.final_heading,
         )
 
     def content_hash(self) -> str:
@@ -190,5 +317,11 @@ class Scenario:
         if self.moving_obstacles:
             # Only when there are some, so that every hash frozen before they existed holds.
             meta["moving_obstacles"] = [o.as_dict() for o in self.moving_obstacles]
+        if self.length_scale != 1.0:  # likewise
+            meta["length_scale"] = self.length_scale
+        if self.goal_heading is not None:  # likewise
+            meta["goal_heading"] = self.goal_heading
+        if self.goal_fit.changed:  # likewise: only a V that had to be moved
+            meta["goal_fit"] = self.goal_fit.hash_meta()
         digest.update(json.dumps(meta, sort_keys=True).encode())
         return digest.hexdigest()

@@ -28,7 +28,12 @@ With moving obstacles (:mod:`vform_env.moving_scenarios`, speeds up to half ``v_
 * ``forest-moving`` — ``forest`` with discs looping through it.
 
 ``from_grid(grid, start, goal)`` plans a scenario on any user map (``GridMap`` or a path to
-``.npy`` / PNG / ROS YAML, see :meth:`GridMap.load`).
+``.npy`` / PNG / ROS YAML, see :meth:`GridMap.load`), at any ``length_scale``, optionally
+ending with the V facing ``goal_heading``.
+
+Every scenario's end pose is fitted to its map for the V it flies
+(:mod:`vform_env.goal_fit`): a V whose slots at the goal would be blocked ends turned or a
+little earlier along its path instead (``Scenario.goal_fit`` says how).
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ from vform_env.planning import NoPathError, plan_path
 from vform_env.scenario import Scenario
 from vform_env.trajectory import resample_polyline
 from vform_model.formation import FormationSpec
-from vform_model.validation import check_keys, is_int, require
+from vform_model.validation import check_keys, is_int, is_real, require
 
 __all__ = [
     "PAPER_CLEARANCE",
@@ -63,7 +68,10 @@ PLANNING_CLEARANCE = 3.0
 # (2.83 for the default five robots), so that only the extra obstacles make it deviate.
 PAPER_CLEARANCE = 5.0
 # The Scenario fields from_grid passes through; it sets the others itself.
-_FROM_GRID_FIELDS = ("nominal_speed", "noise", "seed", "extra_obstacles")
+_FROM_GRID_FIELDS = ("nominal_speed", "noise", "seed", "extra_obstacles", "moving_obstacles")
+# The default cruise speed of a user map's reference at length_scale 1 [map units / s]
+# (Scenario's own default, times length_scale).
+_NOMINAL_SPEED = 0.5
 
 
 def from_grid(
@@ -71,28 +79,50 @@ def from_grid(
     start: tuple[float, float],
     goal: tuple[float, float],
     name: str = "custom",
-    clearance: float = PLANNING_CLEARANCE,
+    clearance: float | None = None,
     formation: FormationSpec | None = None,
-    **kwargs,
+    goal_heading: float | None = None,
+    length_scale: float = 1.0,
+    **scenario_fields,
 ) -> Scenario:
     """A scenario on a user map: the leader's path from ``start`` to ``goal`` by A* + CHOMP.
+
+    The V's end pose is fitted to the map (:mod:`vform_env.goal_fit`): if a slot at the goal
+    would be blocked, the V ends turned and / or a little earlier along the path
+    (``scenario.goal_fit`` says which slots moved and by how much).
 
     Args:
         grid: A :class:`GridMap`, a bool array, or a map file path.
         start: Leader start position [map units].
         goal: Leader goal position [map units].
         name: Scenario name.
-        clearance: Distance the path keeps from obstacle cells [map units].
-        formation: The V (default :class:`FormationSpec`).
-        **kwargs: Other :class:`Scenario` fields (``nominal_speed``, ``noise``, ``seed``).
+        clearance: Distance the path keeps from obstacle cells [map units]; ``None``:
+            :data:`PLANNING_CLEARANCE` times ``length_scale``.
+        formation: The V (default :class:`FormationSpec`; its spacing is not scaled here).
+        goal_heading: The heading the V should end facing [deg, counter-clockwise from +x];
+            ``None``: the path's own final direction.
+        length_scale: The scenario's ``length_scale`` (the paper's setup times this); the
+            default clearance, the path's resampling step and the default ``nominal_speed``
+            scale with it.
+        **scenario_fields: Other :class:`Scenario` fields (``nominal_speed``, ``noise``,
+            ``seed``, ``extra_obstacles``, ``moving_obstacles``).
 
     Raises:
         ValueError: Start or goal outside the map or in an obstacle (the message says which),
-            or an unknown keyword.
+            an unknown keyword, a bad ``length_scale`` or ``goal_heading``, or a V that fits
+            nowhere at the goal.
         MapFormatError: ``grid`` is a map file that cannot be loaded (the message names it).
         NoPathError: No path at this clearance.
     """
-    check_keys("Scenario field", _FROM_GRID_FIELDS, kwargs)
+    check_keys("Scenario field", _FROM_GRID_FIELDS, scenario_fields)
+    require(
+        f"scenario {name!r}: length_scale",
+        is_real(length_scale) and 1e-6 <= length_scale <= 1e6,
+        "a number in [1e-6, 1e6]",
+        length_scale,
+    )
+    if clearance is None:
+        clearance = PLANNING_CLEARANCE * length_scale
     if isinstance(grid, str | Path):
         grid = GridMap.load(grid)
     elif not isinstance(grid, GridMap):
@@ -101,13 +131,16 @@ def from_grid(
         planned = plan_path(grid, start, goal, clearance)
     except ValueError as exc:  # NoPathError included: same class, the scenario named
         raise type(exc)(f"scenario {name!r}: {exc}") from exc
+    scenario_fields.setdefault("nominal_speed", _NOMINAL_SPEED * length_scale)
     return Scenario(
         name=name,
         grid=grid,
-        path=resample_polyline(planned.smooth, 0.1),
+        path=resample_polyline(planned.smooth, 0.1 * length_scale),
         formation=formation or FormationSpec(),
         raw_path=planned.astar.points,
-        **kwargs,
+        length_scale=length_scale,
+        goal_heading=goal_heading,
+        **scenario_fields,
     )
 
 

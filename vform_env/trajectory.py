@@ -3,6 +3,10 @@
 A :class:`ReferenceTrajectory` holds samples ``(t, x, y, theta, v)`` and interpolates them at
 any time; before ``t = 0`` it holds the first pose and after the end the last pose, with zero
 speed. Headings are stored unwrapped (continuous), so interpolation never jumps.
+
+The heading follows the path's tangent; :func:`time_parameterize` can end the reference
+with a turn in place to another heading (``final_heading``), which is how a V whose end pose
+was fitted to the map (:mod:`vform_env.goal_fit`) comes to face its fitted heading.
 """
 
 from __future__ import annotations
@@ -11,7 +15,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["ReferenceTrajectory", "time_parameterize"]
+__all__ = [
+    "ReferenceTrajectory",
+    "end_heading",
+    "resample_polyline",
+    "time_parameterize",
+    "truncate_polyline",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,6 +154,66 @@ def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
     return np.stack((np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])), axis=-1)
 
 
+def truncate_polyline(points: np.ndarray, length: float) -> np.ndarray:
+    """The first ``length`` map units of a polyline: its points up to that arc length, then
+    the point at exactly that arc length (interpolated). ``length`` is clipped to
+    ``[0, total length]``."""
+    points = np.asarray(points, dtype=float)
+    arc = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))))
+    length = float(np.clip(length, 0.0, arc[-1]))
+    keep = int(np.searchsorted(arc, length, side="left"))
+    end = np.array([np.interp(length, arc, points[:, 0]), np.interp(length, arc, points[:, 1])])
+    return np.vstack((points[:keep], end[None]))
+
+
+def _tangent_heading(path: np.ndarray, arc: np.ndarray) -> np.ndarray:
+    """Unwrapped tangent heading at every point of ``path`` (arc lengths ``arc``) [rad]."""
+    dx, dy = np.gradient(path[:, 0], arc), np.gradient(path[:, 1], arc)
+    return np.unwrap(np.arctan2(dy, dx))
+
+
+def end_heading(path: np.ndarray) -> float:
+    """The heading :func:`time_parameterize` gives the last point of ``path`` without a final
+    turn, wrapped to ``[-pi, pi]`` [rad]: the direction of the last segment."""
+    path = np.asarray(path, dtype=float)
+    step = path[-1] - path[-2]  # np.gradient's one-sided difference at the edge
+    return float(np.arctan2(step[1], step[0]))
+
+
+def _final_turn(
+    pose: np.ndarray,
+    heading: float,
+    max_speed: float,
+    max_yaw_rate: float,
+    max_accel: float,
+    reach: float,
+    margin: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Times after the end [s] and poses ``(M, 3)`` of a turn in place from ``pose`` to
+    ``heading`` (the short way round), or empty arrays when there is nothing to turn.
+
+    A cosine profile ``theta = theta0 + delta (1 - cos(pi tau / T)) / 2``: zero yaw rate at
+    both ends, peak rate ``pi |delta| / (2 T)`` within ``margin * max_yaw_rate`` and
+    ``margin * max_speed / reach`` (the outermost follower, ``reach`` from the leader, moves
+    at ``reach * w``), peak angular acceleration ``pi^2 |delta| / (2 T^2)`` within
+    ``max_accel / reach`` (that follower's tangential acceleration within ``max_accel``).
+    """
+    delta = float(np.angle(np.exp(1j * (heading - pose[2]))))
+    if abs(delta) < 1e-12:
+        return np.empty(0), np.empty((0, 3))
+    rate = margin * max_yaw_rate
+    duration = 0.0
+    if reach > 0:
+        rate = min(rate, margin * max_speed / reach)
+        duration = np.pi * np.sqrt(abs(delta) * reach / (2.0 * max_accel))
+    duration = max(duration, np.pi * abs(delta) / (2.0 * rate))
+    count = max(16, int(np.ceil(duration / 0.05)))
+    tau = duration * np.arange(1, count + 1) / count
+    theta = pose[2] + delta * 0.5 * (1.0 - np.cos(np.pi * tau / duration))
+    poses = np.column_stack((np.full(count, pose[0]), np.full(count, pose[1]), theta))
+    return tau, poses
+
+
 def time_parameterize(
     path: np.ndarray,
     nominal_speed: float = 0.5,
@@ -152,6 +222,7 @@ def time_parameterize(
     max_accel: float = 0.5,
     follower_offsets: np.ndarray | None = None,
     yaw_rate_margin: float = 0.8,
+    final_heading: float | None = None,
 ) -> ReferenceTrajectory:
     """Turns a dense path into a reference trajectory with heading along the tangent.
 
@@ -173,6 +244,11 @@ def time_parameterize(
             controllers room to correct errors. The limits hold at the path points; between
             them the sampled reference may exceed its share by a few percent, so keep this
             below about 0.95.
+        final_heading: ``None``: the reference ends at the path's end, facing along it.
+            Otherwise it stops there and turns in place, the short way round, until it faces
+            ``final_heading`` [rad] (any multiple of ``2 pi`` off): within ``margin *
+            max_yaw_rate``, and slowly enough that the outermost follower keeps within
+            ``margin * max_speed`` and ``max_accel`` (zero yaw rate at both ends of the turn).
 
     Returns:
         The trajectory.
@@ -196,8 +272,7 @@ def time_parameterize(
     if len(path) < 2:
         raise ValueError("path has fewer than 2 distinct points: nothing to follow")
     arc = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))))
-    dx, dy = np.gradient(path[:, 0], arc), np.gradient(path[:, 1], arc)
-    heading = np.unwrap(np.arctan2(dy, dx))
+    heading = _tangent_heading(path, arc)
     kappa = np.abs(np.gradient(heading, arc))
     limit = np.full(len(path), min(nominal_speed, max_speed * yaw_rate_margin))
     with np.errstate(divide="ignore"):
@@ -220,4 +295,16 @@ def time_parameterize(
     mean_speed = 0.5 * (speed[1:] + speed[:-1])
     t = np.concatenate(([0.0], np.cumsum(ds / np.maximum(mean_speed, 1e-9))))
     poses = np.column_stack((path, heading))
+    if final_heading is not None:
+        if not np.isfinite(final_heading):
+            raise ValueError(f"final_heading must be finite, got {final_heading!r}")
+        reach = 0.0
+        if follower_offsets is not None and len(follower_offsets):
+            reach = float(np.hypot(*np.asarray(follower_offsets, dtype=float).T).max())
+        tau, turn = _final_turn(
+            poses[-1], final_heading, max_speed, max_yaw_rate, max_accel, reach, yaw_rate_margin
+        )
+        t = np.concatenate((t, t[-1] + tau))
+        poses = np.vstack((poses, turn))
+        speed = np.concatenate((speed, np.zeros(len(tau))))
     return ReferenceTrajectory(t, poses, speed)

@@ -178,6 +178,9 @@ def record_episode(
     }
     if env.scenario.moving_obstacles:
         meta["moving_obstacles"] = [o.as_dict() for o in env.scenario.moving_obstacles]
+    fit = env.scenario.fit_for(env.formation_spec, env.config.obstacle_radius)
+    if fit.changed:  # which goal slots were blocked and where the V ends instead
+        meta["goal_fit"] = fit.as_dict()
     m = len(env.moving)
     spec = env.formation_spec
     return EpisodeRecord(
