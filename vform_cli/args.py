@@ -19,6 +19,7 @@ __all__ = [
     "count",
     "dmpc_options",
     "key_value",
+    "seed_list",
     "unique_pairs",
 ]
 
@@ -134,3 +135,23 @@ def check_solver(name: object) -> None:
     """Raises a one-line :class:`UsageError` for an unknown DMPC backend."""
     if name not in SOLVERS:
         raise UsageError(f"unknown solver {name!r}; choose from {', '.join(SOLVERS)}")
+
+
+def seed_list(text: str) -> list[int]:
+    """``0-2`` -> ``[0, 1, 2]``; ``0,3,5``; ``0-2,7``."""
+    seeds = []
+    for item in text.split(","):
+        first, dash, last = item.strip().partition("-")
+        try:
+            low = int(first)
+            high = int(last) if dash else low
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected seeds as 0-2 or 0,3,5 (ints >= 0), got {text!r}"
+            ) from None
+        if high < low:
+            raise argparse.ArgumentTypeError(f"seed range {item.strip()!r} runs backwards")
+        seeds.extend(range(low, high + 1))
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"a seed is listed twice in {text!r}")
+    return seeds

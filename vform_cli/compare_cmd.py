@@ -1,4 +1,5 @@
-"""``vform compare``: every policy on the same frozen suite, scored by the same code.
+"""``vform compare``: every policy on the same frozen suite (or the same map), scored by the
+same code.
 
 vform compare --suite smoke --policies dmpc,pf,random --out /tmp/cmp
 vform compare --suite smoke --policies dmpc,pf --dmpc separation_weight=0 --out /tmp/cmp_literal
@@ -6,6 +7,8 @@ vform compare --suite standard --policies dmpc,ppo:/tmp/ppo/model.zip,pf,random 
     --episodes 3 --max-steps 600 --out /tmp/cmp_standard
 vform compare --suite standard --policies dmpc,rllib:/tmp/ppo_rllib --backend ray \
     --episodes 5 --out /tmp/cmp_ray
+vform compare --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 --policies dmpc,pf \
+    --seeds 0-4 --out /tmp/cmp_depot
 """
 
 from __future__ import annotations
@@ -22,22 +25,41 @@ from vform_cli.args import (
     add_solver,
     count,
     dmpc_options,
+    seed_list,
     unique_pairs,
 )
 from vform_cli.errors import UsageError
+from vform_cli.scenario_args import (
+    add_scenario_args,
+    apply_scale,
+    build_scenario,
+    check_scenario_args,
+    map_task,
+)
 from vform_env import suites
 from vform_eval.compare import BACKENDS, compare
+from vform_eval.map_task import MapEntry
 from vform_eval.policies import POLICY_NAMES, PolicySpec
 
 
 def add_parser(commands) -> None:
     parser = commands.add_parser(
         "compare",
-        help="compare policies on a frozen suite (tables, CIs, plots)",
-        description="Run every policy on the same (scenario, seed) entries of a suite and "
+        help="compare policies on a frozen suite or a map (tables, CIs, plots)",
+        description="Run every policy on the same (scenario, seed) entries of a suite (or on "
+        "your --map, an entry per --seeds) and "
         "write comparison.json, comparison.md and plots to --out.",
     )
-    parser.add_argument("--suite", default="standard", help=", ".join(suites.suite_names()))
+    parser.add_argument(
+        "--suite", default=None, help="default standard; one of " + ", ".join(suites.suite_names())
+    )
+    add_scenario_args(parser, scenario=False)
+    parser.add_argument(
+        "--seeds",
+        type=seed_list,
+        default=None,
+        help="with --map: 0-2 or 0,3,5 (default 0), an entry per seed (a suite fixes its own)",
+    )
     parser.add_argument(
         "--policies",
         default="dmpc,pf,random",
@@ -82,6 +104,9 @@ def add_parser(commands) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_scenario_args(args, source="--suite")
+    if args.seeds is not None and args.map is None:
+        raise UsageError("--seeds go with --map (a suite's entries fix their seeds)")
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not policies:
         raise UsageError("--policies is empty")
@@ -102,13 +127,25 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace, policies: list[str], solver: str, dmpc: dict) -> dict:
+    overrides = unique_pairs("--set", args.overrides)
+    apply_scale(args, overrides)  # compare() gives the DMPC the same length_scale
+    task = map_task(args)
+    if task is None:
+        suite, name = args.suite or "standard", None
+    else:
+        # One entry per seed: the map planned for the V the options fly, at their scale.
+        suite = [
+            MapEntry(task, seed, build_scenario(args, seed, overrides, task))
+            for seed in args.seeds or [0]
+        ]
+        name = task.name
     return compare(
-        args.suite,
+        suite,
         policies,
         episodes=args.episodes,
         out=args.out,
         max_steps=args.max_steps,
-        overrides=unique_pairs("--set", args.overrides),
+        overrides=overrides,
         solver=solver,
         dmpc=dmpc,
         command=shlex.join(["vform", *sys.argv[1:]]),
@@ -118,4 +155,5 @@ def _compare(args: argparse.Namespace, policies: list[str], solver: str, dmpc: d
         allow_mismatch=args.allow_mismatch,
         backend=args.backend,
         address=args.address,
+        name=name,
     )

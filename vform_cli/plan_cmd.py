@@ -1,5 +1,13 @@
 """``vform plan``: plot a scenario's map, raw A* path, CHOMP path and extra obstacles.
 
+vform plan --scenario maze --out maze.png
+vform plan --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 --goal-heading 90 \
+    --out depot.png
+
+A user map is planned as ``vform run`` plans it (:mod:`vform_cli.scenario_args`): a map
+that cannot be read, a start or goal in an obstacle, or no path at the clearance is one
+line on stderr and exit status 2.
+
 The figure is one PNG file, checked before planning (a ``.png`` name, not a folder, not a
 symbolic link, an existing file only with ``--overwrite``, a folder that can be written)
 and written whole or not at all: drawn into a hidden temporary file beside it and renamed
@@ -12,7 +20,13 @@ import argparse
 from pathlib import Path
 
 from vform_cli.errors import UsageError
-from vform_env import scenarios
+from vform_cli.scenario_args import (
+    add_scenario_args,
+    apply_scale,
+    build_scenario,
+    check_scenario_args,
+    map_task,
+)
 from vform_eval.plots import plot_plan
 from vform_io.paths import (
     check_name_lengths,
@@ -24,8 +38,10 @@ from vform_io.paths import (
 
 
 def add_parser(commands) -> None:
-    parser = commands.add_parser("plan", help="plot a scenario's planned leader path")
-    parser.add_argument("--scenario", required=True, help=f"one of {', '.join(scenarios.names())}")
+    parser = commands.add_parser(
+        "plan", help="plot a scenario's (or your map's) planned leader path"
+    )
+    add_scenario_args(parser)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, required=True, help="output PNG file (FILE.png)")
     parser.add_argument(
@@ -51,9 +67,13 @@ def check_out(out: Path, overwrite: bool) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    # Before planning: a bad --out must not cost the work.
+    # Before planning: bad flags or a bad --out must not cost the work.
+    check_scenario_args(args)
     out = check_out(args.out, args.overwrite)
-    scenario = scenarios.get_scenario(args.scenario, args.seed)
+    options: dict = {}
+    scale = apply_scale(args, options)
+    scenario = build_scenario(args, args.seed, options, map_task(args))
+    scaled = "" if scale is None else f", scale {scale:g}"
     out.parent.mkdir(parents=True, exist_ok=True)
     write_file_atomically(
         out,
@@ -63,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
             scenario.raw_path,
             scenario.path,
             scenario.extra_obstacles,
-            title=f"{scenario.name} (seed {args.seed}): A* + CHOMP",
+            title=f"{scenario.name} (seed {args.seed}{scaled}): A* + CHOMP",
         ),
         overwrite=args.overwrite,
     )

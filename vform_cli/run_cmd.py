@@ -3,6 +3,7 @@
 vform run --scenario paper --policy dmpc --out runs/paper
 vform run --scenario paper --dmpc separation_weight=0 --out runs/paper_literal
 vform run --map my_map.png --start 5,5 --goal 90,40 --policy dmpc --out runs/mine
+vform run --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 --out runs/depot
 vform run --scenario paper --moving people.yaml --set failures=robot_1@40:stop --out runs/busy
 """
 
@@ -15,30 +16,26 @@ from pathlib import Path
 import vform_env
 from vform_cli.args import add_dmpc, add_env_overrides, add_solver, dmpc_options, unique_pairs
 from vform_cli.errors import UsageError
-from vform_env import scenarios
+from vform_cli.scenario_args import (
+    add_scenario_args,
+    apply_scale,
+    build_scenario,
+    check_scenario_args,
+    map_task,
+)
 from vform_env.moving import load_moving
+from vform_eval.map_task import scaled_dmpc
 from vform_eval.policies import POLICY_NAMES, PolicySpec, make_policy
 from vform_eval.rollout import record_episode
 from vform_eval.run_folder import save_run
 from vform_eval.safe_output import check_output_folder
-from vform_model.formation import FormationSpec
-
-
-def _point(text: str) -> tuple[float, float]:
-    try:
-        x, y = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected X,Y (two numbers), got {text!r}") from None
-    return x, y
 
 
 def add_parser(commands) -> None:
     parser = commands.add_parser(
         "run", help="run one episode and write a run folder (tables, figures, arrays)"
     )
-    parser.add_argument(
-        "--scenario", default=None, help="default paper; one of " + ", ".join(scenarios.names())
-    )
+    add_scenario_args(parser)
     parser.add_argument("--policy", default="dmpc", help=", ".join(POLICY_NAMES))
     parser.add_argument("--out", type=Path, required=True, help="run folder to create")
     parser.add_argument("--seed", type=int, default=0, help="scenario and noise seed")
@@ -52,14 +49,6 @@ def add_parser(commands) -> None:
         help="measurement noise (default: the scenario's, on)",
     )
     parser.add_argument("--steps", type=int, default=None, help="max control steps")
-    parser.add_argument(
-        "--map",
-        type=Path,
-        default=None,
-        help="your own map (.npy, .png, .pgm, ROS .yaml) instead of --scenario",
-    )
-    parser.add_argument("--start", type=_point, default=None, help="leader start X,Y (--map)")
-    parser.add_argument("--goal", type=_point, default=None, help="leader goal X,Y (--map)")
     parser.add_argument(
         "--moving",
         type=Path,
@@ -89,7 +78,8 @@ def add_parser(commands) -> None:
 
 def env_overrides(args: argparse.Namespace) -> dict:
     """``--set`` options merged with the flags that name EnvConfig fields (``--robots``,
-    ``--noise``, ``--steps``), each given once; validated as an :class:`EnvConfig`."""
+    ``--noise``, ``--steps``, ``--scale``), each given once; validated as an
+    :class:`EnvConfig`."""
     overrides = unique_pairs("--set", args.overrides)
     named = {"num_robots": args.robots, "noise": args.noise, "max_steps": args.steps}
     for key, value in named.items():
@@ -97,6 +87,7 @@ def env_overrides(args: argparse.Namespace) -> dict:
             if key in overrides:
                 raise UsageError(f"{key} is given twice (a flag and --set)")
             overrides[key] = value
+    apply_scale(args, overrides)
     vform_env.EnvConfig.from_overrides(overrides)  # a typo or bad value fails here
     return overrides
 
@@ -106,33 +97,15 @@ def _json_value(value):
     return [_json_value(v) for v in value] if isinstance(value, tuple | list) else value
 
 
-def formation_spec(overrides: dict) -> FormationSpec:
-    """The V the env will fly: the scenario is built for it (``open`` sizes its map to it),
-    so ``--robots 30`` and ``--set num_robots=30`` are one and the same."""
-    names = ("num_robots", "spacing", "half_angle_deg", "leader_index")
-    return FormationSpec(**{k: overrides[k] for k in names if overrides.get(k) is not None})
-
-
 def build_env(args: argparse.Namespace):
-    """The env of ``args``: the scenario (``--scenario`` or ``--map``) with ``--moving``'s
-    obstacles added, under the env options given; a bad option or file fails here, before
-    any episode."""
+    """The env of ``args``: the scenario (``--scenario`` or ``--map``, built for the V the
+    options fly) with ``--moving``'s obstacles added, under the env options given; a bad
+    option or file fails here, before any episode."""
+    check_scenario_args(args)
     overrides = env_overrides(args)
     # The file first: a malformed one is reported before a scenario is planned.
     moving = load_moving(args.moving) if args.moving is not None else ()
-    formation = formation_spec(overrides)
-    if args.map is not None:
-        if args.scenario is not None:
-            raise UsageError("give either --scenario or --map, not both")
-        if args.start is None or args.goal is None:
-            raise UsageError("--map needs --start X,Y and --goal X,Y")
-        scenario = scenarios.from_grid(
-            args.map, args.start, args.goal, name=args.map.stem, seed=args.seed, formation=formation
-        )
-    else:
-        if args.start is not None or args.goal is not None:
-            raise UsageError("--start/--goal go with --map")
-        scenario = scenarios.get_scenario(args.scenario or "paper", args.seed, formation)
+    scenario = build_scenario(args, args.seed, overrides, map_task(args))
     if moving:
         scenario = scenario.with_moving(moving)
     return vform_env.parallel_env(scenario, **overrides)
@@ -141,10 +114,14 @@ def build_env(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     # Before the episode: a refused or unwritable --out, a bad policy or DMPC option must
     # not cost a whole run.
+    check_scenario_args(args)
     check_output_folder(args.out, args.overwrite)
     spec = PolicySpec.parse(args.policy)
     solver, dmpc = dmpc_options(args, uses_dmpc=spec.kind == "dmpc")
     env = build_env(args)
+    if spec.kind == "dmpc" and env.length_scale != 1:
+        # The DMPC at the env's length scale (--scale's, or the scenario's own).
+        dmpc = scaled_dmpc(dmpc, {"length_scale": env.length_scale})
     policy = make_policy(
         spec,
         env,

@@ -1,4 +1,4 @@
-"""``vform sweep``: policies on a scenario over a grid of env options, resumably.
+"""``vform sweep``: policies on a scenario (or a map) over a grid of env options, resumably.
 
 vform sweep --policy dmpc --scenario paper --grid sigma_pos=0,0.1,0.2,0.4 \
     --grid measurement_dropout=0,0.1,0.3 --seeds 0-2 --out runs/sweep_noise
@@ -6,6 +6,8 @@ vform sweep --policy dmpc,pf --scenario open --max-steps 300 --grid noise=true,f
     --seeds 0,3,5 --out runs/sweep_open
 vform sweep --policy dmpc --scenario forest --grid sensor_bias_pos=0,0.05,0.1 \
     --seeds 0-9 --backend ray --out runs/sweep_bias
+vform sweep --policy dmpc --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 \
+    --grid sigma_pos=0,0.03 --seeds 0-2 --out runs/sweep_depot
 """
 
 from __future__ import annotations
@@ -23,10 +25,11 @@ from vform_cli.args import (
     count,
     dmpc_options,
     key_value,
+    seed_list,
     unique_pairs,
 )
 from vform_cli.errors import UsageError
-from vform_env import scenarios
+from vform_cli.scenario_args import add_scenario_args, apply_scale, check_scenario_args, map_task
 from vform_eval.policies import POLICY_NAMES, PolicySpec
 from vform_eval.stats import aggregate
 from vform_eval.sweep import BACKENDS, sweep
@@ -71,26 +74,6 @@ def grid_axis(text: str) -> tuple[str, list]:
     return key, [key_value(f"{key}={item}")[1] for item in items]
 
 
-def seed_list(text: str) -> list[int]:
-    """``0-2`` -> ``[0, 1, 2]``; ``0,3,5``; ``0-2,7``."""
-    seeds = []
-    for item in text.split(","):
-        first, dash, last = item.strip().partition("-")
-        try:
-            low = int(first)
-            high = int(last) if dash else low
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"expected seeds as 0-2 or 0,3,5 (ints >= 0), got {text!r}"
-            ) from None
-        if high < low:
-            raise argparse.ArgumentTypeError(f"seed range {item.strip()!r} runs backwards")
-        seeds.extend(range(low, high + 1))
-    if len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f"a seed is listed twice in {text!r}")
-    return seeds
-
-
 def add_parser(commands) -> None:
     parser = commands.add_parser(
         "sweep",
@@ -107,9 +90,7 @@ def add_parser(commands) -> None:
         default="dmpc",
         help="one or comma-separated: " + ", ".join(POLICY_NAMES) + " (default dmpc)",
     )
-    parser.add_argument(
-        "--scenario", default="paper", help="default paper; one of " + ", ".join(scenarios.names())
-    )
+    add_scenario_args(parser)
     parser.add_argument(
         "--grid",
         type=grid_axis,
@@ -167,10 +148,12 @@ def _fixed(args: argparse.Namespace) -> dict:
         fixed["num_robots"] = args.robots
     if "max_steps" in fixed and args.max_steps is not None:
         raise UsageError("max_steps is given twice (--max-steps and --set)")
+    apply_scale(args, fixed)  # sweep() gives the DMPC the same length_scale
     return fixed
 
 
 def run(args: argparse.Namespace) -> int:
+    check_scenario_args(args)
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not policies:
         raise UsageError("--policy is empty")
@@ -190,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         grid,
         policies=policies,
-        scenario=args.scenario,
+        scenario=args.scenario or "paper",
         seeds=args.seeds,
         overrides=fixed,
         max_steps=args.max_steps,
@@ -204,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
         backend=args.backend,
         address=args.address,
         log=lambda text: print(f"vform sweep: {text}", file=sys.stderr),
+        map_task=map_task(args),
     )
     result = outcome.result
     summary = {}

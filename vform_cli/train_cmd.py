@@ -21,6 +21,7 @@ from pathlib import Path
 
 from vform_cli.args import add_env_overrides, cap, count, key_value, unique_pairs
 from vform_cli.errors import UsageError
+from vform_cli.scenario_args import add_scale, apply_scale
 from vform_eval.policies import TRAINED_KINDS
 
 VEC_CHOICES = ("auto", "subproc", "inproc")
@@ -85,6 +86,7 @@ def add_parser(commands) -> None:
         parser,
         "env override (EnvConfig field), repeatable, e.g. --set collision=20",
     )
+    add_scale(parser)
     parser.add_argument(
         "--hp",
         type=key_value,
@@ -167,6 +169,9 @@ def _check_backend_flags(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     _check_backend_flags(args)
     overrides = unique_pairs("--set", args.overrides)
+    # The env option length_scale: recorded in train.json, so a model trained at one scale
+    # is refused on envs of another (--allow-mismatch aside).
+    apply_scale(args, overrides)
     hyperparameters = unique_pairs("--hp", args.hp)
     if "max_steps" in overrides:
         raise UsageError("give the episode cap as --max-steps, not --set max_steps=...")

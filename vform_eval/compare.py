@@ -12,6 +12,10 @@ way), recorded by :func:`vform_eval.rollout.record_episode` and scored by
 * ``bars_<metric>.png`` — a bar per policy with its confidence interval;
 * ``trajectories_<entry>-<seed>.png`` — the map with each policy's paths (episode 0).
 
+The entries may instead be map entries (:class:`vform_eval.map_task.MapEntry`, ``vform
+compare --map``): one scenario planned on a user's map, an entry per seed, recorded with
+the map file and its grid's hash; the rows, aggregates and files are those of a suite.
+
 ``out`` is a *comparison folder*, created or replaced whole like a run folder
 (:mod:`vform_eval.safe_output`): checked before the first episode (never ``.``, a parent of
 the current directory, the home directory or a folder above it, ``/``, a symbolic link or
@@ -33,7 +37,6 @@ same rows (timings apart), in the same order.
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import json
 import os
@@ -48,6 +51,7 @@ import vform_env
 from vform_env import suites
 from vform_env.suites import SuiteEntry
 from vform_eval.compare_report import comparison_markdown, display_names
+from vform_eval.map_task import FORMATION_FIELDS, MapEntry, formation_for, scaled_dmpc
 from vform_eval.plots import plot_bars, plot_overlay
 from vform_eval.policies import PolicyFactory, PolicySpec
 from vform_eval.rollout import record_episode
@@ -59,26 +63,54 @@ from vform_eval.safe_output import (
     swap_in,
 )
 from vform_eval.stats import METRICS, aggregate, episode_row
-from vform_model.formation import FormationSpec
 
-__all__ = ["BACKENDS", "compare", "comparison_refusal", "entry_env", "run_episode"]
+__all__ = ["BACKENDS", "Entry", "compare", "comparison_refusal", "entry_env", "run_episode"]
 
 # The episode runners by name; "ray" is imported on use (Ray is the optional rllib extra),
 # as vform_eval.policies imports the baselines: `vform compare` alone never loads Ray.
 BACKENDS = ("inproc", "ray")
 _RAY_RUNNER = "vform_eval.ray_backend:run_episodes"
+Entry = SuiteEntry | MapEntry
+"""What a comparison runs on: a frozen suite entry or a scenario built on a user map."""
 
 
-def entry_env(entry: SuiteEntry, max_steps: int | None, overrides: dict | None = None):
-    """The env of a suite entry under the comparison's cap and env overrides."""
+def entry_env(entry: Entry, max_steps: int | None, overrides: dict | None = None):
+    """The env of a suite entry (built from the registry, its hash checked) or of a map
+    entry (built already) under the comparison's cap and env overrides."""
     caps = [m for m in (entry.max_steps, max_steps) if m is not None]
     options = suites.env_options(entry, overrides)  # the entry's own, e.g. its channel
-    return vform_env.parallel_env(
-        suites.build(entry), **{**options, "max_steps": min(caps) if caps else None}
-    )
+    scenario = entry.built if isinstance(entry, MapEntry) else suites.build(entry)
+    return vform_env.parallel_env(scenario, **{**options, "max_steps": min(caps) if caps else None})
 
 
-def run_episode(entry: SuiteEntry, env, factory: PolicyFactory, spec: PolicySpec, k: int):
+def _check_formations(entries: Sequence[Entry], overrides: dict | None) -> None:
+    """A suite entry is a frozen, hashed scenario built for its own V: flying another V on
+    it would score a scenario whose map and path were sized for a formation it does not
+    fly. A map entry is built for the V of the overrides (:func:`formation_for`): it must
+    be that V."""
+    reshaping = sorted(set(overrides or {}) & set(FORMATION_FIELDS))
+    if reshaping and any(not isinstance(e, MapEntry) for e in entries):
+        raise ValueError(
+            f"env override(s) {', '.join(reshaping)} change the formation a frozen suite entry "
+            "was built for; compare on a suite of that formation instead"
+        )
+    flown = formation_for(overrides or {})
+    for entry in entries:
+        if isinstance(entry, MapEntry) and entry.built.formation != flown:
+            raise ValueError(
+                f"map entry {entry.label} was built for another V ({entry.built.formation}) "
+                f"than the env options fly ({flown}); build it with formation_for(overrides)"
+            )
+
+
+def _overlay_name(entry: Entry) -> str:
+    """``trajectories_NAME-SEED.png``: the overlay of an entry (a map's name with any
+    character but letters, digits, ``_`` and ``-`` as ``_``)."""
+    name = re.sub(r"[^A-Za-z0-9_-]", "_", entry.name or entry.scenario)
+    return f"trajectories_{name}-{entry.seed}.png"
+
+
+def run_episode(entry: Entry, env, factory: PolicyFactory, spec: PolicySpec, k: int):
     """``(row, record)`` of episode ``k`` of ``spec`` on ``entry`` (reset seed
     ``entry.seed + k``, the random policy seeded alike): what both backends run."""
     seed = entry.seed + k
@@ -155,7 +187,7 @@ def _write_folder(out: Path, result: dict, overlays: list, plots: bool, overwrit
                 plot_bars(staging / f"bars_{key}.png", result, key, label, names)
             for entry, env, paths in overlays:
                 plot_overlay(
-                    staging / f"trajectories_{entry.name or entry.scenario}-{entry.seed}.png",
+                    staging / _overlay_name(entry),
                     f"{entry.label}: leader (thick) and robot paths, episode 0",
                     env.reference.poses,
                     paths,
@@ -184,11 +216,13 @@ def compare(
     allow_mismatch: bool = False,
     backend: str = "inproc",
     address: str | None = None,
+    name: str | None = None,
 ) -> dict:
     """Runs every policy on every entry of ``suite`` and scores them alike.
 
     Args:
-        suite: A suite name or its entries.
+        suite: A suite name, or entries: suite entries and map entries
+            (:class:`vform_eval.map_task.MapEntry`, ``vform compare --map``).
         policies: Policy specs (:class:`vform_eval.policies.PolicySpec`), e.g.
             ``["dmpc", "ppo:runs/ppo/model.zip", "pf", "random"]``.
         episodes: Episodes per entry (seeds ``entry.seed + k``).
@@ -198,7 +232,8 @@ def compare(
         overrides: :class:`vform_env.EnvConfig` options for every episode (``max_steps``
             is set by the cap above).
         solver: The DMPC backend.
-        dmpc: Other :class:`controllers.DMPCConfig` fields for the DMPC.
+        dmpc: Other :class:`controllers.DMPCConfig` fields for the DMPC; its
+            ``length_scale`` is the overrides' unless given here.
         command: The command line, recorded in the outputs.
         plots: Write the figures.
         progress: Show a progress bar.
@@ -209,6 +244,8 @@ def compare(
         backend: ``"inproc"`` or ``"ray"`` (episodes as Ray tasks; same rows).
         address: With ``"ray"``: a cluster to join (``"auto"`` or ``HOST:PORT``); ``None``
             starts Ray here (or uses the one this process already started).
+        name: What ``comparison.json`` calls the entries (its ``suite``); default: the
+            suite's name, ``custom`` for entries.
 
     Returns:
         The content of ``comparison.json``.
@@ -241,7 +278,8 @@ def compare(
         raise ValueError("address names a Ray cluster: it needs backend='ray'")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-    name = suite if isinstance(suite, str) else "custom"
+    if name is None:
+        name = suite if isinstance(suite, str) else "custom"
     entries = list(suites.suite(suite)) if isinstance(suite, str) else list(suite)
     if not entries:
         raise ValueError("the suite has no entries")
@@ -251,14 +289,8 @@ def compare(
         )
     if overrides and "max_steps" in overrides:
         raise ValueError("give the episode cap as max_steps, not as an env override")
-    # A suite entry is a frozen, hashed scenario built for its own V; flying another V on it
-    # would score a scenario whose map and path were sized for a formation it does not fly.
-    reshaping = sorted(set(overrides or {}) & {f.name for f in dataclasses.fields(FormationSpec)})
-    if reshaping:
-        raise ValueError(
-            f"env override(s) {', '.join(reshaping)} change the formation a frozen suite entry "
-            "was built for; compare on a suite of that formation instead"
-        )
+    _check_formations(entries, overrides)
+    dmpc = scaled_dmpc(dmpc, overrides or {})  # the DMPC at the env's length scale
     envs = [entry_env(entry, max_steps, overrides) for entry in entries]
     # Built here for either backend: every spec and saved model is checked up front.
     factory = PolicyFactory(specs, envs, solver, dmpc, allow_mismatch)

@@ -1,7 +1,8 @@
 """``comparison.md``: a comparison's tables, from the content of ``comparison.json``.
 
 Also the policies' short display names of tables and plots (:func:`display_names`, from
-:attr:`vform_eval.policies.PolicySpec.short_name`).
+:attr:`vform_eval.policies.PolicySpec.short_name`), and a user map's line (:func:`map_line`,
+which ``sweep.md`` shows too).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from collections.abc import Sequence
 from vform_eval.policies import PolicySpec
 from vform_eval.stats import METRICS
 
-__all__ = ["comparison_markdown", "display_names"]
+__all__ = ["comparison_markdown", "display_names", "map_line"]
 
 
 def display_names(policies: Sequence[str]) -> dict[str, str]:
@@ -35,12 +36,25 @@ def _label(entry: dict) -> str:
     return entry.get("label", f"{entry['scenario']}/{entry['seed']}")
 
 
+def map_line(task: dict) -> str:
+    """A map entry's task (:meth:`vform_eval.map_task.MapTask.as_dict`) as one line."""
+    clearance = "3 x the length scale" if task["clearance"] is None else f"{task['clearance']:g}"
+    heading = "the path's" if task["goal_heading"] is None else f"{task['goal_heading']:g} deg"
+    start, goal = (",".join(f"{v:g}" for v in task[k]) for k in ("start", "goal"))
+    return (
+        f"Map: `{task['file']}` (grid sha256 `{task['grid_sha256'][:16]}`), start {start}, "
+        f"goal {goal}, planning clearance {clearance}, final heading {heading}."
+    )
+
+
 def comparison_markdown(result: dict) -> str:
     """``comparison.md``: the overall table, then the main metrics per entry."""
     policies = result["policies"]
     names = display_names(policies)
+    maps = [entry["map"] for entry in result["entries"] if "map" in entry]
+    where = f"map `{result['suite']}`" if maps else f"suite `{result['suite']}`"
     lines = [
-        f"# Policy comparison on suite `{result['suite']}`",
+        f"# Policy comparison on {where}",
         "",
         f"{len(result['entries'])} entries x {result['episodes_per_entry']} episode(s) per "
         f"policy; episode cap: {result['max_steps'] or 'the entries’ own'}; "
@@ -49,6 +63,8 @@ def comparison_markdown(result: dict) -> str:
     ]
     if result["command"]:
         lines += [f"Command: `{result['command']}`", ""]
+    for task in {m["grid_sha256"]: m for m in maps}.values():
+        lines += [map_line(task), ""]
     renamed = [f"`{names[p]}` = `{p}`" for p in policies if names[p] != p]
     if renamed:
         lines += ["Policies: " + ", ".join(renamed), ""]

@@ -8,10 +8,10 @@ V, the fixed options and the cell's, a row with every metric ``vform compare`` s
 Every finished episode is saved at once as its own file in the sweep folder
 (:mod:`vform_eval.sweep_folder`), so a sweep is resumable: a rerun loads the episodes
 already saved instead of running them, and refuses to mix in any saved under other
-settings (:class:`vform_eval.sweep_episode.SweepSettings`: scenario, fixed options, cap,
-DMPC options, gridded keys) or on a scenario whose content hash changed. ``sweep.json``,
-``sweep.md`` and the plots are rewritten at the end from every cell file in the folder
-(:mod:`vform_eval.sweep_report`, :mod:`vform_eval.sweep_plots`).
+settings (:class:`vform_eval.sweep_episode.SweepSettings`: scenario or user map, fixed
+options, cap, DMPC options, gridded keys) or on a scenario whose content hash changed.
+``sweep.json``, ``sweep.md`` and the plots are rewritten at the end from every cell file in
+the folder (:mod:`vform_eval.sweep_report`, :mod:`vform_eval.sweep_plots`).
 
 Backends: ``"inproc"`` runs the episodes one after another here; ``"ray"``
 (:mod:`vform_eval.sweep_ray`, the ``rllib`` extra) as Ray tasks, each saved as it returns."""
@@ -31,8 +31,9 @@ from tqdm import tqdm
 
 import vform_env
 from vform_env import scenarios
+from vform_eval.map_task import MapTask, scaled_dmpc
 from vform_eval.policies import PolicyFactory, PolicySpec, dmpc_config
-from vform_eval.sweep_episode import Job, SweepSettings, episode_env, formation_of, run_cell
+from vform_eval.sweep_episode import Job, SweepSettings, episode_env, run_cell
 from vform_eval.sweep_folder import (
     canonical,
     cell_file_name,
@@ -97,6 +98,11 @@ def _check_grid(grid: Mapping, fixed: Mapping, max_steps: int | None) -> dict[st
             raise ValueError(f"{key} is both swept (grid) and fixed (an env override)")
         if key == "max_steps" and max_steps is not None:
             raise ValueError("max_steps is both swept (grid) and fixed (the episode cap)")
+        if key == "length_scale":
+            raise ValueError(
+                "grid: length_scale scales the DMPC and the planning of the whole sweep; "
+                "give it as a fixed option (--scale S) and run one sweep per value"
+            )
         checked[key] = values
     return checked
 
@@ -143,15 +149,13 @@ def _check_saved(settings: SweepSettings, saved, cache: dict, out: Path) -> None
                 f"{path.name} in {out} was run with other settings ({shown}); {advice}"
             )
         seed, cell = payload["seed"], payload["cell"]
-        formation = formation_of(settings.options(cell))
-        if (seed, formation) not in cache:
-            cache[seed, formation] = scenarios.get_scenario(settings.scenario, seed, formation)
-        now = cache[seed, formation].content_hash()
+        now = settings.build(seed, settings.options(cell), cache).content_hash()
         if payload["row"].get("content_hash") != now:
+            cause = "the map or its planning" if settings.map else "the scenario code"
             raise ValueError(
                 f"{path.name} in {out} was run on scenario {settings.scenario}/{seed} with content "
                 f"hash {str(payload['row'].get('content_hash'))[:12]}, which now builds to "
-                f"{now[:12]} (the scenario code changed); {advice}"
+                f"{now[:12]} ({cause} changed); {advice}"
             )
 
 
@@ -188,6 +192,7 @@ def sweep(
     backend: str = "inproc",
     address: str | None = None,
     log: Callable[[str], None] | None = None,
+    map_task: MapTask | None = None,
 ) -> SweepOutcome:
     """Runs every policy on every cell of ``grid`` with every seed, resumably, into ``out``.
 
@@ -196,12 +201,13 @@ def sweep(
             vform sweep wrote (:func:`vform_eval.sweep_folder.sweep_refusal`).
         grid: EnvConfig field -> the values to try (the cells: their cartesian product).
         policies: Policy specs (:class:`vform_eval.policies.PolicySpec`).
-        scenario: A registered scenario, built per seed.
+        scenario: A registered scenario, built per seed (ignored with ``map_task``).
         seeds: Scenario build and reset seeds.
         overrides: Fixed EnvConfig options of every episode (not gridded).
         max_steps: Cap on every episode's length [control steps].
         solver: The DMPC backend.
-        dmpc: Other :class:`controllers.DMPCConfig` fields for the DMPC.
+        dmpc: Other :class:`controllers.DMPCConfig` fields for the DMPC; its
+            ``length_scale`` is the overrides' unless given here.
         command: The command line, recorded in ``sweep.json`` and ``sweep.md``.
         plots: Write the figures.
         progress: Show a progress bar.
@@ -211,6 +217,9 @@ def sweep(
         backend: ``"inproc"`` or ``"ray"``.
         address: With ``"ray"``: a cluster to join; ``None`` starts Ray here.
         log: Where the one-line notes go (episodes reused; an interruption).
+        map_task: A user map to plan each episode's scenario on (per seed, V and length
+            scale) instead of ``scenario``; recorded with its file and grid hash, so that a
+            rerun on a changed map is refused.
 
     Everything is checked before the first episode: the grid (every cell is a valid
     EnvConfig and builds an env), the policies against every cell's env, the folder, and
@@ -228,11 +237,15 @@ def sweep(
             raise ValueError("max_steps is given twice (the cap and an env override)")
         max_steps = fixed.pop("max_steps")
     grid = _check_grid(grid, fixed, max_steps)
-    if scenario not in scenarios.names():
+    if map_task is not None:
+        scenario = map_task.name
+    elif scenario not in scenarios.names():
         raise ValueError(
             f"unknown scenario {scenario!r}; registered: {', '.join(scenarios.names())}"
         )
-    settings = SweepSettings(scenario, fixed, max_steps, solver, dict(dmpc or {}), tuple(grid))
+    # The DMPC at the env's length scale (one per sweep: the controller is not rebuilt per cell).
+    dmpc = scaled_dmpc(dmpc, fixed)
+    settings = SweepSettings(scenario, fixed, max_steps, solver, dmpc, tuple(grid), map_task)
     dmpc_config(solver, settings.dmpc)  # a bad DMPC option fails here
     try:
         vform_env.EnvConfig.from_overrides(settings.options({}))

@@ -2,7 +2,8 @@
 sweep folder's episodes share (:class:`SweepSettings`).
 
 An episode ``(policy, cell, seed)`` flies the scenario built for that seed and for the V
-the cell flies (:func:`episode_env`, as ``vform run`` builds it for ``--robots``), with the
+the cell flies (:func:`episode_env`, as ``vform run`` builds it for ``--robots``; on a
+user map, :class:`vform_eval.map_task.MapTask`, planned for them), with the
 fixed env options and the cell's; the policy comes from
 :class:`vform_eval.policies.PolicyFactory`, the episode from
 :func:`vform_eval.rollout.record_episode` (reset seed = the seed; the random policy seeded
@@ -12,23 +13,22 @@ the cell's values, its id and the scenario's content hash.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import vform_env
 from vform_env import scenarios
+from vform_env.scenario import Scenario
 from vform_env.suites import SuiteEntry
+from vform_eval.map_task import MapTask, formation_for
 from vform_eval.policies import PolicyFactory, PolicySpec, dmpc_config
 from vform_eval.rollout import record_episode
 from vform_eval.stats import episode_row
 from vform_eval.sweep_folder import CELL_FORMAT, cell_id
-from vform_model.formation import FormationSpec
 
-__all__ = ["Job", "SweepSettings", "episode_env", "formation_of", "run_cell"]
+__all__ = ["Job", "SweepSettings", "episode_env", "run_cell"]
 
-_FORMATION_FIELDS = tuple(f.name for f in dataclasses.fields(FormationSpec))
 Job = tuple[str, dict, int]
 """An episode to run: the policy spec, the cell, the seed."""
 
@@ -40,15 +40,17 @@ class SweepSettings:
 
     Attributes:
         scenario: Registry name (:func:`vform_env.scenarios.names`); each episode builds it
-            with its seed, for the V the episode flies.
+            with its seed, for the V the episode flies. With ``map``: the map's name.
         fixed: :class:`vform_env.EnvConfig` options of every episode that are not gridded
-            (``--set``, ``--robots``); the cap apart.
+            (``--set``, ``--robots``, ``--scale``); the cap apart.
         max_steps: Cap on every episode's length [control steps]; ``None``: the scenario's
             own (or a gridded ``max_steps``).
         solver: The DMPC backend (``DMPCConfig.solver``).
-        dmpc: The :class:`controllers.DMPCConfig` fields given (``--dmpc``), as the config
-            holds them.
+        dmpc: The :class:`controllers.DMPCConfig` fields given (``--dmpc``, ``--scale``'s
+            ``length_scale``), as the config holds them.
         grid_keys: The gridded EnvConfig fields, in the grid's order.
+        map: A user map (``--map``) each episode plans its scenario on, for its seed, V and
+            length scale, instead of the registry's ``scenario``; ``None``: the registry's.
     """
 
     scenario: str
@@ -57,6 +59,7 @@ class SweepSettings:
     solver: str = "sqp"
     dmpc: Mapping = field(default_factory=dict)
     grid_keys: tuple[str, ...] = ()
+    map: MapTask | None = None
 
     def options(self, cell: Mapping) -> dict:
         """The env options of an episode in ``cell``: the fixed ones, the cell's, the cap."""
@@ -67,7 +70,9 @@ class SweepSettings:
 
     def recorded(self, kind: str) -> dict:
         """What a cell file of a policy of ``kind`` records, as JSON reads it back: the
-        whole DMPC config for the DMPC (a changed default shows too), none for others."""
+        whole DMPC config for the DMPC (a changed default shows too), none for others; the
+        map task (its file and grid hash) on a user map only, so that folders written
+        before maps keep their settings."""
         dmpc = dmpc_config(self.solver, self.dmpc).to_dict() if kind == "dmpc" else None
         record = {
             "scenario": self.scenario,
@@ -76,26 +81,33 @@ class SweepSettings:
             "grid_keys": sorted(self.grid_keys),
             "dmpc": dmpc,
         }
+        if self.map is not None:
+            record["map"] = self.map.as_dict()
         return json.loads(json.dumps(record, allow_nan=False))
 
-
-def formation_of(options: Mapping) -> FormationSpec:
-    """The V an episode flies (the scenario is built for it, as ``vform run`` builds it)."""
-    return FormationSpec(**{k: options[k] for k in _FORMATION_FIELDS if options.get(k) is not None})
+    def build(self, seed: int, options: Mapping, cache: dict | None = None) -> Scenario:
+        """The scenario of an episode under env ``options`` with ``seed``: the registry's
+        (or the map's, planned at the options' length scale) for the V the options fly;
+        ``cache`` keeps them by (seed, V, length scale)."""
+        formation = formation_for(options)
+        scale = options.get("length_scale")
+        key = (seed, formation, scale)
+        if cache is not None and key in cache:
+            return cache[key]
+        if self.map is not None:
+            scenario = self.map.build(seed, formation, 1.0 if scale is None else scale)
+        else:
+            scenario = scenarios.get_scenario(self.scenario, seed, formation)
+        if cache is not None:
+            cache[key] = scenario
+        return scenario
 
 
 def episode_env(settings: SweepSettings, cell: Mapping, seed: int, cache: dict | None = None):
-    """The env of the episode ``(cell, seed)``: ``parallel_env(get_scenario(scenario, seed,
-    formation), **options)``; ``cache`` keeps scenarios by (seed, formation)."""
+    """The env of the episode ``(cell, seed)``: ``parallel_env(scenario, **options)``,
+    the scenario built by :meth:`SweepSettings.build` (``cache``: its cache)."""
     options = settings.options(cell)
-    formation = formation_of(options)
-    key = (seed, formation)
-    if cache is None or key not in cache:
-        scenario = scenarios.get_scenario(settings.scenario, seed, formation)
-        if cache is None:
-            return vform_env.parallel_env(scenario, **options)
-        cache[key] = scenario
-    return vform_env.parallel_env(cache[key], **options)
+    return vform_env.parallel_env(settings.build(seed, options, cache), **options)
 
 
 def run_cell(

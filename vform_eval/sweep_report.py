@@ -14,7 +14,7 @@ import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from vform_eval.compare_report import display_names
+from vform_eval.compare_report import display_names, map_line
 from vform_eval.stats import METRICS, aggregate
 from vform_eval.sweep_folder import canonical, value_text
 from vform_eval.sweep_plots import HEATMAP_NAME, PARAMETER_NAME, plot_heatmap, plot_parameter
@@ -105,7 +105,7 @@ def summarise(
                 if chosen:
                     entries.append({"policy": policy, "value": value, "stats": aggregate(chosen)})
         by_parameter[key] = entries
-    return {
+    result = {
         "vform_sweep": SWEEP_FORMAT,
         "scenario": settings.scenario,
         "policies": policies,
@@ -127,6 +127,9 @@ def summarise(
         "by_parameter": by_parameter,
         "rows": rows,
     }
+    if settings.map is not None:  # only on a user map: sweep.json files before maps hold
+        result["map"] = settings.map.as_dict()
+    return result
 
 
 def _stat(stat: dict, digits: int = 3) -> str:
@@ -143,8 +146,9 @@ def sweep_markdown(result: dict) -> str:
     names = display_names(policies)
     keys = list(result["grid"])
     fixed = ", ".join(f"`{k}={value_text(v)}`" for k, v in result["fixed"].items()) or "none"
+    where = "map" if "map" in result else "scenario"
     lines = [
-        f"# Parameter sweep on scenario `{result['scenario']}`",
+        f"# Parameter sweep on {where} `{result['scenario']}`",
         "",
         f"{len(policies)} policies x {len(result['cells'])} cells x {len(result['seeds'])} "
         f"seeds ({', '.join(map(str, result['seeds']))}): {result['episodes']} episodes; "
@@ -155,6 +159,8 @@ def sweep_markdown(result: dict) -> str:
     ]
     if result["command"]:
         lines += [f"Command: `{result['command']}`", ""]
+    if "map" in result:
+        lines += [map_line(result["map"]), ""]
     renamed = [f"`{names[p]}` = `{p}`" for p in policies if names[p] != p]
     if renamed:
         lines += ["Policies: " + ", ".join(renamed), ""]

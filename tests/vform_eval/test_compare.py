@@ -156,7 +156,8 @@ def test_compare_command(tmp_path, capsys):
     saved = json.loads((tmp_path / "cmp" / "comparison.json").read_text())
     assert saved["max_steps"] == 8 and saved["command"].startswith("vform ")
     assert not list((tmp_path / "cmp").glob("*.png"))
-    assert parser.parse_args(["compare", "--out", "x"]).suite == "standard"
+    # None: the standard suite, unless --map names a map instead (and then --suite is refused).
+    assert parser.parse_args(["compare", "--out", "x"]).suite is None
     with pytest.raises(SystemExit):
         parser.parse_args(["compare", "--out", "x", "--episodes", "0"])
 
