@@ -30,6 +30,8 @@ from vform_env.planning_chomp import ChompConfig, chomp, obstacle_distance, resa
 from vform_env.trajectory import ReferenceTrajectory, time_parameterize
 
 __all__ = [
+    "PAPER_CLEARANCE",
+    "PLANNING_CLEARANCE",
     "AStarPath",
     "ChompConfig",
     "NoPathError",
@@ -43,6 +45,14 @@ __all__ = [
     "raw_polyline",
     "resample_count",
 ]
+
+# The leader's path keeps this far from obstacle cells [map units, paper units]: the
+# barrier's r_obs (2.5) plus a margin, so the reference itself never asks a robot into the
+# barrier band.
+PLANNING_CLEARANCE = 3.0
+# A scenario may plan for the whole V instead: the barrier radius plus the V's half-width
+# (2.83 for the default five robots), so that only extra obstacles make it deviate.
+PAPER_CLEARANCE = 5.0
 
 
 class NoPathError(ValueError):

@@ -25,7 +25,11 @@ With moving obstacles (:mod:`vform_env.moving_scenarios`, speeds up to half ``v_
 
 * ``paper-crossing`` — ``paper`` with people walking back and forth across the path;
 * ``corridor-patrol`` — ``corridor`` with guards pacing across its mouths and along it;
-* ``forest-moving`` — ``forest`` with discs looping through it.
+* ``forest-moving`` — ``forest`` with discs looping through it;
+* ``warehouse`` — a generated 30 x 15 m depot at 0.05 m per cell (racks, narrow picking
+  aisles, wide main and cross aisles, pillars) at its own ``length_scale`` 0.25
+  (:mod:`vform_env.warehouse`);
+* ``warehouse-people`` — ``warehouse`` with people walking along and across the aisles.
 
 ``from_grid(grid, start, goal)`` plans a scenario on any user map (``GridMap`` or a path to
 ``.npy`` / PNG / ROS YAML, see :meth:`GridMap.load`), at any ``length_scale``, optionally
@@ -46,9 +50,10 @@ import numpy as np
 
 from vform_env.gridmap import MAX_MAP_CELLS, GridMap
 from vform_env.moving_scenarios import with_crossings, with_patrols, with_wanderers
-from vform_env.planning import NoPathError, plan_path
+from vform_env.planning import PAPER_CLEARANCE, PLANNING_CLEARANCE, NoPathError, plan_path
 from vform_env.scenario import Scenario
 from vform_env.trajectory import resample_polyline
+from vform_env.warehouse import warehouse, with_people
 from vform_model.formation import FormationSpec
 from vform_model.validation import check_keys, is_int, is_real, require
 
@@ -61,12 +66,6 @@ __all__ = [
 ]
 
 Builder = Callable[[int, FormationSpec], Scenario]
-# The leader's path keeps this far from obstacle cells [map units]: the barrier's r_obs
-# (2.5) plus a margin, so the reference itself never asks a robot into the barrier band.
-PLANNING_CLEARANCE = 3.0
-# The paper scenario plans for the whole V: the barrier radius plus the V's half-width
-# (2.83 for the default five robots), so that only the extra obstacles make it deviate.
-PAPER_CLEARANCE = 5.0
 # The Scenario fields from_grid passes through; it sets the others itself.
 _FROM_GRID_FIELDS = ("nominal_speed", "noise", "seed", "extra_obstacles", "moving_obstacles")
 # The default cruise speed of a user map's reference at length_scale 1 [map units / s]
@@ -329,6 +328,8 @@ _BUILDERS: Mapping[str, Builder] = MappingProxyType(
         "paper-crossing": lambda seed, formation: with_crossings(_paper(seed, formation), seed),
         "corridor-patrol": lambda seed, formation: with_patrols(_corridor(seed, formation), seed),
         "forest-moving": lambda seed, formation: with_wanderers(_forest(seed, formation), seed),
+        "warehouse": warehouse,
+        "warehouse-people": lambda seed, formation: with_people(warehouse(seed, formation), seed),
     }
 )
 

@@ -6,12 +6,14 @@ hash differs from the frozen one (the scenario code changed). After an intended 
 ``python -m vform_env.suites`` prints the new hashes for ``data/suites.json``.
 
 * ``smoke`` — four short episodes (150 steps) for tests;
-* ``standard`` — every family, three seeds each, whole episodes;
+* ``standard`` — every family, three seeds each, and the ``warehouse`` (one seed), whole
+  episodes;
 * ``hard`` — the paper's future work as conditions, three seeds each, whole episodes, hard
   on purpose: people crossing the path on ``paper``, guards patrolling the ``corridor``,
   discs wandering through the ``forest``, ``paper`` over a lossy, delayed channel
   (``comm_loss=0.3, comm_delay=2``), ``paper`` with 10x noise and a sensor bias, ``paper``
-  with a first-layer robot stopping dead at 60 s, and a 21-robot V on the ``field``.
+  with a first-layer robot stopping dead at 60 s, a 21-robot V on the ``field``, and people
+  in the ``warehouse``'s aisles.
 
 An entry may fix env options (``options``: the channel, the faults, failures, the number of
 robots); they are part of the task, so a comparison's own env options may add to them but
@@ -171,6 +173,7 @@ _HARD = {
     ),
     "paper-failure": ("paper", {"failures": ["robot_1@60.0:stop"]}),
     "field-21": ("field", {"num_robots": 21}),
+    "warehouse-people": ("warehouse-people", {}),
 }
 
 # (scenario, seed, max_steps, options, name)
@@ -188,7 +191,8 @@ _LAYOUT = {
         (family, seed, None, {}, None)
         for family in ("paper", "open", "corridor", "forest", "maze")
         for seed in (0, 1, 2)
-    ],
+    ]
+    + [("warehouse", 0, None, {}, None)],
     "hard": [
         (scenario, seed, None, options, name)
         for name, (scenario, options) in _HARD.items()

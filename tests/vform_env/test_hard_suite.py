@@ -23,6 +23,7 @@ def test_hard_suite_holds_every_condition_with_several_seeds():
         "paper-faults",
         "paper-failure",
         "field-21",
+        "warehouse-people",
     }
     assert all(len(seeds) >= 3 for seeds in by_name.values())
     assert len({entry.label for entry in entries}) == len(entries)  # labels are unique
