@@ -280,8 +280,12 @@ def big_maps(args) -> tuple[list, dict]:
     start, goal = (corner, corner), (width - corner, height - corner)
     plan_path(grid, start, goal, 0.5)  # warm-up: the A* kernel, numba's cache
     times["plan"], planned = median_time(lambda: plan_path(grid, start, goal, 0.5), repeats)
-    # The env flies the paper's V (2 m spacing) down the main aisle, end to end.
-    scenario = from_grid(grid, (4.0, height / 2), (width - 4.0, height / 2), name="warehouse")
+    # The env flies a V of robots of 15 cm (length_scale 0.5: spacing 1 m, r_obs 1.25 m) down
+    # the main aisle, end to end: the paper's V in metres does not fit the aisle at the goal
+    # (its wing slots would lie in the racks' barrier, so the scenario is refused).
+    scenario = from_grid(
+        grid, (4.0, height / 2), (width - 4.0, height / 2), name="warehouse", length_scale=0.5
+    )
     big_rate, paper_rate, seen, env = step_rates(scenario, args.steps, max(1, repeats // 2))
     times["env_reset"], _ = median_time(lambda: env.reset(seed=0), repeats)
     huge = np.random.default_rng(args.seed).random((args.huge, args.huge)) < 0.2

@@ -34,6 +34,7 @@ never rests on the optimiser having converged.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,6 +115,26 @@ class ChompConfig:
                 raise ValueError(
                     f"ChompConfig.{name} must be a non-negative integer, got {value!r}"
                 )
+
+
+    def in_paper_units(self, cells_per_unit: float, **overrides) -> ChompConfig:
+        """These settings read in the paper's units and converted to cells of a map with
+        ``cells_per_unit`` cells per paper unit (``length_scale / resolution``), so that a
+        path is smoothed on any map as on the paper's (1 cell a unit), not more sharply on a
+        finer one: lengths times ``cells_per_unit``, the acceleration weight (on a squared
+        length) times its square."""
+        k = float(cells_per_unit)
+        if k == 1.0 and not overrides:
+            return self
+        return dataclasses.replace(
+            self,
+            spacing=self.spacing * k,
+            epsilon_margin=self.epsilon_margin * k,
+            acceleration_weight=self.acceleration_weight * k * k,
+            max_step=self.max_step * k,
+            repair_width=self.repair_width * k,
+            **overrides,
+        )
 
 
 # -- distances -------------------------------------------------------------------------------

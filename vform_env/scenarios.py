@@ -50,7 +50,13 @@ import numpy as np
 
 from vform_env.gridmap import MAX_MAP_CELLS, GridMap
 from vform_env.moving_scenarios import with_crossings, with_patrols, with_wanderers
-from vform_env.planning import PAPER_CLEARANCE, PLANNING_CLEARANCE, NoPathError, plan_path
+from vform_env.planning import (
+    PAPER_CLEARANCE,
+    PLANNING_CLEARANCE,
+    ChompConfig,
+    NoPathError,
+    plan_path,
+)
 from vform_env.scenario import Scenario
 from vform_env.trajectory import resample_polyline
 from vform_env.warehouse import warehouse, with_people
@@ -127,7 +133,9 @@ def from_grid(
     elif not isinstance(grid, GridMap):
         grid = GridMap(np.asarray(grid))
     try:
-        planned = plan_path(grid, start, goal, clearance)
+        # Smoothed as the paper's map is, in paper units (CHOMP's settings are in cells).
+        chomp = ChompConfig().in_paper_units(length_scale / grid.resolution)
+        planned = plan_path(grid, start, goal, clearance, chomp)
     except ValueError as exc:  # NoPathError included: same class, the scenario named
         raise type(exc)(f"scenario {name!r}: {exc}") from exc
     scenario_fields.setdefault("nominal_speed", _NOMINAL_SPEED * length_scale)

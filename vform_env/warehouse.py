@@ -76,14 +76,7 @@ _ATTEMPTS = 20
 # is, in paper units, rather than five times more sharply. 100 iterations instead of 400:
 # the path moves less than 1 cm after them, and the build stays well under 0.5 s.
 _CELLS = LENGTH_SCALE / RESOLUTION
-_CHOMP = ChompConfig(
-    spacing=0.5 * _CELLS,
-    epsilon_margin=1.0 * _CELLS,
-    acceleration_weight=16.0 * _CELLS**2,
-    max_step=0.25 * _CELLS,
-    repair_width=3.0 * _CELLS,
-    max_iterations=100,
-)
+_CHOMP = ChompConfig().in_paper_units(_CELLS, max_iterations=100)
 
 
 def _box(grid: np.ndarray, x0: float, y0: float, x1: float, y1: float) -> None:
