@@ -14,17 +14,25 @@
    (``slsqp-fd``, the paper's recipe) over ours (goals: >= 150x over ``slsqp-fd`` at a
    median gap < 0.1 %).
 2. The full DMPC cycle (all robots, one control step, messaging included) on the ``open``
-   scenario, whose map grows with the formation, for N = 5, 11, 51, 201 (goals: linear in N,
-   201 robots inside one 0.1 s control period).
+   scenario, whose map grows with the formation, for N = 5, 51, 201, 1001: the compiled
+   team step (``batched``, :mod:`controllers.batch`), the same on two threads
+   (``parallel``) and the per-robot Python loop it replaced (``loop``, the "before"), all on
+   the same infos in the same run, with the whole policy call (``act``: reading the infos
+   too) and the env step beside them (goals: 201 robots < 5 ms, 1,001 robots < 50 ms,
+   linear in N). ``--cycle-only`` runs only this part.
 
-The last line of output is one JSON object with every figure and the machine.
+The last line of output is one JSON object with every figure, the machine and its load
+average around the cycle runs (the figures move with what else the machine is running).
 
-Usage: ``python benchmarks/solver.py [--problems 300] [--seed 0] [--repeats 5] [--quick]``.
+Usage: ``python benchmarks/solver.py [--problems 300] [--seed 0] [--repeats 5]
+[--sizes 5,51,201,1001] [--cycle-steps 40] [--variants batched,loop,parallel] [--cycle-only]
+[--quick]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable
 
@@ -32,8 +40,10 @@ import numpy as np
 from numba import njit
 
 import vform_env
+from controllers import infos as infos_module
 from controllers.config import DMPCConfig
 from controllers.cost import TERM_NAMES, cost_and_grad, cost_and_grad_numpy, cost_numpy
+from controllers.dmpc import DMPCTeam
 from controllers.local import solve_local, warm_up
 from controllers.policy import DMPCPolicy
 from controllers.problem import LocalProblem
@@ -61,7 +71,33 @@ def team_sizes(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected integers like 5,11,51, got {text!r}") from None
 
 
-QUICK = {"problems": 12, "repeats": 2, "sizes": "5,11", "cycle_steps": 12, "eval_repeats": 2000}
+# How the cycle runs: one compiled call on one thread (the default), the same on two threads,
+# and the per-robot Python loop it replaced (the "before").
+CYCLE_VARIANTS = ("batched", "loop", "parallel")
+
+
+def cycle_variants(text: str) -> list[str]:
+    """``--variants``: comma-separated names from :data:`CYCLE_VARIANTS`."""
+    names = text.split(",")
+    unknown = [v for v in names if v not in CYCLE_VARIANTS]
+    if unknown or len(set(names)) != len(names) or "batched" not in names:
+        raise argparse.ArgumentTypeError(
+            f"expected distinct names from {','.join(CYCLE_VARIANTS)}, batched among them, "
+            f"got {text!r}"
+        )
+    return names
+
+
+# The parallel variant is left out of --quick: its kernel is compiled on first use (~1 min).
+QUICK = {
+    "problems": 12,
+    "repeats": 2,
+    "sizes": "5,11",
+    "cycle_steps": 12,
+    "eval_repeats": 2000,
+    "variants": "batched,loop",
+}
+GOALS_MS = {201: 5.0, 1001: 50.0}  # issue 14: the DMPC cycle at 201 and 1,001 robots
 
 
 def record_paper_problems(count: int, seed: int, config: DMPCConfig):
@@ -83,25 +119,95 @@ def record_paper_problems(count: int, seed: int, config: DMPCConfig):
     return [captured[k] for k in pick], len(captured)
 
 
-def cycle_scaling(sizes: tuple[int, ...], steps: int, config: DMPCConfig) -> dict[str, float]:
-    """Median DMPC cycle time (all robots, one control step) on ``open`` for each N."""
-    out = {}
-    for n in sizes:
-        env = vform_env.parallel_env("open", num_robots=n, noise=True)
-        policy = DMPCPolicy.from_env(env, config)
-        observations, infos = env.reset(seed=0)
+def _variant_policy(env, config: DMPCConfig, variant: str) -> DMPCPolicy:
+    """A DMPC policy for ``env`` whose team runs ``variant``: ``batched`` (the default: one
+    compiled call per cycle, one thread), ``parallel`` (the same, the V's branches on two
+    threads), ``loop`` (the per-robot Python loop the batched step replaced: the "before")."""
+    policy = DMPCPolicy.from_env(env, config)
+    team = policy.team
+    if variant != "batched":
+        team = DMPCTeam(team.formation, team.config, history=team.bus._history)
+        team.batched, team.parallel = variant != "loop", variant == "parallel"
+        policy = DMPCPolicy(list(env.possible_agents), team, policy.channel)
+    return policy
+
+
+def _drive(n: int, config: DMPCConfig, variants: list[str], steps: int):
+    """One ``open`` run of ``steps`` with ``n`` robots, every variant acting on the same
+    infos; returns per variant the cycle and ``act`` times, and the env step times."""
+    env = vform_env.parallel_env("open", num_robots=n, noise=True)
+    policies = {v: _variant_policy(env, config, v) for v in variants}
+    observations, infos = env.reset(seed=0)
+    for policy in policies.values():
         policy.reset()
-        cycles = []
-        for _ in range(steps):
-            observations, *_, infos = env.step(policy.act(observations, infos))
-            cycles.append(policy.last_report.cycle_time)
-        cycles = np.array(cycles[5:])  # the first steps start from rest
-        out[f"cycle_ms_n{n}"] = round(1e3 * float(np.median(cycles)), 3)
-        out[f"cycle_us_per_robot_n{n}"] = round(1e6 * float(np.median(cycles)) / n, 2)
-        print(
-            f"N = {n:4d}: DMPC cycle median {1e3 * np.median(cycles):8.2f} ms "
-            f"({1e6 * np.median(cycles) / n:6.1f} us per robot)"
+    cycle = {v: [] for v in variants}
+    act = {v: [] for v in variants}
+    env_step = []
+    stack_from = infos_module.STACK_FROM
+    for step in range(steps):
+        actions = None
+        for k in range(len(variants)):
+            variant = variants[(step + k) % len(variants)]
+            # The "before" reads the infos robot by robot too, as it did.
+            infos_module.STACK_FROM = 10**9 if variant == "loop" else stack_from
+            start = time.perf_counter()
+            commands = policies[variant].act(observations, infos)
+            act[variant].append(time.perf_counter() - start)
+            infos_module.STACK_FROM = stack_from
+            cycle[variant].append(policies[variant].last_report.cycle_time)
+            actions = commands if variant == variants[0] else actions
+        start = time.perf_counter()
+        observations, *_, infos = env.step(actions)
+        env_step.append(time.perf_counter() - start)
+    return cycle, act, env_step
+
+
+def cycle_scaling(
+    sizes: tuple[int, ...], steps: int, config: DMPCConfig, variants: tuple[str, ...]
+) -> dict[str, float]:
+    """Median DMPC cycle time (all robots, one control step) on ``open`` for each N, for
+    every variant, and the env step and ``act`` beside it.
+
+    ``batched`` and ``loop`` act on the same infos each step (the first one's commands
+    drive the env; both give the same commands, so their teams stay in step), in an order
+    that rotates every step so that a load spike hits them alike. ``parallel`` gets a run
+    of its own on the same seed (the same trajectory): its worker threads spin for a while
+    after each cycle and would slow whatever ran next. The first 5 steps (from rest,
+    kernels loading) are not counted. ``act`` is the whole policy call: reading the infos
+    (robot by robot for ``loop``, as before; stacked from
+    :data:`controllers.infos.STACK_FROM` robots on otherwise), the cycle, the commands.
+    """
+    out = {}
+    shared = [v for v in variants if v != "parallel"]
+    for n in sizes:
+        cycle, act, env_step = _drive(n, config, shared, steps) if shared else ({}, {}, [])
+        if "parallel" in variants:
+            alone = _drive(n, config, ["parallel"], steps)
+            cycle.update(alone[0])
+            act.update(alone[1])
+            env_step = env_step or alone[2]
+
+        def median(values):
+            return float(np.median(values[5:]))
+
+        line = [f"N = {n:4d}:"]
+        for variant in variants:
+            key = "" if variant == "batched" else f"{variant}_"
+            c = median(cycle[variant])
+            out[f"{key}cycle_ms_n{n}"] = round(1e3 * c, 3)
+            out[f"{key}cycle_us_per_robot_n{n}"] = round(1e6 * c / n, 2)
+            out[f"{key}act_ms_n{n}"] = round(1e3 * median(act[variant]), 3)
+            line.append(f"{variant} {1e3 * c:7.2f} ms ({1e6 * c / n:5.1f} us/robot)")
+        out[f"env_step_ms_n{n}"] = round(1e3 * median(env_step), 3)
+        if "loop" in variants and "batched" in variants:
+            out[f"speedup_over_loop_n{n}"] = round(
+                out[f"loop_cycle_ms_n{n}"] / out[f"cycle_ms_n{n}"], 1
+            )
+        acts = ", ".join(
+            f"{v} {out[('' if v == 'batched' else v + '_') + f'act_ms_n{n}']:.2f}" for v in variants
         )
+        line.append(f"act {acts} ms; env step {out[f'env_step_ms_n{n}']:.2f} ms")
+        print("  ".join(line), flush=True)
     return out
 
 
@@ -259,9 +365,19 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=5, help="timed solves per problem")
     parser.add_argument(
-        "--sizes", type=team_sizes, default="5,11,51,201", help="team sizes for the cycle time"
+        "--sizes", type=team_sizes, default="5,51,201,1001", help="team sizes for the cycle time"
     )
     parser.add_argument("--cycle-steps", type=int, default=40)
+    parser.add_argument(
+        "--variants",
+        type=cycle_variants,
+        default=",".join(CYCLE_VARIANTS),
+        help=f"cycle variants to time side by side, from {','.join(CYCLE_VARIANTS)} (the "
+        "first drives the env)",
+    )
+    parser.add_argument(
+        "--cycle-only", action="store_true", help="only the cycle scaling table (part 2)"
+    )
     parser.add_argument(
         "--eval-repeats", type=int, default=20000, help="cost + gradient calls per problem"
     )
@@ -276,6 +392,32 @@ def main(argv: list[str] | None = None) -> dict:
 
     config = DMPCConfig()
     warm_up(config)
+    figures: dict[str, float | int | str | bool] = {"quick": args.quick}
+    if not args.cycle_only:
+        figures.update(solver_figures(args, config))
+    figures["load_average_1min_before_cycles"] = round(os.getloadavg()[0], 2)
+    figures["cycle_statistic"] = "median over steps 6.. of each run, variants on the same infos"
+    figures.update(cycle_scaling(sizes, args.cycle_steps, config, tuple(args.variants)))
+    figures["load_average_1min_after_cycles"] = round(os.getloadavg()[0], 2)
+    largest, smallest = max(sizes), min(sizes)
+    per_robot = (
+        figures[f"cycle_us_per_robot_n{largest}"] / figures[f"cycle_us_per_robot_n{smallest}"]
+    )
+    figures["per_robot_cycle_ratio_largest_over_smallest"] = round(per_robot, 3)
+    if len(sizes) > 2:  # linear in N: the same per-robot time at the two largest sizes
+        second = sorted(sizes)[-2]
+        figures[f"per_robot_cycle_ratio_n{largest}_over_n{second}"] = round(
+            figures[f"cycle_us_per_robot_n{largest}"] / figures[f"cycle_us_per_robot_n{second}"], 3
+        )
+    figures[f"n{largest}_within_control_period"] = figures[f"cycle_ms_n{largest}"] < 100.0
+    for n, goal in GOALS_MS.items():
+        if n in sizes:
+            figures[f"goal_n{n}_below_{goal:g}ms_met"] = figures[f"cycle_ms_n{n}"] < goal
+    return emit(figures)
+
+
+def solver_figures(args: argparse.Namespace, config: DMPCConfig) -> dict:
+    """Part 1: every backend on recorded paper problems (see the module docstring)."""
     problems, recorded = record_paper_problems(args.problems, args.seed, config)
     print(f"{recorded} local problems recorded on the paper run; timing {len(problems)}")
     for _name, overrides in BACKENDS:  # warm SciPy and numba on every path
@@ -288,7 +430,6 @@ def main(argv: list[str] | None = None) -> dict:
         "recorded": recorded,
         "repeats": args.repeats,
         "statistic": "median of repeats per problem, then median / p99 over problems",
-        "quick": args.quick,
     }
     timed = time_backends(problems, optimum, config, args.repeats)
     for name, row in timed.items():
@@ -337,16 +478,9 @@ def main(argv: list[str] | None = None) -> dict:
     )
     figures["cost_grad_us"] = round(1e6 * in_jit, 3)
     figures["cost_grad_python_call_us"] = round(1e6 * from_python, 3)
-    figures.update(cycle_scaling(sizes, args.cycle_steps, config))
-    largest, smallest = max(sizes), min(sizes)
-    per_robot = (
-        figures[f"cycle_us_per_robot_n{largest}"] / figures[f"cycle_us_per_robot_n{smallest}"]
-    )
-    figures["per_robot_cycle_ratio_largest_over_smallest"] = round(per_robot, 3)
-    figures[f"n{largest}_within_control_period"] = figures[f"cycle_ms_n{largest}"] < 100.0
     figures["goal_ratio_150x_met"] = figures["ratio_slsqp_fd_over_sqp"] >= 150.0
     figures["goal_gap_below_0.1pct_met"] = figures["sqp_median_gap_pct"] < 0.1
-    return emit(figures)
+    return figures
 
 
 if __name__ == "__main__":

@@ -24,6 +24,12 @@ holds where it is instead of tracking (its barriers kept) until a fresh message 
 
 A failed solve never stops the loop: the robot falls back to its previous plan shifted by
 one step (while one is left), then to a stop, and the fallback is counted.
+
+With the default solver (:func:`solve_local`, ``solver="sqp"``) the whole cycle runs in one
+compiled call (:mod:`controllers.batch`), the V's branches on separate threads; it gives the
+per-robot loop's commands to the last bit. A custom solver (an injected callable, or the
+SciPy backends) runs the per-robot loop below, which is also the reference the batched path
+is tested against (``DMPCTeam(..., batched=False)``).
 """
 
 from __future__ import annotations
@@ -34,129 +40,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from controllers import batch
+from controllers.bus import MessageBus, shift_horizon
 from controllers.config import DMPCConfig
 from controllers.cost import rollout
 from controllers.local import solve_local
+from controllers.packing import TeamLayout, TeamState, pack_inputs
 from controllers.problem import LocalProblem, select_obstacles
 from controllers.sqp import SolveResult
-from vform_model.formation import Formation
+from vform_model.formation import Formation, FormationSpec
 
 __all__ = ["DMPCTeam", "MessageBus", "RobotController", "StepReport", "shift_horizon"]
 
 Solver = Callable[[LocalProblem, DMPCConfig, np.ndarray], SolveResult]
-
-
-def shift_horizon(sequence: np.ndarray) -> np.ndarray:
-    """A sequence over the horizon one control step later: drop the first row, repeat the last.
-
-    The receding-horizon shift of both things a robot carries between steps: its plan
-    (``(H, 3)`` commands, the next warm start and the fallback) and a received prediction
-    (``(H + 1, 3)`` states, aligned to the step it is read at).
-
-    Returns:
-        A new ``(n, m)`` array ``[sequence[1], ..., sequence[n-1], sequence[n-1]]``.
-    """
-    sequence = np.asarray(sequence, dtype=np.float64)
-    if sequence.ndim != 2 or sequence.shape[0] < 1:
-        raise ValueError(f"sequence must have shape (n, m) with n >= 1, got {sequence.shape}")
-    return np.concatenate((sequence[1:], sequence[-1:]), axis=0)
-
-
-class MessageBus:
-    """Carries predicted state sequences along the topology's directed edges.
-
-    A robot may only read what a robot it receives from (``adjacency[i, j] = 1``, or the
-    reverse edge in ``"undirected"`` mode) has published; reading anything else is an error,
-    so the controllers cannot cheat on the topology. Without ``age`` delivery is perfect:
-    a receiver reads the latest message. With ``age`` (the env's channel) it reads the one
-    the channel delivered: the latest published at or before ``step - age``.
-
-    Args:
-        formation: The topology.
-        mode: ``"in"`` or ``"undirected"`` (see :meth:`Formation.neighbours`).
-        history: Messages kept per sender (at least the channel's delay + 2; older ones a
-            receiver has are in its own copy).
-    """
-
-    def __init__(self, formation: Formation, mode: str = "in", history: int = 2) -> None:
-        self._allowed = [set(formation.neighbours(i, mode)) for i in range(formation.num_robots)]
-        self._history = max(2, int(history))
-        self._sent: dict[int, list[tuple[int, np.ndarray]]] = {}
-        self._held: dict[tuple[int, int], tuple[int, np.ndarray]] = {}
-        self.messages = 0
-
-    def clear(self) -> None:
-        self._sent.clear()
-        self._held.clear()
-        self.messages = 0
-
-    def publish(self, sender: int, step: int, states: np.ndarray) -> None:
-        """Publishes ``sender``'s ``(H + 1, 3)`` predicted states computed at ``step``."""
-        sent = self._sent.setdefault(sender, [])
-        sent.append((step, states))
-        if len(sent) > self._history:
-            del sent[0]
-        self.messages += 1
-
-    def receive(
-        self, receiver: int, sender: int, step: int, age: int | None = None
-    ) -> np.ndarray | None:
-        """``sender``'s prediction aligned to ``step`` (``None`` when there is none).
-
-        Without ``age``, the latest one; with it, the latest published at or before
-        ``step - age`` (``age < 0``: nothing has arrived). A prediction published ``k``
-        steps earlier is shifted ``k`` times (at most ``len(states) - 1``: by then every row
-        is the last one, so a sender silent for thousands of steps costs no more than one
-        silent for a horizon).
-        """
-        if sender not in self._allowed[receiver]:
-            raise ValueError(f"robot {receiver} does not receive from robot {sender}")
-        message = self.message(receiver, sender, step, age)
-        if message is None:
-            return None
-        published, states = message
-        for _ in range(min(step - published, len(states) - 1)):
-            states = shift_horizon(states)
-        return states
-
-    def remapped(self, formation: Formation, mode: str, where: dict[int, int]) -> MessageBus:
-        """A bus for a re-formed team that keeps what this one carried: ``where`` maps each
-        surviving robot's index here to its index there; held copies are kept for the links
-        the new topology still has."""
-        bus = MessageBus(formation, mode, self._history)
-        for sender, sent in self._sent.items():
-            if sender in where:
-                bus._sent[where[sender]] = list(sent)
-        for (receiver, sender), held in self._held.items():
-            if receiver in where and sender in where:
-                pair = (where[receiver], where[sender])
-                if pair[1] in bus._allowed[pair[0]]:
-                    bus._held[pair] = held
-        bus.messages = self.messages
-        return bus
-
-    def message(
-        self, receiver: int, sender: int, step: int, age: int | None = None
-    ) -> tuple[int, np.ndarray] | None:
-        """``(published step, states)`` of the message ``receiver`` holds from ``sender``."""
-        sent = self._sent.get(sender, ())
-        if age is None:
-            return sent[-1] if sent else None
-        if age < 0:
-            return None
-        newest = step - age
-        # The latest published at or before `newest`: from the sender's recent messages, or
-        # the receiver's own copy once the sender's history has moved on.
-        held = self._held.get((receiver, sender))
-        best = held if held is not None and held[0] <= newest else None
-        for message in reversed(sent):
-            if message[0] <= newest:
-                if best is None or message[0] > best[0]:
-                    best = message
-                break
-        if best is not None:
-            self._held[(receiver, sender)] = best
-        return best
 
 
 @dataclass
@@ -168,20 +64,21 @@ class RobotController:
         formation: The V and its topology.
         config: Cost and solver settings.
         solver: The function solving a local problem (default: :func:`solve_local`).
+        state: Where :attr:`plan`, :attr:`plan_age` and :attr:`hold_point` live: the
+            team's arrays (:class:`controllers.packing.TeamState`, which the compiled team
+            step updates in place); one of its own when built alone.
     """
 
     index: int
     formation: Formation
     config: DMPCConfig
     solver: Solver = solve_local
-    plan: np.ndarray | None = field(default=None, init=False)
-    plan_age: int = field(default=0, init=False)
-    # Where it holds while its parent is silent (fixed when the silence begins, so that it
-    # does not chase its own measurement noise), None while it tracks.
-    hold_point: np.ndarray | None = field(default=None, init=False)
+    state: TeamState | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         f, i = self.formation, self.index
+        if self.state is None:
+            self.state = TeamState(f.num_robots, self.config.horizon)
         self.parent = int(f.parent[i])
         self.offset = f.relative_offset(i)
         self.neighbours = f.neighbours(i, self.config.consensus_neighbours)
@@ -191,6 +88,48 @@ class RobotController:
         self.track = self.parent < 0 or not (
             self.config.second_layer_formation == "none" and self.parent != f.leader
         )
+
+    @property
+    def plan(self) -> np.ndarray | None:
+        """``(H, 3)`` the commands last planned (the next warm start and the fallback), or
+        ``None`` (a copy: the team's array is updated in place)."""
+        i = self.index
+        return self.state.plan[i].copy() if self.state.has_plan[i] else None
+
+    @plan.setter
+    def plan(self, value: np.ndarray | None) -> None:
+        if value is not None:
+            H = self.config.horizon
+            value = np.asarray(value, dtype=np.float64)
+            if value.size != 3 * H:
+                raise ValueError(
+                    f"robot {self.index}: a plan has shape ({H}, 3), got {value.shape}"
+                )
+            self.state.plan[self.index] = value.reshape(H, 3)
+        self.state.has_plan[self.index] = value is not None
+
+    @property
+    def plan_age(self) -> int:
+        """Steps since :attr:`plan` was solved (it is shifted once per step since)."""
+        return int(self.state.plan_age[self.index])
+
+    @plan_age.setter
+    def plan_age(self, value: int) -> None:
+        self.state.plan_age[self.index] = value
+
+    @property
+    def hold_point(self) -> np.ndarray | None:
+        """``(3,)`` where it holds while its parent is silent (fixed when the silence
+        begins, so that it does not chase its own measurement noise), ``None`` while it
+        tracks."""
+        i = self.index
+        return self.state.hold_point[i].copy() if self.state.holding[i] else None
+
+    @hold_point.setter
+    def hold_point(self, value: np.ndarray | None) -> None:
+        if value is not None:
+            self.state.hold_point[self.index] = np.asarray(value, dtype=np.float64).reshape(3)
+        self.state.holding[self.index] = value is not None
 
     def reset(self) -> None:
         self.plan, self.plan_age, self.hold_point = None, 0, None
@@ -263,6 +202,25 @@ class RobotController:
         return np.zeros((H, 3)), result, "stopped"
 
 
+_WARMED: set[bool] = set()
+
+
+def _warm_batched(parallel: bool) -> None:
+    """Loads (or compiles) the compiled team step once per process, and measures the cycle
+    counter's rate, so that no timed cycle pays for either: one step of a 3-robot team."""
+    if parallel in _WARMED:
+        return
+    _WARMED.add(parallel)  # before the team below, whose constructor comes back here
+    formation = FormationSpec(3).build()
+    team = DMPCTeam(formation, DMPCConfig())
+    team.parallel = parallel
+    H = team.config.horizon
+    poses = np.column_stack((formation.offsets, np.zeros(3)))
+    reference = np.tile(poses[formation.leader], (H + 1, 1))
+    cells = [np.zeros((0, 2)), np.array([[1.0, 3.0]]), np.zeros((0, 2))]
+    team.step(poses, cells, reference, [[1], [0, 2], [1]])
+
+
 @dataclass(frozen=True)
 class StepReport:
     """What one DMPC cycle did.
@@ -270,7 +228,8 @@ class StepReport:
     Attributes:
         commands: ``(N, 3)`` commands applied.
         predictions: ``(N, H + 1, 3)`` predicted states each robot published.
-        solve_time: ``(N,)`` solver wall time per robot [s].
+        solve_time: ``(N,)`` solver wall time per robot [s] (in the compiled step: read from
+            the CPU's cycle counter around each solve, see :mod:`controllers.batch`).
         iterations: ``(N,)`` SQP iterations per robot.
         status: Solver status per robot.
         outcome: ``"solved"``, ``"shifted"`` or ``"stopped"`` per robot.
@@ -295,6 +254,13 @@ class DMPCTeam:
         formation: The V and its topology.
         config: Cost and solver settings shared by every robot.
         solver: Local solver (default :func:`solve_local`); injectable for tests.
+        history: Messages the bus keeps per sender (the channel's delay + 2).
+        batched: Run the cycle in one compiled call when the solver allows it (the default
+            solver with ``solver="sqp"``); False: always the per-robot loop.
+
+    Attributes:
+        parallel: Whether the compiled cycle runs the V's branches on separate threads
+            (default :data:`controllers.batch.PARALLEL`; the same commands either way).
     """
 
     def __init__(
@@ -303,33 +269,41 @@ class DMPCTeam:
         config: DMPCConfig | None = None,
         solver: Solver = solve_local,
         history: int = 2,
+        batched: bool = True,
     ) -> None:
         self.formation = formation
         self.config = DMPCConfig() if config is None else config
-        closest = min(
-            (
-                formation.reference_distance(i, j)
-                for i in range(formation.num_robots)
-                for j in range(i)
-            ),
-            default=np.inf,
-        )
+        offsets = np.asarray(formation.offsets, dtype=np.float64)
+        closest = np.inf
+        for start in range(1, len(offsets), 256):  # every pair j < i, in blocks of rows
+            rows = offsets[start : start + 256]
+            gap = np.hypot(*np.moveaxis(rows[:, None, :] - offsets[None, : start + 255], 2, 0))
+            below = np.arange(start, start + len(rows))[:, None] > np.arange(gap.shape[1])
+            closest = min(closest, float(gap[below].min()))
         if self.config.separation_weight > 0 and closest <= self.config.separation_safety_radius:
             raise ValueError(
                 f"separation_safety_radius={self.config.separation_safety_radius} must stay "
                 f"below the formation's closest desired distance ({closest:.3f}): the barrier "
                 f"would push robots out of their slots"
             )
+        self.state = TeamState(formation.num_robots, self.config.horizon)
         self.robots = [
-            RobotController(i, formation, self.config, solver) for i in range(formation.num_robots)
+            RobotController(i, formation, self.config, solver, self.state)
+            for i in range(formation.num_robots)
         ]
-        self.bus = MessageBus(formation, self.config.consensus_neighbours, history)
+        self.bus = MessageBus(
+            formation, self.config.consensus_neighbours, history, self.config.horizon + 1
+        )
         self.order = [robot for layer in formation.layers() for robot in layer]
+        self._layout = TeamLayout.build(self.robots, self.order, self.bus)
+        self.batched = bool(batched)
+        self.parallel = batch.PARALLEL
         self.step_count = 0
+        if self._can_batch():
+            _warm_batched(self.parallel)
 
     def reset(self) -> None:
-        for robot in self.robots:
-            robot.reset()
+        self.state.reset()
         self.bus.clear()
         self.step_count = 0
 
@@ -340,14 +314,31 @@ class DMPCTeam:
         each keeps its plan (the next warm start), the bus keeps its messages, the step
         count goes on.
         """
-        team = DMPCTeam(formation, self.config, self.robots[0].solver, self.bus._history)
+        team = DMPCTeam(
+            formation, self.config, self.robots[0].solver, self.bus._history, self.batched
+        )
         for old, new in where.items():
             team.robots[new].plan = self.robots[old].plan
             team.robots[new].plan_age = self.robots[old].plan_age
             team.robots[new].hold_point = self.robots[old].hold_point
         team.bus = self.bus.remapped(formation, self.config.consensus_neighbours, where)
-        team.step_count = self.step_count
+        team.step_count, team.parallel = self.step_count, self.parallel
         return team
+
+    def _can_batch(self) -> bool:
+        """Whether this cycle may run compiled: the default solver everywhere, on the sqp
+        backend, with the team's own state and a bus of the team's topology."""
+        cfg, bus = self.config, self.bus
+        return (
+            self.batched
+            and cfg.solver == "sqp"
+            and bus.formation is self.formation
+            and bus.mode == cfg.consensus_neighbours
+            and all(
+                r.solver is solve_local and r.config is cfg and r.state is self.state
+                for r in self.robots
+            )
+        )
 
     def step(
         self,
@@ -373,6 +364,11 @@ class DMPCTeam:
             fixed: Per robot, ``(3,)`` poses of other robots its sensor sees that are not
                 in the team (failed ones), held over the horizon (``None``: none).
 
+        The per-robot lists may also come packed (:mod:`controllers.packed`, as
+        :mod:`controllers.infos` reads a large team's infos). With the default solver the
+        cycle runs compiled (:mod:`controllers.batch`) unless an input is unusual (not
+        finite, misshapen): then, like with a custom solver, the per-robot loop runs.
+
         Returns:
             The cycle's :class:`StepReport`.
         """
@@ -380,6 +376,13 @@ class DMPCTeam:
         cfg, n, H = self.config, self.formation.num_robots, self.config.horizon
         if len(reference) < H + 1:
             raise ValueError(f"reference has {len(reference)} poses, the horizon needs {H + 1}")
+        packed = None
+        if self._can_batch():
+            packed = pack_inputs(self, poses, obstacles, reference, nearby, ages, moving, fixed)
+        if packed is not None:
+            *fields, cost = batch.run_step(self, packed)
+            self.step_count += 1
+            return StepReport(*fields, cost, time.perf_counter() - start)
         commands = np.zeros((n, 3))
         predictions = np.zeros((n, H + 1, 3))
         solve_time, iterations, cost = np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(n)

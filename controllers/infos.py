@@ -9,6 +9,12 @@ scenario: about 19 us per cycle for five robots (11 us with the v0 layout's unpa
 of names and cells; the masks' selections are most of the difference), against a ~400 us
 cycle.
 
+From :data:`STACK_FROM` robots on, each entry is first read for all robots at once: the
+per-robot arrays stacked into one, checked with one reduction, and handed on packed
+(:mod:`controllers.packed`, which :mod:`controllers.batch` solves on without unpacking).
+Anything unusual there (a missing entry, another dtype or shape, a bad value) sends the
+reading to the per-robot pass, which gives the same result or names what is wrong.
+
 The infos are the env's fixed layout (:mod:`vform_env.env`): obstacle cells padded to
 ``(O, 2)`` with an ``obstacle_mask``, nearby robots as indices (``env.possible_agents``
 order) with a ``nearby_mask``. Only the rows a mask marks are read: padding may hold
@@ -22,8 +28,14 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from controllers.packed import stacked_ages, stacked_moving, stacked_nearby, stacked_obstacles
+
 __all__ = ["PolicyInputs", "read_ages", "read_infos", "read_moving"]
 
+# From this many robots on, the env's per-robot arrays are read stacked, all robots at once
+# (controllers.packed): at 1,001 robots ~2 ms instead of ~20 ms per cycle for read_infos and
+# read_ages together; below it the per-robot pass is cheaper (its fixed cost is smaller).
+STACK_FROM = 16
 PolicyInputs = tuple[np.ndarray, list[np.ndarray], np.ndarray, list[list[int]]]
 _F64, _I64, _BOOL = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
 _ABSENT = object()  # an entry not given (``None`` given is an error, not an absence)
@@ -282,6 +294,20 @@ def read_infos(
     """
     rows = _agent_infos(infos, agents, index)
     poses = _read_poses(rows, agents)
+    n = len(agents) if num_indices is None else num_indices
+    own = range(len(agents)) if indices is None else indices
+    obstacles = stacked_obstacles(rows) if len(rows) >= STACK_FROM else None
+    if obstacles is not None:
+        reference = _read_reference(
+            agents[leader], _entry(rows[leader], agents[leader], "reference"), horizon
+        )
+        nearby = stacked_nearby(rows, own, n)
+        if nearby is None:
+            nearby = [
+                _read_nearby(agent, i, row, n)
+                for i, agent, row in zip(own, agents, rows, strict=True)
+            ]
+        return poses, obstacles, reference, nearby
     obstacles = []
     for agent, row in zip(agents, rows, strict=True):
         cells, mask = _entry(row, agent, "obstacles"), _entry(row, agent, "obstacle_mask")
@@ -307,8 +333,6 @@ def read_infos(
     reference = _read_reference(
         agents[leader], _entry(rows[leader], agents[leader], "reference"), horizon
     )
-    n = len(agents) if num_indices is None else num_indices
-    own = range(len(agents)) if indices is None else indices
     nearby = [
         _read_nearby(agent, i, row, n) for i, agent, row in zip(own, agents, rows, strict=True)
     ]
@@ -321,9 +345,16 @@ def read_ages(rows: list, agents: Sequence[str], local: Mapping[int, int]) -> li
     ``neighbour_index`` (env indices, mapped to the team's by ``local``; ``-1``: nothing
     received yet).
 
+    Returns:
+        A :class:`controllers.packed.LinkAges` (a sequence of those dicts) when the rows are
+        the env's layout, else a list of them.
+
     Raises:
         ValueError: Naming the agent, when the entries are missing or malformed.
     """
+    stacked = stacked_ages(rows, local) if len(rows) >= STACK_FROM else None
+    if stacked is not None:
+        return stacked
     out = []
     for agent, row in zip(agents, rows, strict=True):
         index = np.asarray(_entry(row, agent, "neighbour_index"))
@@ -354,9 +385,16 @@ def read_moving(
     radii (q,))`` where ``moving_mask``; ``None`` when no robot senses any (or the infos have
     no ``moving_*`` entries).
 
+    Returns:
+        A :class:`controllers.packed.Moving` (a sequence of those triples) when the rows are
+        the env's layout, a list of them otherwise, or ``None``.
+
     Raises:
         ValueError: Naming the agent, when a sensed entry is malformed or not finite.
     """
+    stacked = stacked_moving(rows)
+    if stacked is not None:
+        return stacked or None
     masks = [row.get("moving_mask") for row in rows]
     if all(m is None or not np.any(m) for m in masks):
         return None

@@ -182,7 +182,8 @@ class DMPCPolicy:
         report = team.step(poses, obstacles, reference, nearby, ages, moving, fixed)
         self.last_report = report
         self.stats.record(report)
-        return {a: report.commands[k].astype(np.float32) for k, a in enumerate(self.active)}
+        commands = report.commands.astype(np.float32)  # one conversion, rows handed out
+        return {a: commands[k] for k, a in enumerate(self.active)}
 
     def _split_nearby(self, rows: list, nearby: list[list[int]]):
         """Nearby robots in the team's indices, and the poses of those out of it (failed)."""

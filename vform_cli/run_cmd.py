@@ -30,6 +30,8 @@ from vform_eval.rollout import record_episode
 from vform_eval.run_folder import save_run
 from vform_eval.safe_output import check_output_folder
 
+# Above this many robots the printed summary gives the mean and worst error, not every one.
+_LISTED_ROBOTS = 20
 
 def add_parser(commands) -> None:
     parser = commands.add_parser(
@@ -155,8 +157,14 @@ def run(args: argparse.Namespace) -> int:
         "time_to_goal_s": metrics["time_to_goal_s"],
         "collisions": metrics["collisions"],
         "min_clearance": metrics["min_clearance"],
-        "avg_pos_error": {k: round(v["pos_error"]["avg"], 4) for k, v in metrics["robots"].items()},
     }
+    errors = {k: round(v["pos_error"]["avg"], 4) for k, v in metrics["robots"].items()}
+    if len(errors) <= _LISTED_ROBOTS:
+        summary["avg_pos_error"] = errors
+    else:  # one line a terminal can show: the mean and the worst (metrics.json has them all)
+        worst = max(errors, key=errors.get)
+        summary["avg_pos_error_mean"] = round(sum(errors.values()) / len(errors), 4)
+        summary["avg_pos_error_max"] = {worst: errors[worst]}
     if metrics["moving_obstacles"]:
         summary["min_moving_clearance"] = metrics["min_moving_clearance"]
     if metrics["failures"]:
