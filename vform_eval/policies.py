@@ -1,5 +1,13 @@
 """Policies by name, as the command line spells them: ``dmpc``, ``pf``, ``random``,
-``ppo:PATH``, ``sac:PATH`` (SB3 models), ``rllib:PATH`` (an RLlib run or checkpoint).
+``ppo:PATH``, ``sac:PATH`` (SB3 models), ``rllib:PATH`` (an RLlib run or checkpoint), and
+the alternative MPC architectures ``dmpc-jacobi``, ``dmpc-flat``, ``cmpc``
+(:mod:`controllers.architectures`).
+
+Every MPC architecture is of kind ``dmpc``: it takes the DMPC's options (``--solver``,
+``--dmpc``, the env's length scale) and records them like the DMPC; ``PolicySpec.architecture``
+says which one. ``dmpc`` itself is :class:`controllers.policy.DMPCPolicy`, the others
+:class:`controllers.architectures.ArchitecturePolicy` (which also counts each step's
+messages and communication rounds: :func:`controllers.architectures.traffic_of`).
 
 This module owns the policy names (:data:`POLICY_NAMES`, :data:`TRAINED_KINDS`), the one
 parser of spec strings (:meth:`PolicySpec.parse`: nothing else in vform splits a spec),
@@ -25,6 +33,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from controllers.architectures import ARCHITECTURES, ArchitecturePolicy
 from controllers.config import DMPCConfig
 from controllers.policy import DMPCPolicy
 
@@ -58,7 +67,8 @@ BASELINE_FACTORIES = MappingProxyType(
         "rllib_bind": "baselines.rllib_policy:RLlibPolicy",
     }
 )
-POLICY_NAMES = (*_PLAIN_KINDS, *(f"{kind}:PATH" for kind in SAVED_KINDS))
+_VARIANTS = tuple(a for a in ARCHITECTURES if a != "dmpc")  # the other MPC architectures
+POLICY_NAMES = (*_PLAIN_KINDS, *_VARIANTS, *(f"{kind}:PATH" for kind in SAVED_KINDS))
 """Every policy spec, as help texts and error messages list them."""
 
 
@@ -86,20 +96,25 @@ class PolicySpec:
 
     Attributes:
         text: The spec as given (``ppo:runs/ppo/model.zip``); the policy's name in tables.
-        kind: ``dmpc``, ``pf``, ``random``, ``ppo``, ``sac`` or ``rllib``.
+        kind: ``dmpc`` (every MPC architecture), ``pf``, ``random``, ``ppo``, ``sac`` or
+            ``rllib``.
         path: The saved model of a trained kind, else ``None``.
+        architecture: For kind ``dmpc``, which of
+            :data:`controllers.architectures.ARCHITECTURES` (``dmpc``, ``dmpc-jacobi``,
+            ``dmpc-flat``, ``cmpc``); ``None`` for the other kinds.
     """
 
     text: str
     kind: str
     path: str | None
+    architecture: str | None = None
 
     @classmethod
     def parse(cls, text: str) -> PolicySpec:
         """Raises a one-line ``ValueError`` for an unknown kind, a path where none belongs
         or a trained kind without one (the message lists the valid names)."""
         kind, sep, path = str(text).strip().partition(":")
-        if kind not in (*_PLAIN_KINDS, *SAVED_KINDS):
+        if kind not in (*_PLAIN_KINDS, *_VARIANTS, *SAVED_KINDS):
             raise ValueError(f"unknown policy {text!r}; choose from {', '.join(POLICY_NAMES)}")
         if kind in SAVED_KINDS and not path:
             raise ValueError(f"policy {text!r}: give the saved model as {kind}:PATH")
@@ -108,6 +123,8 @@ class PolicySpec:
                 f"policy {text!r}: {kind} takes no path (only "
                 f"{' / '.join(f'{k}:PATH' for k in SAVED_KINDS)} do)"
             )
+        if kind in ARCHITECTURES:  # dmpc and its variants: one kind, the DMPC's options
+            return cls(str(text).strip(), "dmpc", None, kind)
         return cls(str(text).strip(), kind, path or None)
 
     @property
@@ -175,6 +192,8 @@ class PolicyFactory:
     ) -> None:
         self.specs = [s if isinstance(s, PolicySpec) else PolicySpec.parse(s) for s in specs]
         self.dmpc_config = dmpc_config(solver, dmpc)
+        self._solver, self._dmpc = solver, dict(dmpc or {})
+        self._scaled: dict[float, DMPCConfig] = {}
         self._models: dict[str, Any] = {}
         for spec in self.specs:
             if spec.trained:
@@ -182,11 +201,24 @@ class PolicyFactory:
                     spec.kind, spec.path, list(envs), allow_mismatch, spec.text
                 ).model
 
+    def config_for(self, env) -> DMPCConfig:
+        """The DMPC's config for ``env``: at the env's length scale unless the DMPC options
+        give one (a suite may mix scales: one config per scale, built once)."""
+        scale = float(getattr(getattr(env, "unwrapped", env), "length_scale", 1.0))
+        if "length_scale" in self._dmpc or scale == 1.0:
+            return self.dmpc_config
+        if scale not in self._scaled:
+            options = {**self._dmpc, "length_scale": scale}
+            self._scaled[scale] = dmpc_config(self._solver, options)
+        return self._scaled[scale]
+
     def make(self, spec: str | PolicySpec, env, seed: int = 0):
         """A fresh policy ``spec`` for ``env`` (``seed``: the random policy's)."""
         spec = spec if isinstance(spec, PolicySpec) else PolicySpec.parse(spec)
+        if spec.kind == "dmpc" and spec.architecture not in (None, "dmpc"):
+            return ArchitecturePolicy.from_env(env, spec.architecture, self.config_for(env))
         if spec.kind == "dmpc":
-            return DMPCPolicy.from_env(env, self.dmpc_config)
+            return DMPCPolicy.from_env(env, self.config_for(env))
         if spec.kind == "pf":
             return _resolve("pf")(env)
         if spec.kind == "random":

@@ -17,9 +17,10 @@ as here.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import ray
@@ -83,21 +84,7 @@ def run_episodes(
         "dmpc": dict(dmpc or {}),
         "allow_mismatch": bool(allow_mismatch),
     }
-    started = False
-    if not ray.is_initialized():
-        if address is not None:
-            ray.init(address=address, logging_level=logging.ERROR)
-        else:
-            # "local": a Ray of this process's own, never a cluster that RAY_ADDRESS or a
-            # `ray start` left in /tmp/ray names (address=None would join it, even dead).
-            ray.init(
-                address="local",
-                num_cpus=num_cpus,
-                include_dashboard=False,
-                logging_level=logging.ERROR,
-            )
-        started = True
-    try:
+    with ray_session(address, num_cpus):
         shared = ray.put(settings)
         refs = [_remote_episode.remote(job, shared) for job in jobs]
         bar = tqdm(total=len(refs), disable=not progress, unit="ep", desc="episodes (ray)")
@@ -107,6 +94,31 @@ def run_episodes(
             bar.update(len(done))
         bar.close()
         return ray.get(refs)
+
+
+@contextlib.contextmanager
+def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iterator[None]:
+    """Ray for the block: the caller's if it is running (left running), else the cluster at
+    ``address``, else a local Ray of this process's own (shut down on the way out).
+
+    Raises:
+        ConnectionError: No Ray cluster at ``address``.
+    """
+    if ray.is_initialized():
+        yield
+        return
+    if address is not None:
+        ray.init(address=address, logging_level=logging.ERROR)
+    else:
+        # "local": a Ray of this process's own, never a cluster that RAY_ADDRESS or a
+        # `ray start` left in /tmp/ray names (address=None would join it, even dead).
+        ray.init(
+            address="local",
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            logging_level=logging.ERROR,
+        )
+    try:
+        yield
     finally:
-        if started:
-            ray.shutdown()
+        ray.shutdown()

@@ -16,12 +16,12 @@ running cluster, whose nodes must have vform (and any saved model's path) as her
 from __future__ import annotations
 
 import contextlib
-import logging
 import warnings
 from collections.abc import Iterator, Sequence
 
 import ray
 
+from vform_eval.ray_backend import ray_session
 from vform_eval.sweep_episode import Job, SweepSettings, run_cell
 
 __all__ = ["run_episodes"]
@@ -56,32 +56,18 @@ def run_episodes(
     """
     if not jobs:
         return
-    started = False
-    if not ray.is_initialized():
-        if address is not None:
-            ray.init(address=address, logging_level=logging.ERROR)
-        else:
-            # "local": a Ray of this process's own, never a cluster RAY_ADDRESS names.
-            ray.init(
-                address="local",
-                num_cpus=num_cpus,
-                include_dashboard=False,
-                logging_level=logging.ERROR,
-            )
-        started = True
     pending: list = []
-    try:
-        shared = ray.put(settings)
-        refs = [_remote_episode.remote(job, shared, allow_mismatch) for job in jobs]
-        index = {ref: i for i, ref in enumerate(refs)}
-        pending = list(refs)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                yield index[ref], ray.get(ref)
-    finally:
-        for ref in pending:
-            with contextlib.suppress(Exception):
-                ray.cancel(ref)
-        if started:
-            ray.shutdown()
+    with ray_session(address, num_cpus):
+        try:
+            shared = ray.put(settings)
+            refs = [_remote_episode.remote(job, shared, allow_mismatch) for job in jobs]
+            index = {ref: i for i, ref in enumerate(refs)}
+            pending = list(refs)
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    yield index[ref], ray.get(ref)
+        finally:
+            for ref in pending:
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref)

@@ -83,7 +83,11 @@ def test_ray_rows_equal_the_in_process_rows(untrained_module, ray_session):
                     continue
                 assert got.keys() == value.keys(), key
                 for part, number in value.items():
-                    close = number is None or got[part] == pytest.approx(number, rel=1e-5, abs=1e-6)
+                    # A CI half-width over two episodes is a difference of two close values
+                    # times t(0.975, 1) = 12.7: the rows' last digits, magnified.
+                    close = number is None or got[part] == pytest.approx(
+                        number, rel=1e-3, abs=1e-6
+                    )
                     assert close, (key, part)
 
 
