@@ -149,6 +149,8 @@ def _per_entry(result: dict, path: Path, key: str, label: str, title: str) -> No
         ax.bar(np.arange(len(names)) + k * width, values, width, label=p, color=COLORS.get(p))
     ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, rotation=20, fontsize=8)
     ax.set_ylabel(label)
+    if key == "collisions":  # a few per episode beside a hundred
+        ax.set_yscale("symlog", linthresh=1.0)
     ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -185,7 +187,7 @@ def _scaling(rows: list, policies: list[str], scenario: str, folder: Path) -> No
         ax.set_title(label, fontsize=10)
         if log:
             ax.set_yscale("log")
-    axes[0].legend(fontsize=8)
+    axes[1].legend(fontsize=8)
     fig.suptitle(f"size study on {scenario} (one episode per N)")
     fig.tight_layout()
     _save(fig, folder / "architectures_size.png")
@@ -217,7 +219,10 @@ def figures(standard: Path | None, hard: Path | None, size: list[Path], folder: 
             continue
         result = json.loads((source / "comparison.json").read_text())
         _suite_bars(result, folder / f"architectures_{name}.png", f"{name} suite")
-        for key, label in (("mean_pos_error", "mean position error"), ("collisions", "collisions")):
+        per_entry = [("mean_pos_error", "mean position error")]
+        if name == "hard":  # the standard suite's collisions are (nearly) all zero
+            per_entry.append(("collisions", "collisions"))
+        for key, label in per_entry:
             _per_entry(
                 result,
                 folder / f"architectures_{name}_{key}.png",
