@@ -36,11 +36,10 @@ import numpy as np
 from controllers.central import CentralTeam, warm_up_joint
 from controllers.config import DMPCConfig
 from controllers.dmpc import DMPCTeam, Solver, StepReport
-from controllers.infos import read_ages, read_infos, read_moving
 from controllers.local import solve_local
 from controllers.policy import DMPCPolicy
 from controllers.stats import PolicyStats, RunningStats
-from vform_model.formation import Formation, reform
+from vform_model.formation import Formation
 
 __all__ = [
     "ARCHITECTURES",
@@ -296,12 +295,12 @@ def traffic_of(policy) -> dict[str, float] | None:
     return None
 
 
-class ArchitecturePolicy:
+class ArchitecturePolicy(DMPCPolicy):
     """One of the :data:`ARCHITECTURES` driving every robot of an env.
 
-    The env-facing protocol of :class:`controllers.policy.DMPCPolicy` (``reset()``,
-    ``act(observations, infos)``, ``last_report``, ``stats``), with the traffic added to
-    each report. Build it with :meth:`from_env`.
+    :class:`controllers.policy.DMPCPolicy` (the same infos reading, re-forming after
+    failures, ``reset()``, ``last_report``, ``stats``) driving another team, with the
+    traffic added to each report. Build it with :meth:`from_env`.
 
     Args:
         agents: Agent names, robot ``i`` first to last.
@@ -310,16 +309,12 @@ class ArchitecturePolicy:
         channel: Whether the env's channel can delay or lose messages (ages are read).
     """
 
+    _stats_class = ArchitectureStats
+
     def __init__(self, agents: list[str], team, architecture: str, channel: bool = False) -> None:
-        if len(agents) != team.formation.num_robots:
-            raise ValueError(f"{len(agents)} agents for a team of {team.formation.num_robots}")
-        self.agents = list(agents)
+        super().__init__(agents, team, channel)
         self.architecture = architecture
-        self.index = {agent: i for i, agent in enumerate(self.agents)}
-        self.channel = bool(channel)
-        self._full_team = team
-        self._use(team, list(range(len(self.agents))))
-        self.stats = ArchitectureStats()
+        self._name = architecture  # in its error messages
         self.last_report: ArchitectureReport | None = None
 
     @classmethod
@@ -349,66 +344,11 @@ class ArchitecturePolicy:
         team = make_team(architecture, formation, cfg, solver, history)
         return cls(checked.agents, team, architecture, checked.channel)
 
-    def _use(self, team, members: list[int]) -> None:
-        self.team, self.members = team, members
-        self.active = [self.agents[i] for i in members]
-        self._local = {i: k for k, i in enumerate(members)}
-        self._local_index = {a: k for k, a in enumerate(self.active)}
-
-    def reset(self) -> None:
-        """Forgets plans, messages and statistics: call at every episode start."""
-        self._use(self._full_team, list(range(len(self.agents))))
-        self.team.reset()
-        self.stats = ArchitectureStats()
-        self.last_report = None
-
-    def _reform(self, infos: dict) -> None:
-        """Re-forms the team of the agents still in ``infos`` (the others failed)."""
-        name = self.architecture
-        unknown = [a for a in infos if a not in self.index]
-        if unknown:
-            raise ValueError(f"{name}: infos name agent(s) {unknown} this policy does not drive")
-        alive = [self.index[a] for a in self.active if a in infos]
-        formation, members = reform(self._full_team.formation.spec, alive)
-        members = [int(i) for i in members]
-        for k, i in enumerate(members):
-            parent = formation.parent[k]
-            expected = -1 if parent < 0 else members[parent]
-            given = infos[self.agents[i]].get("parent", expected)
-            if int(given) != expected:
-                missing = [a for a in self.active if a not in infos]
-                raise ValueError(
-                    f"{name}: infos lack agent(s) {missing}, but they are not robots that "
-                    f"failed: infos[{self.agents[i]!r}]['parent'] is {int(given)}, where the V "
-                    f"the others re-form (vform_model.formation.reform) gives {expected}"
-                )
-        where = {self._local[i]: k for k, i in enumerate(members)}
-        self._use(self.team.reformed(formation, where), members)
-
     def act(self, observations: dict, infos: dict) -> dict[str, np.ndarray]:
         """Commands for every agent, from their ``infos`` (``observations`` are not read);
         malformed infos raise the ``ValueError`` of :meth:`DMPCPolicy.act`."""
-        shrunk = isinstance(infos, dict) and 2 <= len(infos) < len(self.active)
-        if shrunk and all(a in self._local_index for a in infos):
-            self._reform(infos)
-        team, members = self.team, self.members
-        poses, obstacles, reference, nearby = read_infos(
-            infos,
-            self.active,
-            self._local_index,
-            team.formation.leader,
-            team.config.horizon,
-            indices=members,
-            num_indices=len(self.agents),
-        )
-        rows = [infos[a] for a in self.active]
-        fixed = None
-        if len(members) < len(self.agents):
-            nearby, fixed = self._split_nearby(rows, nearby)
-        ages = read_ages(rows, self.active, self._local) if self.channel else None
-        moving = read_moving(rows, self.active)
-        report = team.step(poses, obstacles, reference, nearby, ages, moving, fixed)
-        messages, rounds, phases, latency = team.traffic(report.solve_time)
+        report = self._cycle(infos)
+        messages, rounds, phases, latency = self.team.traffic(report.solve_time)
         report = ArchitectureReport(
             **{f.name: getattr(report, f.name) for f in dataclasses.fields(StepReport)},
             messages=messages,
@@ -419,15 +359,3 @@ class ArchitecturePolicy:
         self.last_report = report
         self.stats.record(report)
         return {a: report.commands[k].astype(np.float32) for k, a in enumerate(self.active)}
-
-    def _split_nearby(self, rows: list, nearby: list[list[int]]):
-        """Nearby robots in the team's indices, and the poses of those out of it (failed)."""
-        local, inside, fixed = self._local, [], []
-        for row, seen in zip(rows, nearby, strict=True):
-            inside.append([local[j] for j in seen if j in local])
-            index = np.asarray(row["nearby_index"])
-            poses = np.asarray(row.get("nearby_poses", np.zeros((len(index), 3))), dtype=float)
-            fixed.append(
-                [poses[s] for s in range(len(index)) if index[s] in seen and index[s] not in local]
-            )
-        return inside, fixed

@@ -57,6 +57,11 @@ class DMPCPolicy:
         channel: Whether the env's channel can delay or lose messages (then ages are read).
     """
 
+    # Names this policy in its error messages; its running statistics (subclasses that
+    # report more per step keep more).
+    _name = "DMPCPolicy"
+    _stats_class = PolicyStats
+
     def __init__(self, agents: list[str], team: DMPCTeam, channel: bool = False) -> None:
         if len(agents) != team.formation.num_robots:
             raise ValueError(f"{len(agents)} agents for a team of {team.formation.num_robots}")
@@ -67,7 +72,7 @@ class DMPCPolicy:
         self.channel = bool(channel)
         self._full_team = self.team = team
         self._use(team, list(range(len(self.agents))))
-        self.stats = PolicyStats()
+        self.stats = self._stats_class()
         self.last_report: StepReport | None = None
 
     def _use(self, team: DMPCTeam, members: list[int]) -> None:
@@ -122,7 +127,7 @@ class DMPCPolicy:
         """Forgets plans, messages and statistics: call at every episode start."""
         self._use(self._full_team, list(range(len(self.agents))))
         self.team.reset()
-        self.stats = PolicyStats()
+        self.stats = self._stats_class()
         self.last_report = None
 
     def _reform(self, infos: dict) -> None:
@@ -130,11 +135,11 @@ class DMPCPolicy:
         unknown = [a for a in infos if a not in self.index]
         if unknown:
             raise ValueError(
-                f"DMPCPolicy: infos name agent(s) {unknown} this policy does not drive"
+                f"{self._name}: infos name agent(s) {unknown} this policy does not drive"
             )
         alive = [self.index[a] for a in self.active if a in infos]
         if len(alive) < 2:
-            raise ValueError(f"DMPCPolicy: infos hold {len(alive)} of the team's agents")
+            raise ValueError(f"{self._name}: infos hold {len(alive)} of the team's agents")
         formation, members = reform(self._full_team.formation.spec, alive)
         members = [int(i) for i in members]
         for k, i in enumerate(members):
@@ -144,7 +149,7 @@ class DMPCPolicy:
             if int(given) != expected:
                 missing = [a for a in self.active if a not in infos]
                 raise ValueError(
-                    f"DMPCPolicy: infos lack agent(s) {missing}, but they are not robots that "
+                    f"{self._name}: infos lack agent(s) {missing}, but they are not robots that "
                     f"failed: infos[{self.agents[i]!r}]['parent'] is {int(given)}, where the V "
                     f"the others re-form (vform_model.formation.reform) gives {expected}"
                 )
@@ -160,6 +165,14 @@ class DMPCPolicy:
                 nearby robot indices or their mask, or a reference that are malformed or not
                 finite (nothing is solved).
         """
+        report = self._cycle(infos)
+        self.last_report = report
+        self.stats.record(report)
+        commands = report.commands.astype(np.float32)  # one conversion, rows handed out
+        return {a: commands[k] for k, a in enumerate(self.active)}
+
+    def _cycle(self, infos: dict) -> StepReport:
+        """One control cycle of the team from ``infos`` (re-formed first if agents left)."""
         shrunk = isinstance(infos, dict) and 2 <= len(infos) < len(self.active)
         if shrunk and all(a in self._local_index for a in infos):
             self._reform(infos)
@@ -179,11 +192,7 @@ class DMPCPolicy:
             nearby, fixed = self._split_nearby(rows, nearby)
         ages = read_ages(rows, self.active, self._local) if self.channel else None
         moving = read_moving(rows, self.active)
-        report = team.step(poses, obstacles, reference, nearby, ages, moving, fixed)
-        self.last_report = report
-        self.stats.record(report)
-        commands = report.commands.astype(np.float32)  # one conversion, rows handed out
-        return {a: commands[k] for k, a in enumerate(self.active)}
+        return team.step(poses, obstacles, reference, nearby, ages, moving, fixed)
 
     def _split_nearby(self, rows: list, nearby: list[list[int]]):
         """Nearby robots in the team's indices, and the poses of those out of it (failed)."""
