@@ -3,7 +3,9 @@
 :func:`resolve_tasks` turns a scenario or suite name into frozen suite entries;
 :class:`EnvFactory` builds one sub-env over them (picklable, for worker processes), a
 :class:`TaskCycle` when there are several, each sub-env starting at its own entry;
-:func:`make_training_env` puts ``n_envs`` of them behind :mod:`baselines.sb3`'s adapter,
+:func:`make_training_env` puts ``n_envs`` of them behind an SB3 adapter — in-process, one
+:class:`vform_env.VectorVFormationEnv` (:func:`training_vector_env`,
+:mod:`baselines.sb3_vector`); with worker processes, :mod:`baselines.sb3`'s —
 monitored and with rewards scaled; :func:`training_options` resolves the env options the
 training records in ``train.json`` (what :func:`baselines.provenance.load_trained` checks an
 evaluation env against).
@@ -11,19 +13,23 @@ evaluation env against).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
+from gymnasium.vector import AutoresetMode
 from pettingzoo import ParallelEnv
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
 import vform_env
 from baselines.provenance import env_options
 from baselines.sb3 import make_vec_env
+from baselines.sb3_vector import VectorAgentVecEnv
 from vform_env import scenarios, suites
 from vform_env.suites import SuiteEntry
+from vform_env.vector import VectorVFormationEnv, copy_env
 
 __all__ = [
     "DEFAULT_MAX_STEPS",
@@ -32,6 +38,7 @@ __all__ = [
     "make_training_env",
     "resolve_tasks",
     "training_options",
+    "training_vector_env",
 ]
 
 # 50 s: a whole scenario runs 1900-3100 steps, shorter episodes give more starts per budget.
@@ -160,11 +167,34 @@ def make_training_env(
     """
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-    fns = [
-        EnvFactory(tuple(tasks), dict(overrides or {}), max_steps, start=k) for k in range(n_envs)
-    ]
-    monitored = VecMonitor(make_vec_env(fns, processes))
+    if processes is None:  # make_vec_env's rule: workers only with a spare core each
+        processes = n_envs > 1 and (os.cpu_count() or 1) > n_envs
+    if processes:
+        fns = [
+            EnvFactory(tuple(tasks), dict(overrides or {}), max_steps, start=k)
+            for k in range(n_envs)
+        ]
+        slots = make_vec_env(fns, processes=True)
+    else:
+        slots = VectorAgentVecEnv(training_vector_env(tasks, n_envs, overrides, max_steps))
+    monitored = VecMonitor(slots)
     return VecNormalize(monitored, norm_obs=False, norm_reward=True, gamma=gamma)
+
+
+def training_vector_env(
+    tasks: Sequence[SuiteEntry],
+    n_envs: int,
+    overrides: dict | None = None,
+    max_steps: int | None = DEFAULT_MAX_STEPS,
+) -> VectorVFormationEnv:
+    """The in-process training env: ``n_envs`` envs of one vector env (``SAME_STEP``
+    autoreset), env ``k`` cycling over ``tasks`` from entry ``k`` on, exactly as
+    ``EnvFactory(tasks, ..., start=k)`` does. Each task's scenario is built (planned) once
+    and copied for every env."""
+    built = [EnvFactory((task,), dict(overrides or {}), max_steps)() for task in tasks]
+    t = len(built)
+    slots = [[copy_env(built[(k + e) % t]) for e in range(t)] for k in range(n_envs)]
+    return VectorVFormationEnv.cycling(slots, autoreset_mode=AutoresetMode.SAME_STEP)
 
 
 def training_options(

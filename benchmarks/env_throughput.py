@@ -1,9 +1,17 @@
-"""Parallel-env steps per second: vform (5 robots, the paper map) beside mpe2's simple_spread.
+"""Env steps per second, each vform env beside its peer, in interleaved rounds.
 
-Both envs get pre-drawn random actions (sampling is not timed), run in interleaved rounds in
-the same process, and the median round gives each rate. The last line is a JSON object.
+1. Parallel env: vform (5 robots, the paper map) beside mpe2's ``simple_spread`` (N = 5,
+   continuous); goal 15x.
+2. Vector env: :class:`vform_env.VectorVFormationEnv` (64 envs of the paper map, 5 robots)
+   beside VMAS ``navigation`` (5 agents, 64 envs, CPU, one torch thread); env-steps/s (one
+   env-step = one step of one env), goal 2x.
 
-    python benchmarks/env_throughput.py [--steps 3000] [--rounds 5] [--quick]
+Every env gets pre-drawn random actions (sampling is not timed), contenders run in
+interleaved rounds in the same process and the median round gives each rate. The last line
+is a JSON object.
+
+    python benchmarks/env_throughput.py [--steps 3000] [--rounds 5] [--batch 64]
+                                        [--vector-steps 200] [--quick]
 """
 
 from __future__ import annotations
@@ -14,8 +22,11 @@ import time
 from importlib.metadata import version
 
 import numpy as np
+import torch
+import vmas
 
 import vform_env
+from vform_env.vector import VectorVFormationEnv
 
 from _common import emit, parse_args, require_at_least
 
@@ -30,7 +41,9 @@ except ImportError:
 
     MPE_ENV = "simple_spread_v3"
 
-QUICK = {"steps": 300, "rounds": 1, "warmup": 50}
+QUICK = {"steps": 300, "rounds": 1, "warmup": 50, "vector_steps": 20}
+PARALLEL_GOAL = 15.0  # x mpe2 simple_spread
+VECTOR_GOAL = 2.0  # x VMAS navigation
 
 
 def _rate(env, actions: list[dict], steps: int) -> float:
@@ -43,13 +56,67 @@ def _rate(env, actions: list[dict], steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def _vector_rate(step, actions: list, steps: int, batch: int) -> float:
+    start = time.perf_counter()
+    for k in range(steps):
+        step(actions[k % len(actions)])
+    return steps * batch / (time.perf_counter() - start)
+
+
+def vector_rates(args) -> dict:
+    """Env-steps/s of the vector env and of VMAS navigation, interleaved rounds, medians."""
+    b, n = args.batch, 5
+    ours = VectorVFormationEnv("paper", num_envs=b, copy=False, max_steps=10**6)
+    ours.reset(seed=0)
+    rng = np.random.default_rng(1)
+    high = ours.single_action_space.high
+    our_actions = [rng.uniform(-high, high, (b, n, 3)) for _ in range(50)]
+    peer = vmas.make_env(
+        "navigation", num_envs=b, device="cpu", continuous_actions=True, n_agents=n, seed=0
+    )
+    peer.reset()
+    generator = torch.Generator().manual_seed(1)
+    peer_actions = [
+        [torch.rand(b, 2, generator=generator) * 2 - 1 for _ in peer.agents] for _ in range(50)
+    ]
+    warm = max(1, args.warmup // 10)
+    _vector_rate(ours.step, our_actions, warm, b)
+    _vector_rate(peer.step, peer_actions, warm, b)
+    mine, theirs = [], []
+    for _ in range(args.rounds):
+        mine.append(_vector_rate(ours.step, our_actions, args.vector_steps, b))
+        theirs.append(_vector_rate(peer.step, peer_actions, args.vector_steps, b))
+    rate, peer_rate = statistics.median(mine), statistics.median(theirs)
+    ratio = rate / peer_rate
+    print(f"vform  vector env, {b} envs x {n} robots (paper map): {rate:8.0f} env-steps/s")
+    print(f"vmas   navigation, {b} envs x {n} agents, CPU, 1 torch thread: {peer_rate:8.0f}")
+    print(f"ratio  {ratio:.2f}x (goal {VECTOR_GOAL:g}x)")
+    return {
+        "vector_env_steps_per_s": round(rate, 1),
+        "vmas_env_steps_per_s": round(peer_rate, 1),
+        "vector_ratio": round(ratio, 3),
+        "vector_goal_ratio": VECTOR_GOAL,
+        "vector_goal_met": ratio >= VECTOR_GOAL,
+        "vector_batch": b,
+        "vector_steps_per_round": args.vector_steps,
+    }
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000, help="steps per round and env")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=200, help="untimed steps per env first")
+    parser.add_argument("--batch", type=int, default=64, help="envs of each vector env")
+    parser.add_argument("--vector-steps", type=int, default=200, help="vector steps per round")
     args = parse_args(parser, QUICK, argv)
-    require_at_least(parser, args, {"--steps": 1, "--rounds": 1, "--warmup": 0})
+    require_at_least(
+        parser,
+        args,
+        {"--steps": 1, "--rounds": 1, "--warmup": 0, "--batch": 1, "--vector-steps": 1},
+    )
+    # VMAS runs on torch: one thread, as the peer is specified (and fair on 2 cores).
+    torch.set_num_threads(1)
 
     rng = np.random.default_rng(0)
     # Long enough that no timed round is cut by a truncation reset (the env caps max_steps).
@@ -80,20 +147,23 @@ def main(argv: list[str] | None = None) -> dict:
         f"boxes, {ours.config.physics_substeps} substeps: {vform_rate:8.0f} steps/s"
     )
     print(f"mpe2   {MPE_ENV} ({version('mpe2')}), N=5, continuous: {mpe_rate:8.0f} steps/s")
-    print(f"ratio  {vform_rate / mpe_rate:.2f}x (goal 10x)")
+    print(f"ratio  {vform_rate / mpe_rate:.2f}x (goal {PARALLEL_GOAL:g}x)")
+    vector = vector_rates(args)
     return emit(
         {
             "vform_steps_per_s": round(vform_rate, 1),
             "mpe2_steps_per_s": round(mpe_rate, 1),
             "ratio": round(vform_rate / mpe_rate, 3),
-            "goal_ratio": 10.0,
-            "goal_met": vform_rate / mpe_rate >= 10.0,
+            "goal_ratio": PARALLEL_GOAL,
+            "goal_met": vform_rate / mpe_rate >= PARALLEL_GOAL,
+            **vector,
             "robots": 5,
             "physics_substeps": ours.config.physics_substeps,
             "rounds": args.rounds,
             "steps_per_round": args.steps,
             "mpe2_env": MPE_ENV,
             "mpe2_version": version("mpe2"),
+            "vmas_version": version("vmas"),
             "quick": args.quick,
         }
     )

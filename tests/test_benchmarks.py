@@ -23,9 +23,19 @@ BIG_MAP_GOALS = ("load_npy", "load_yaml", "plan", "env_reset")
 # and flags that must be booleans.
 EXPECTED = {
     "env_throughput": (
-        ("vform_steps_per_s", "mpe2_steps_per_s", "ratio", "rounds", "steps_per_round"),
+        (
+            "vform_steps_per_s",
+            "mpe2_steps_per_s",
+            "ratio",
+            "rounds",
+            "steps_per_round",
+            "vector_env_steps_per_s",
+            "vmas_env_steps_per_s",
+            "vector_ratio",
+            "vector_batch",
+        ),
         (),
-        ("goal_met",),
+        ("goal_met", "vector_goal_met"),
     ),
     "planning": (
         (
@@ -76,7 +86,11 @@ EXPECTED = {
         ("sqp_median_gap_pct", "sqp_p95_gap_pct", "slsqp_median_gap_pct", "slsqp-fd_p95_gap_pct"),
         ("goal_ratio_150x_met", "goal_gap_below_0.1pct_met", "n11_within_control_period"),
     ),
-    "rl_throughput": (("train_steps", "torch_threads"), (), ()),
+    "rl_throughput": (
+        ("train_steps", "torch_threads", "best_vector_ppo_transitions_per_s"),
+        (),
+        ("goal_met",),
+    ),
     "soak": (
         (
             "steps",
@@ -151,6 +165,9 @@ def test_quick_mode_figures_agree_with_each_other(quick_run):
         ratio = report["vform_steps_per_s"] / report["mpe2_steps_per_s"]
         assert report["ratio"] == pytest.approx(ratio, rel=1e-2)
         assert report["goal_met"] == (report["ratio"] >= report["goal_ratio"])
+        ratio = report["vector_env_steps_per_s"] / report["vmas_env_steps_per_s"]
+        assert report["vector_ratio"] == pytest.approx(ratio, rel=1e-2)
+        assert report["vector_goal_met"] == (report["vector_ratio"] >= report["vector_goal_ratio"])
     elif name == "planning":
         # Corner to corner of the map: no path is shorter than the straight line.
         size = int(report["map"].split("x")[0])
@@ -179,11 +196,15 @@ def test_quick_mode_figures_agree_with_each_other(quick_run):
     elif name == "rl_throughput":
         rows = report["rows"]
         assert {(row["sub_envs"], row["variant"]) for row in rows} == {
+            (1, "vector"),
             (1, "inproc"),
             (1, "subproc"),
         }
         for row in rows:
             assert row["step_transitions_per_s"] > 0 and row["ppo_transitions_per_s"] > 0
+        best = max(row["ppo_transitions_per_s"] for row in rows if row["variant"] == "vector")
+        assert report["best_vector_ppo_transitions_per_s"] == best
+        assert report["goal_met"] == (best >= report["goal_transitions_per_s"])
     elif name == "soak":
         assert report["window_steps"] == report["steps"] // 10
         # The paper episode is truncated at 2581 steps at the latest, so the measured

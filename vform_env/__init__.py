@@ -6,8 +6,9 @@ wrappers: those of :mod:`vform_env.vform_v1`, the current version, which
 ``from vform_env import vform_v1`` names explicitly. Importing this package registers the
 env in PettingZoo's registry (:mod:`vform_env.registration`):
 ``pettingzoo.make("parallel", "vform/VFormation-v1")``.
-See :mod:`vform_env.env` for spaces, observations, infos, rewards, arguments and the
-version history.
+``VectorVFormationEnv(scenario, num_envs=B, **options)`` (:mod:`vform_env.vector`) is B of
+them as one array-native gymnasium vector env. See :mod:`vform_env.env` for spaces,
+observations, infos, rewards, arguments and the version history.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from vform_env.env import VFormationEnv
 from vform_env.gridmap import GridMap, MapFormatError
 from vform_env.scenario import Scenario
 from vform_env.trajectory import ReferenceTrajectory
+from vform_env.vector import VectorVFormationEnv
 from vform_env.vform_v1 import env, parallel_env, raw_env
 from vform_model.formation import Formation, FormationSpec
 
@@ -32,6 +34,7 @@ __all__ = [
     "ReferenceTrajectory",
     "Scenario",
     "VFormationEnv",
+    "VectorVFormationEnv",
     "env",
     "parallel_env",
     "raw_env",

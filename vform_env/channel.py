@@ -34,9 +34,31 @@ seed gives the same losses in every process.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 __all__ = ["Channel"]
+
+
+@numba.njit(cache=True)
+def _deliver_at_once(owner, measured, commands, step, held_pose, held_command, held_step):
+    """The ideal channel's step: every link holds what its sender sent now (zeros on an
+    empty slot, whose held step is kept); returns fresh ``(pose, command, age)``. One
+    compiled pass: at the env's size numpy's per-call cost, not arithmetic, dominates."""
+    n, m = owner.shape
+    pose = np.zeros((n, m, 3))
+    command = np.zeros((n, m, 3))
+    for i in range(n):
+        for s in range(m):
+            j = owner[i, s]
+            if j >= 0:
+                for c in range(3):
+                    pose[i, s, c] = measured[j, c]
+                    command[i, s, c] = commands[j, c]
+                held_step[i, s] = step
+    held_pose[:] = pose
+    held_command[:] = command
+    return pose, command, np.zeros((n, m), dtype=np.int64)
 
 
 class Channel:
@@ -116,14 +138,18 @@ class Channel:
             slots: zeros).
         """
         owner = self._owner
-        valid = owner >= 0
         if self.ideal:
             # Everything arrives at once: the held message is the one just sent.
-            pose = np.where(valid[..., None], measured[owner], 0.0)
-            command = np.where(valid[..., None], commands[owner], 0.0)
-            self._held_pose[:], self._held_command[:] = pose, command
-            self._held_step[:] = np.where(valid, step, self._held_step)
-            return pose, command, np.zeros(owner.shape, dtype=np.int64)
+            return _deliver_at_once(
+                owner,
+                measured,
+                commands,
+                step,
+                self._held_pose,
+                self._held_command,
+                self._held_step,
+            )
+        valid = owner >= 0
         depth = self.delay + 1
         now = step % depth
         self._sent_pose[now] = measured

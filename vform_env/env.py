@@ -462,6 +462,13 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
                 same seed replays the same episode.
             options: Accepted for API compatibility and ignored: the scenario fixes the start.
         """
+        self._restart(seed)
+        n = self.formation.num_robots
+        observations, infos, _ = self._observe(np.zeros(n, dtype=np.int64), np.zeros(n, bool))
+        return observations, infos
+
+    def _restart(self, seed: int | None) -> None:
+        """Everything :meth:`reset` does but sensing: a new world and episode bookkeeping."""
         if seed is not None:
             self._rng = np.random.default_rng(seed)
             # Its own stream (module docstring, *Communication*): losses do not shift the noise.
@@ -487,9 +494,6 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         self._commands = np.zeros((n, 3))
         self.collisions_total = np.zeros(n, dtype=np.int64)
         self.clipped_total = np.zeros(n, dtype=np.int64)
-        new = np.zeros(n, dtype=np.int64)
-        observations, infos, _ = self._observe(new, np.zeros(n, dtype=bool))
-        return observations, infos
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
@@ -504,6 +508,38 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
             commands[live] = action_matrix(
                 actions, self.agents, frozenset(self.agents), self.agents
             )
+        agents = self.agents
+        out = self._info_builder.allocate()
+        reward, done, truncated, gone = self._advance(commands, out, self._obs_buffer)
+        observations = dict(zip(self.possible_agents, self._obs_buffer.copy(), strict=True))
+        infos = self._info_builder.dicts(self.possible_agents, out)
+        if len(agents) == len(self.possible_agents):
+            rewards = dict(zip(agents, reward.tolist(), strict=True))
+        else:  # this step's agents only: those alive when it began
+            index = self.agent_name_mapping
+            rewards = {a: float(reward[index[a]]) for a in agents}
+            observations = {a: observations[a] for a in agents}
+            infos = {a: infos[a] for a in agents}
+        terminations = dict.fromkeys(agents, done)
+        truncations = dict.fromkeys(agents, truncated and not done)
+        for agent in gone:
+            terminations[agent], truncations[agent] = True, False
+        if self.render_mode == "human":
+            self.render()
+        return observations, rewards, terminations, truncations, infos
+
+    def _advance(
+        self, commands: np.ndarray, out: dict[str, np.ndarray], observations: np.ndarray
+    ) -> tuple[np.ndarray, bool, bool, list[str]]:
+        """One control step on ``(N, 3)`` checked commands (a failed robot's ignored): the
+        observations into ``observations`` ``(N, obs_dim)``, the infos into ``out``
+        (:meth:`InfoBuilder.allocate`'s arrays). The array-native half of :meth:`step`, which
+        the vector env (:mod:`vform_env.vector`) drives directly.
+
+        Returns:
+            ``(reward (N,), terminated, truncated, failed)``: ``failed`` names the robots that
+            failed on this step; the episode's ``agents`` are updated.
+        """
         clipped = np.minimum(
             np.maximum(commands, self._spaces.action_low), self._spaces.action_high
         )
@@ -518,31 +554,17 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         self.collisions_total += new
         # A robot failing now moved under this step's command; from the next on it is sent 0.
         failed_now = self._fail_due()
-        observations, infos, terms = self._observe(new, was_clipped)
+        terms = self._sense(new, was_clipped, out, observations)
         reward = -(terms @ self._weights)
         done = self._at_goal()
         truncated = self.steps >= self.max_steps
-        agents = self.agents
-        if len(agents) == len(self.possible_agents):
-            rewards = dict(zip(agents, reward.tolist(), strict=True))
-        else:  # this step's agents only: those alive when it began
-            index = self.agent_name_mapping
-            rewards = {a: float(reward[index[a]]) for a in agents}
-            observations = {a: observations[a] for a in agents}
-            infos = {a: infos[a] for a in agents}
-        terminations = dict.fromkeys(agents, done)
-        truncations = dict.fromkeys(agents, truncated and not done)
-        if failed_now:
-            gone = {self.possible_agents[i] for i in failed_now}
-            self._failed_names = self._failed_names | gone
-            for agent in gone:
-                terminations[agent], truncations[agent] = True, False
-            self.agents = [a for a in agents if a not in gone]
+        gone = [self.possible_agents[i] for i in failed_now]
+        if gone:
+            self._failed_names = self._failed_names | set(gone)
+            self.agents = [a for a in self.agents if a not in self._failed_names]
         if done or truncated:
             self.agents = []
-        if self.render_mode == "human":
-            self.render()
-        return observations, rewards, terminations, truncations, infos
+        return reward, done, truncated, gone
 
     # -- failures -------------------------------------------------------------------------
     def _set_lineup(self, lineup: Lineup) -> None:

@@ -177,7 +177,8 @@ class InfoBuilder:
     """Builds every agent's infos each step, in the fixed layout of :data:`INFO_KEYS`.
 
     Built once per env; holds only read-only tables (so copies of an env share it) and
-    allocates each step's arrays fresh.
+    fills arrays its caller owns (:meth:`allocate` makes fresh ones: the parallel env's
+    every step; the vector env's once, as views of its batch arrays).
 
     Args:
         topology: The agents' topology tables.
@@ -205,9 +206,9 @@ class InfoBuilder:
         self._neighbour_mask = _read_only(topology.slot_owner >= 0, np.bool_)
         self._slots = _read_only(np.arange(max_obstacles), np.int64)
         # numpy scalars are immutable: the same ones can be handed out every step.
-        self._agent_index = tuple(np.int64(i) for i in range(n))
-        self._parent = tuple(np.int64(p) for p in lineup.parent)
-        self._layer = tuple(np.int64(layer) for layer in lineup.layer)
+        self._agent_index = _read_only(np.arange(n), np.int64)
+        self._parent = _read_only(lineup.parent, np.int64)
+        self._layer = _read_only(lineup.layer, np.int64)
         h = horizon + 1
         f8, i8, b1 = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
         shapes = {
@@ -243,17 +244,21 @@ class InfoBuilder:
         #: ``{key: (shape, dtype)}`` of every agent's infos, in :data:`INFO_KEYS` order.
         self.layout = {key: shapes[key] for key in INFO_KEYS}
 
-    def build(
+    def allocate(self, batch: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
+        """Fresh ``batch + (N,) + shape`` arrays for every key of :attr:`layout`, uninitialised
+        (:meth:`fill` writes every element of them)."""
+        n = self._neighbour_index.shape[0]
+        return {
+            key: np.empty((*batch, n, *shape), dtype=dtype)
+            for key, (shape, dtype) in self.layout.items()
+        }
+
+    def fill(
         self,
-        names: list[str],
+        out: dict[str, np.ndarray],
         measured: np.ndarray,
         visible: np.ndarray,
-        neighbour_poses: np.ndarray,
-        neighbour_age: np.ndarray,
         sensing_radius: float,
-        cells: np.ndarray,
-        cell_counts: np.ndarray,
-        moving: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
         reference: np.ndarray,
         reference_velocity: np.ndarray,
         time: float,
@@ -263,23 +268,18 @@ class InfoBuilder:
         collisions_total: np.ndarray,
         was_clipped: np.ndarray,
         clipped_total: np.ndarray,
-    ) -> dict[str, dict]:
-        """``{name: info}`` for every robot, ``names[i]`` being robot ``i``.
+    ) -> None:
+        """Writes the keys of ``out`` (``(N, ...)`` arrays, as :meth:`allocate` makes them)
+        that are not sensed: the sensing step (:meth:`vform_env.perception.Perception._sense`)
+        writes ``pose``, ``neighbour_poses``, ``neighbour_age``, ``obstacles``,
+        ``obstacle_mask`` (:meth:`obstacle_mask`) and the four ``moving_*`` keys, from which
+        it also builds the observations; this writes every other key.
 
         Args:
-            names: Agent names.
+            out: Every key's ``(N, ...)`` array.
             measured: ``(N, 3)`` measured poses.
             visible: ``(N,)`` bool, the robots the range sensor can see.
-            neighbour_poses: ``(N, M, 3)`` each neighbour slot's pose as last received
-                (zeros for an empty slot; handed out: a fresh array).
-            neighbour_age: ``(N, M)`` steps since it was sent (handed out: a fresh array).
             sensing_radius: Range of the nearby-robot sensor [map units].
-            cells: ``(N, >= O, 2)`` nearest obstacle-cell centres, nearest first, zeros
-                after each row's count (this array's rows are handed out: a fresh one).
-            cell_counts: ``(N,)`` cells found per robot.
-            moving: The sensed moving obstacles: positions ``(N, P, 2)``, velocities
-                ``(N, P, 2)``, radii ``(N, P)``, mask ``(N, P)`` (:func:`sense_moving`; handed
-                out: fresh arrays).
             reference: ``(H + 1, 3)`` the leader's reference from now on.
             reference_velocity: ``(H + 1, 3)`` its body-frame velocity.
             time: Env time [s].
@@ -290,48 +290,44 @@ class InfoBuilder:
             was_clipped: ``(N,)`` bool, whether the action was clipped this step.
             clipped_total: ``(N,)`` clipped actions so far.
         """
-        n = self._neighbour_index.shape[0]
-        k, o = self.max_nearby, self.max_obstacles
-        nearby_index = np.empty((n, k), dtype=np.int64)
-        nearby_mask = np.empty((n, k), dtype=np.bool_)
-        nearby_poses = np.empty((n, k, 3))
-        fill_nearby(measured, visible, sensing_radius, nearby_index, nearby_mask, nearby_poses)
-        rows = reference.shape[0]
-        # Every agent gets its own writable copy of the leader's reference: the rows of one
-        # fresh (N, H + 1, 3) array (a broadcasting assignment costs a fifth of np.tile).
-        references = np.empty((n, rows, 3))
-        references[:] = reference
-        velocities = np.empty((n, rows, 3))
-        velocities[:] = reference_velocity
-        # One column per key, in INFO_KEYS order, each iterating over the N robots.
-        columns = (
-            self._agent_index,
-            measured.copy(),
-            measurement_age.copy(),
-            self._parent,
-            self._layer,
-            self._offset.copy(),
-            self._formation_offset.copy(),
-            self._neighbour_index.copy(),
-            self._neighbour_mask.copy(),
-            neighbour_poses,
-            neighbour_age,
-            nearby_index,
-            nearby_mask,
-            nearby_poses,
-            cells[:, :o],
-            self._slots < cell_counts[:, None],  # counts above O leave every slot filled
-            *moving,
-            references,
-            velocities,
-            (np.float64(time),) * n,
-            *terms.T.copy(),
-            new_collisions.astype(np.int64),
-            collisions_total.copy(),
-            was_clipped.astype(np.int64),
-            clipped_total.copy(),
+        out["agent_index"][:] = self._agent_index
+        out["measurement_age"][:] = measurement_age
+        out["parent"][:] = self._parent
+        out["layer"][:] = self._layer
+        out["offset"][:] = self._offset
+        out["formation_offset"][:] = self._formation_offset
+        out["neighbour_index"][:] = self._neighbour_index
+        out["neighbour_mask"][:] = self._neighbour_mask
+        fill_nearby(
+            measured,
+            visible,
+            sensing_radius,
+            out["nearby_index"],
+            out["nearby_mask"],
+            out["nearby_poses"],
         )
-        # Not strict: every column has N entries by construction, and strict zips cost half
+        # Every agent gets the leader's reference: one broadcasting assignment per key.
+        out["reference"][:] = reference
+        out["reference_velocity"][:] = reference_velocity
+        out["time"][:] = time
+        for t, key in enumerate(REWARD_KEYS):
+            out[key][:] = terms[:, t]
+        out["collisions"][:] = new_collisions
+        out["collisions_total"][:] = collisions_total
+        out["action_clipped"][:] = was_clipped
+        out["clipped_actions"][:] = clipped_total
+
+    def obstacle_mask(self, cell_counts: np.ndarray, out: np.ndarray) -> None:
+        """``out`` ``(N, O)``: slot ``s`` holds a cell where ``s < cell_counts`` (a count above O
+        leaves every slot filled)."""
+        np.less(self._slots, cell_counts[:, None], out=out)
+
+    @staticmethod
+    def dicts(names: list[str], out: dict[str, np.ndarray]) -> dict[str, dict]:
+        """``{name: info}`` for every robot, ``names[i]`` being robot ``i``: row ``i`` of every
+        key's array (a view of it, or a numpy scalar)."""
+        columns = [out[key] for key in INFO_KEYS]
+        # Not strict: every column has N rows by construction, and strict zips cost half
         # the time of this loop.
         return {
             name: dict(zip(INFO_KEYS, values, strict=False))

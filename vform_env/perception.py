@@ -18,6 +18,8 @@ from vform_model.rules import formation_at_goal
 
 __all__ = ["Perception"]
 
+_MOVING_KEYS = ("moving_position", "moving_velocity", "moving_radius", "moving_mask")
+
 
 class Perception:
     """Sensing for :class:`vform_env.env.VFormationEnv` (see the module docstring)."""
@@ -25,8 +27,23 @@ class Perception:
     def _observe(
         self, new_collisions: np.ndarray, was_clipped: np.ndarray
     ) -> tuple[dict, dict, np.ndarray]:
-        """Senses the state just reached (by a reset or a step): the targets, then from them
-        the observations, the reward terms and the infos."""
+        """Senses the state just reached (by a reset or a step) into fresh arrays, handed out
+        as the parallel API's dicts; returns them and the reward terms."""
+        out = self._info_builder.allocate()
+        terms = self._sense(new_collisions, was_clipped, out, self._obs_buffer)
+        observations = dict(zip(self.possible_agents, self._obs_buffer.copy(), strict=True))
+        return observations, self._info_builder.dicts(self.possible_agents, out), terms
+
+    def _sense(
+        self,
+        new_collisions: np.ndarray,
+        was_clipped: np.ndarray,
+        out: dict[str, np.ndarray],
+        observations: np.ndarray,
+    ) -> np.ndarray:
+        """Senses the state just reached: the targets, then from them the observations
+        (into ``observations``, ``(N, obs_dim)``), the reward terms (returned) and every key
+        of the infos (into ``out``'s ``(N, ...)`` arrays: :meth:`InfoBuilder.allocate`)."""
         cfg, lineup = self.config, self.lineup
         last = None if self.steps == 0 else self._measured
         measured = self._measured = self._sensors.measure(self._true_poses, last, self._rng)
@@ -48,25 +65,24 @@ class Perception:
         else:
             received = self._channel.step(self.steps, measured, self._commands, self._channel_rng)
         self._neighbour_age = received[2]
-        moving = self._sense_moving(measured)
+        out["pose"][:] = measured
+        out["neighbour_poses"][:] = received[0]
+        out["neighbour_age"][:] = received[2]
+        moving = self._sense_moving(measured, out)
         cells, counts = self._cells_buffer, self._cells_count
         cells[:] = 0.0  # the padding infos hand out after each robot's cells
         self.grid.nearest_cells_into(measured[:, :2], cfg.obstacle_filter_radius, cells, counts)
-        cells = cells.copy()  # infos hand out rows of it: each step gets its own
-        observations = self._observations(
-            measured, received, reference[0], reference_velocity[0], cells, moving
+        out["obstacles"][:] = cells[:, : cfg.max_obstacles]
+        self._info_builder.obstacle_mask(counts, out["obstacle_mask"])
+        self._fill_observations(
+            measured, received, reference[0], reference_velocity[0], cells, moving, observations
         )
         terms = self._reward_terms(cells, new_collisions)
-        infos = self._info_builder.build(
-            self.possible_agents,
+        self._info_builder.fill(
+            out,
             measured,
             self.world.visible,
-            received[0],
-            received[2],
             cfg.sensing_radius,
-            cells,
-            counts,
-            moving,
             reference,
             reference_velocity,
             self.time,
@@ -77,9 +93,9 @@ class Perception:
             was_clipped,
             self.clipped_total,
         )
-        return observations, infos, terms
+        return terms
 
-    def _observations(
+    def _fill_observations(
         self,
         measured: np.ndarray,
         received: tuple[np.ndarray, np.ndarray, np.ndarray],
@@ -87,9 +103,10 @@ class Perception:
         reference_velocity: np.ndarray,
         cells: np.ndarray,
         moving: tuple[np.ndarray, ...],
-    ) -> dict[str, np.ndarray]:
-        """Every agent's observation vector, from what it measures and receives (its target
-        from its parent's pose as last received)."""
+        out: np.ndarray,
+    ) -> None:
+        """Every agent's observation vector into ``out`` ``(N, obs_dim)``, from what it
+        measures and receives (its target from its parent's pose as last received)."""
         cfg, lineup, topology = self.config, self.lineup, self.topology
         poses, commands, _ = received
         # Slot 0 is the parent's wherever there is one (AgentTopology: parent first).
@@ -119,9 +136,8 @@ class Perception:
             topology.role,
             self._spaces.observation_low,
             self._spaces.observation_high,
-            self._obs_buffer,
+            out,
         )
-        return dict(zip(self.possible_agents, self._obs_buffer.copy(), strict=True))
 
     def _reward_terms(self, cells: np.ndarray, new_collisions: np.ndarray) -> np.ndarray:
         """``(N, len(TERM_NAMES))`` the reward's terms, evaluated on the true state.
@@ -163,11 +179,13 @@ class Perception:
             )
         )
 
-    def _sense_moving(self, measured: np.ndarray) -> tuple[np.ndarray, ...]:
-        """What each robot senses of the moving obstacles now (fresh arrays, handed out)."""
-        n, p = len(measured), self.config.max_moving
-        out = (np.zeros((n, p, 2)), np.zeros((n, p, 2)), np.zeros((n, p)), np.zeros((n, p), bool))
-        if len(self.moving) and p:
+    def _sense_moving(
+        self, measured: np.ndarray, out: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, ...]:
+        """What each robot senses of the moving obstacles now, into ``out``'s ``moving_*``
+        arrays (returned, in :func:`sense_moving`'s order)."""
+        arrays = tuple(out[key] for key in _MOVING_KEYS)
+        if len(self.moving) and self.config.max_moving:
             positions, velocities = self.moving.state(self.time)
             sense_moving(
                 measured,
@@ -175,6 +193,9 @@ class Perception:
                 velocities,
                 self.moving.radius,
                 self.config.sensing_radius,
-                *out,
+                *arrays,
             )
-        return out
+        else:
+            for array in arrays:
+                array[:] = 0
+        return arrays

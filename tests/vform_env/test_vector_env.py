@@ -1,0 +1,163 @@
+"""The vector env is B parallel envs, bit for bit, with gymnasium's autoreset semantics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+import vform_env
+from vform_env import VectorVFormationEnv
+
+# A lossy, delayed channel, noise and two failures: every source of state the env has.
+HARD = {
+    "max_steps": 23,
+    "comm_delay": 1,
+    "comm_loss": 0.3,
+    "failures": ["robot_1@0.6:stop", "robot_2@1.2:remove"],
+}
+
+
+def _actions(rng, b, n, high):
+    return rng.uniform(-1.3 * high, 1.3 * high, (b, n, 3))  # some clipped
+
+
+def _check_row(vector, k, obs, rewards, terminations, truncations, infos, step):
+    """Vector env row k against one parallel env's step results (its live agents)."""
+    for name in step[0]:
+        i = vector.possible_agents.index(name)
+        assert np.array_equal(obs[k, i], step[0][name]), name
+        assert rewards[k, i] == step[1][name], name
+        assert terminations[k, i] == step[2][name], name
+        assert truncations[k, i] == step[3][name], name
+        for key, value in step[4][name].items():
+            assert np.array_equal(infos[key][k, i], value), (name, key)
+            assert infos[key].dtype == np.asarray(value).dtype, key
+
+
+@pytest.mark.parametrize("options", [{"max_steps": 17}, HARD], ids=["plain", "conditions"])
+def test_equals_independent_parallel_envs_step_for_step(options):
+    b, seed = 3, 40
+    vector = VectorVFormationEnv("paper", num_envs=b, **options)
+    envs = [vform_env.parallel_env("paper", **options) for _ in range(b)]
+    n = vector.num_robots
+    high = envs[0].action_space("robot_0").high
+    obs, infos = vector.reset(seed=seed)
+    for k, env in enumerate(envs):
+        o, i = env.reset(seed=seed + k)
+        _check_row(
+            vector,
+            k,
+            obs,
+            np.zeros((b, n)),
+            np.zeros((b, n), bool),
+            np.zeros((b, n), bool),
+            infos,
+            (o, dict.fromkeys(o, 0.0), dict.fromkeys(o, False), dict.fromkeys(o, False), i),
+        )
+    rng = np.random.default_rng(1)
+    ended = [False] * b
+    episodes = failed_rows = 0
+    for _ in range(2 * options["max_steps"] + 5):
+        actions = _actions(rng, b, n, high)
+        obs, rewards, terminations, truncations, infos = vector.step(actions)
+        for k, env in enumerate(envs):
+            if ended[k]:  # NEXT_STEP: this step reset env k, with its streams going on
+                o, i = env.reset()
+                assert not rewards[k].any() and not terminations[k].any()
+                _check_row(
+                    vector,
+                    k,
+                    obs,
+                    rewards,
+                    terminations,
+                    truncations,
+                    infos,
+                    (o, dict.fromkeys(o, 0.0), dict.fromkeys(o, False), dict.fromkeys(o, False), i),
+                )
+                ended[k] = False
+                continue
+            step = env.step({a: actions[k, env.agent_name_mapping[a]] for a in env.agents})
+            _check_row(vector, k, obs, rewards, terminations, truncations, infos, step)
+            for i, name in enumerate(vector.possible_agents):
+                if name not in step[0]:  # failed on an earlier step: no reward, terminated
+                    assert terminations[k, i] and rewards[k, i] == 0.0 and not truncations[k, i]
+                    failed_rows += 1
+            ended[k] = not env.agents
+            episodes += ended[k]
+    assert episodes >= b  # every env ended and was reset at least once
+    assert (failed_rows > 0) == ("failures" in options)
+
+
+def test_same_step_autoreset_keeps_the_final_observation():
+    vector = VectorVFormationEnv("paper", num_envs=2, max_steps=5, autoreset_mode="SameStep")
+    twin = VectorVFormationEnv("paper", num_envs=2, max_steps=5)
+    obs, _ = vector.reset(seed=3)
+    twin.reset(seed=3)
+    zeros = np.zeros((2, vector.num_robots, 3))
+    for t in range(5):
+        obs, _, _, truncations, infos = vector.step(zeros)
+        twin_obs, _, _, _, twin_infos = twin.step(zeros)
+        if t < 4:
+            assert not infos["_final_obs"].any()
+            assert np.array_equal(obs, twin_obs)
+    assert truncations.all() and infos["_final_obs"].all()
+    # The ending step's observation is kept aside and the reset one returned instead.
+    assert np.array_equal(infos["final_obs"], twin_obs)
+    assert np.array_equal(infos["final_info"]["pose"], twin_infos["pose"])
+    assert (infos["time"] == 0.0).all() and (infos["final_info"]["time"] > 0).all()
+    assert vector.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
+
+
+def test_disabled_autoreset_refuses_an_ended_env():
+    vector = VectorVFormationEnv("paper", num_envs=2, max_steps=2, autoreset_mode="Disabled")
+    vector.reset(seed=0)
+    zeros = np.zeros((2, vector.num_robots, 3))
+    vector.step(zeros)
+    _, _, _, truncations, _ = vector.step(zeros)
+    assert truncations.all()
+    with pytest.raises(RuntimeError, match="reset"):
+        vector.step(zeros)
+
+
+def test_spaces_seeds_and_copies():
+    vector = VectorVFormationEnv("paper", num_envs=3, sigma_pos=0.05, copy=False)
+    assert vector.observation_space.shape == (3, vector.num_robots, vector.envs[0].obs_size)
+    assert vector.action_space.shape == (3, vector.num_robots, 3)
+    assert vector.single_action_space.contains(
+        vector.single_action_space.sample().astype(np.float32)
+    )
+    a, _ = vector.reset(seed=7)
+    a = a.copy()
+    b, _ = vector.reset(seed=[7, 8, 9])
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a[0], a[1])  # noise: each env its own seed
+    # Unseeded copies draw their own noise, not a replay of one another's.
+    c, _ = VectorVFormationEnv("paper", num_envs=2, sigma_pos=0.05).reset()
+    assert not np.array_equal(c[0], c[1])
+    assert vector.observation_space.contains(b)
+
+
+@pytest.mark.parametrize(
+    ("actions", "message"),
+    [
+        (np.zeros((2, 5, 2)), "shape"),
+        (np.zeros((2, 5, 3), dtype=bool), "real numbers"),
+        (np.full((2, 5, 3), np.nan), "env 0, robot_0"),
+    ],
+)
+def test_bad_actions_one_line(actions, message):
+    vector = VectorVFormationEnv("paper", num_envs=2)
+    vector.reset(seed=0)
+    with pytest.raises(ValueError, match=message) as error:
+        vector.step(actions)
+    assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [({"num_envs": 0}, "num_envs"), ({"autoreset_mode": "later"}, "autoreset_mode")],
+)
+def test_bad_construction(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        VectorVFormationEnv("paper", **kwargs)
