@@ -165,6 +165,8 @@ class Perception:
         """The termination rule (:func:`vform_model.rules.formation_at_goal`) now, on the
         robots flying (a failed one is out of the V)."""
         cfg, reference, lineup = self.config, self.reference, self.lineup
+        if not self.time >= reference.duration:  # the rule's first test, before any indexing
+            return False
         members = lineup.members
         return bool(
             formation_at_goal(
