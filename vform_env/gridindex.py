@@ -52,6 +52,9 @@ _SLACK = 1e-6
 _LOW_BIT = np.array([(b & -b).bit_length() - 1 for b in range(256)], dtype=np.int64)
 _LOW_BIT.setflags(write=False)
 _POPCOUNT = np.array([bin(b).count("1") for b in range(256)], dtype=np.uint8)
+# Up to this many candidates an insertion sort alone is faster than :func:`_sort`'s bucket pass
+# (they arrive nearly in order: ~90 of them sort in ~0.9 us by insertion, ~1.3 us by buckets).
+_INSERTION_MAX = 96
 
 
 def block_index(occupancy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -116,6 +119,18 @@ def _worse(d_a: float, i_a: int, d_b: float, i_b: int) -> bool:
 
 
 @numba.njit(cache=True)
+def _insertion_sort(dist, index, size) -> None:
+    """Sorts ``dist[:size], index[:size]`` best first (ties: lower index first) in place."""
+    for a in range(1, size):
+        d, i = dist[a], index[a]
+        b = a
+        while b > 0 and _worse(dist[b - 1], index[b - 1], d, i):
+            dist[b], index[b] = dist[b - 1], index[b - 1]
+            b -= 1
+        dist[b], index[b] = d, i
+
+
+@numba.njit(cache=True)
 def _sort(dist, index, size, spare_dist, spare_index, bins) -> None:
     """Sorts ``dist[:size], index[:size]`` best first: a bucket pass, then an insertion pass.
 
@@ -126,6 +141,9 @@ def _sort(dist, index, size, spare_dist, spare_index, bins) -> None:
     ~8 us, this sort ~1.4 us.
     """
     if size < 2:
+        return
+    if size <= _INSERTION_MAX:
+        _insertion_sort(dist, index, size)
         return
     lo, hi = dist[0], dist[0]
     for a in range(1, size):
@@ -155,6 +173,46 @@ def _sort(dist, index, size, spare_dist, spare_index, bins) -> None:
 
 
 @numba.njit(cache=True)
+def _queue_line(line, counts, empty, window, geometry, limit, queue_lb, queue_block, queued):
+    """Queues the non-empty blocks of one side of a ring, sorted by their lower bound.
+
+    ``line`` is ``(br, bc, dr, dc, n)``: the ``n`` blocks from ``(br, bc)`` in steps of
+    ``(dr, dc)``. An empty block with ``empty = e`` has only empty blocks within ``e - 1`` of
+    it, so the walk jumps ``e`` blocks on: along the few-block-wide gaps between racks and
+    the open floor of a big map a ring costs a few jumps, not a test of every block.
+    Returns the new number of queued blocks.
+    """
+    br0, bc0, dr, dc, n = line
+    r_lo, r_hi, c_lo, c_hi = window
+    res, ox, oy, px, py = geometry
+    j = 0
+    while j < n:
+        br, bc = br0 + j * dr, bc0 + j * dc
+        if counts[br, bc] == 0:
+            j += max(1, empty[br, bc])
+            continue
+        j += 1
+        rs, re = max(r_lo, br * BLOCK), min(r_hi, br * BLOCK + BLOCK - 1)
+        cs, ce = max(c_lo, bc * BLOCK), min(c_hi, bc * BLOCK + BLOCK - 1)
+        # The block's nearest possible centre, with the per-cell arithmetic: every cell's d2
+        # is >= this in floating point too (each operation is monotone).
+        xs, xe = ox + (cs + 0.5) * res, ox + (ce + 0.5) * res
+        ys, ye = oy + (rs + 0.5) * res, oy + (re + 0.5) * res
+        dx = xs - px if px < xs else (px - xe if px > xe else 0.0)
+        dy = ys - py if py < ys else (py - ye if py > ye else 0.0)
+        lb = dx**2 + dy**2
+        if lb > limit:
+            continue
+        slot = queued
+        while slot > 0 and queue_lb[slot - 1] > lb:
+            queue_lb[slot], queue_block[slot] = queue_lb[slot - 1], queue_block[slot - 1]
+            slot -= 1
+        queue_lb[slot], queue_block[slot] = lb, br * counts.shape[1] + bc
+        queued += 1
+    return queued
+
+
+@numba.njit(cache=True)
 def _nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch) -> int:
     """The up to ``k`` nearest occupied cells within ``radius`` of ``(px, py)``.
 
@@ -176,6 +234,7 @@ def _nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scra
     r2 = radius * radius
     pbr, pbc = row0 // BLOCK, col0 // BLOCK
     br_lo, br_hi, bc_lo, bc_hi = r_lo // BLOCK, r_hi // BLOCK, c_lo // BLOCK, c_hi // BLOCK
+    window, geometry = (r_lo, r_hi, c_lo, c_hi), (res, ox, oy, px, py)
     first, last = _first_ring(br_lo, br_hi, bc_lo, bc_hi, pbr, pbc, empty)
     found = 0
     # The k-th best of the candidates at the last cut: cells ranking after it cannot be in the
@@ -188,33 +247,23 @@ def _nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scra
             if gap * gap > limit:
                 break
         # The ring's non-empty blocks that may hold a better cell, nearest first: the first
-        # cells found are then close to the answer and the bound tightens early.
+        # cells found are then close to the answer and the bound tightens early. A ring is a
+        # row of blocks at its top and bottom and a column at each side, cut to the window.
         queued = 0
-        for br in range(max(br_lo, pbr - ring), min(br_hi, pbr + ring) + 1):
-            # A ring is whole rows of blocks at its top and bottom, two blocks in between.
-            edge_row = br == pbr - ring or br == pbr + ring
-            start = max(bc_lo, pbc - ring) if edge_row else pbc - ring
-            stop = min(bc_hi, pbc + ring) + 1 if edge_row else pbc + ring + 1
-            for bc in range(start, stop, 1 if edge_row else 2 * ring):
-                if bc < bc_lo or bc > bc_hi or counts[br, bc] == 0:
-                    continue
-                rs, re = max(r_lo, br * BLOCK), min(r_hi, br * BLOCK + BLOCK - 1)
-                cs, ce = max(c_lo, bc * BLOCK), min(c_hi, bc * BLOCK + BLOCK - 1)
-                # The block's nearest possible centre, with the per-cell arithmetic: every
-                # cell's d2 is >= this in floating point too (each operation is monotone).
-                xs, xe = ox + (cs + 0.5) * res, ox + (ce + 0.5) * res
-                ys, ye = oy + (rs + 0.5) * res, oy + (re + 0.5) * res
-                dx = xs - px if px < xs else (px - xe if px > xe else 0.0)
-                dy = ys - py if py < ys else (py - ye if py > ye else 0.0)
-                lb = dx**2 + dy**2
-                if lb > limit:
-                    continue
-                slot = queued
-                while slot > 0 and queue_lb[slot - 1] > lb:
-                    queue_lb[slot], queue_block[slot] = queue_lb[slot - 1], queue_block[slot - 1]
-                    slot -= 1
-                queue_lb[slot], queue_block[slot] = lb, br * counts.shape[1] + bc
-                queued += 1
+        top, bottom = pbr - ring, pbr + ring
+        left, right = pbc - ring, pbc + ring
+        c0, c1 = max(bc_lo, left), min(bc_hi, right)
+        r0, r1 = max(br_lo, top + 1), min(br_hi, bottom - 1)
+        lines = (
+            (top, c0, 0, 1, c1 - c0 + 1 if top >= br_lo else 0),
+            (bottom, c0, 0, 1, c1 - c0 + 1 if bottom <= br_hi and ring > 0 else 0),
+            (r0, left, 1, 0, r1 - r0 + 1 if left >= bc_lo else 0),
+            (r0, right, 1, 0, r1 - r0 + 1 if right <= bc_hi and ring > 0 else 0),
+        )
+        for line in lines:
+            queued = _queue_line(
+                line, counts, empty, window, geometry, limit, queue_lb, queue_block, queued
+            )
         for q in range(queued):
             if queue_lb[q] > limit:
                 break

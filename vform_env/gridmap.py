@@ -116,7 +116,8 @@ class GridMap:
 
         For data that only depends on this immutable map and is needed again and again, such
         as the rectangles a :class:`~vform_env.world.World` covers the obstacles with at every
-        reset: a big map then pays for them once. The result must not be modified.
+        reset: a big map then pays for them once. The result must not be modified, unless it
+        is a pool its owner takes from and gives back to (the World's free obstacle shapes).
         """
         if name not in self._derived:
             self._derived[name] = compute()

@@ -5,9 +5,15 @@ This is the only module that touches pymunk. Each episode gets a fresh :class:`W
 * obstacles are static boxes on a static body of the World's own, built from the occupancy
   grid with runs of occupied cells merged into rectangles (:func:`merge_cells`), so a 200x200
   map becomes a few hundred shapes at most, a 1674 x 1006 warehouse scan at 0.03 m ~9,000.
-  The rectangles are computed once per map (kept with the :class:`GridMap`), the pymunk shapes
-  once per World: a rebuild of the space (below) moves them into the new space, in the same
-  order, so they get the same ids as fresh shapes would;
+  The rectangles are computed once per map (kept with the :class:`GridMap`), and so, in effect,
+  are the pymunk shapes: a World that is dropped gives its shapes back to a pool kept with the
+  map, and the next World on that map takes them from there (:class:`_Obstacles`). A pymunk
+  shape is ~4 objects for Python's garbage collector, and it holds a handle to itself, so only
+  a full collection can free it: building ~8,400 fresh boxes per reset made ~34,000 objects
+  that set off a full collection every other reset, a 60-90 ms pause in the middle of some
+  later step, and left as many for it to free. A rebuild of the space (below) and a new World
+  both move the shapes into the new space in the same order, so they get the same ids as
+  fresh shapes would;
 * robots are dynamic discs with infinite moment of inertia (contacts never spin them), no
   friction and no bounce. Every physics substep the body-frame command is rotated by the
   body's *current* heading and written to the body's velocity, so free motion follows the
@@ -48,6 +54,7 @@ replays at most about three times as long as it builds.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numba
@@ -68,6 +75,11 @@ _MOVING_COLLISION_TYPE = 3
 _ALIVE, _STOPPED, _REMOVED = 0, 1, 2
 _VELOCITY_FIELDS = pymunk.batch.BodyFields.VELOCITY | pymunk.batch.BodyFields.ANGULAR_VELOCITY
 _POSE_FIELDS = pymunk.batch.BodyFields.POSITION | pymunk.batch.BodyFields.ANGLE
+# Free obstacle shape sets are kept with their GridMap under this name, at most _POOL_SIZE of
+# them: as many as Worlds on one map were dropped while others lived (an env's reset builds its
+# new World before it drops the old one: two sets then serve it for ever).
+_POOL_KEY = "world.obstacle_shape_pool"
+_POOL_SIZE = 4
 
 
 @numba.njit(cache=True)
@@ -120,6 +132,52 @@ def merge_cells(occupancy: np.ndarray) -> list[tuple[int, int, int, int]]:
     for run, row0 in open_runs.items():
         rectangles.append((row0, run[0], grid.shape[0], run[1]))
     return sorted(rectangles)
+
+
+class _Obstacles:
+    """One World's obstacle shapes: a static body, its box shapes, and the space they are in.
+
+    Held by the World and by its finalizer (which must not hold the World), so that a World
+    that is dropped takes its shapes out of its space and leaves them to the next World on the
+    same map (:func:`_give_back`).
+    """
+
+    __slots__ = ("body", "shapes", "space")
+
+    def __init__(self, body: pymunk.Body, shapes: list[pymunk.Poly]) -> None:
+        self.body, self.shapes = body, shapes
+        self.space: pymunk.Space | None = None
+
+    def move_to(self, space: pymunk.Space | None) -> None:
+        """Takes the shapes out of their space and, unless ``space`` is ``None``, into it."""
+        if self.space is not None:  # a shape belongs to one space at a time
+            self.space.remove(self.body, *self.shapes)
+        self.space = space
+        if space is not None:
+            space.add(self.body, *self.shapes)
+
+
+def _give_back(pool: list, obstacles: _Obstacles) -> None:
+    """A dropped World's finalizer: its shapes leave its space and wait in the map's pool."""
+    obstacles.move_to(None)
+    if len(pool) < _POOL_SIZE:
+        pool.append(obstacles)
+
+
+def _weak_callback(world: World, method):
+    """A collision callback that calls ``method(world, ...)`` through a weak reference.
+
+    The space then holds no reference to its World, so nothing makes a World part of a
+    reference cycle and it is freed, and gives its shapes back, as soon as it is dropped.
+    """
+    ref = weakref.ref(world)
+
+    def callback(arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
+        owner = ref()
+        if owner is not None:
+            method(owner, arbiter, space, data)
+
+    return callback
 
 
 @dataclass(frozen=True)
@@ -181,7 +239,7 @@ class World:
         self.rebase_after = (
             max(1024, self.num_obstacle_shapes) if rebase_after is None else int(rebase_after)
         )
-        self._static, self._static_shapes = self._obstacle_shapes(self._boxes)
+        self._take_obstacles()
         self.space: pymunk.Space | None = None
         capacity = min(64, self.rebase_after)
         self._log_commands = np.zeros((capacity, self.num_robots, 3))
@@ -197,8 +255,6 @@ class World:
 
         Also the checkpoint a copy starts from: the log of steps since is emptied.
         """
-        if self.space is not None:  # a shape belongs to one space at a time
-            self.space.remove(self._static, *self._static_shapes)
         self.space = pymunk.Space()
         # Push-out speed: most of a penetration is removed within one substep, so a robot
         # pressing on a wall at full speed sinks in by only a few percent of its radius.
@@ -206,7 +262,7 @@ class World:
         self.space.collision_slop = 1e-3 * self.robot_radius
         self.space.iterations = 10
         # Boxes first, as they always were: shape ids follow the order shapes are added.
-        self.space.add(self._static, *self._static_shapes)
+        self._obstacles.move_to(self.space)
         self.bodies: list[pymunk.Body] = []
         for index, ((x, y, theta), (vx, vy, w)) in enumerate(zip(poses, velocities, strict=True)):
             body = pymunk.Body(1.0, float("inf"))
@@ -243,24 +299,25 @@ class World:
         # cached for ``collision_persistence`` substeps.
         self._substep = 0
         self._last_separate = -self.space.collision_persistence - 1
+        separate = _weak_callback(self, World._on_separate)
         self.space.on_collision(
             _ROBOT_COLLISION_TYPE,
             _OBSTACLE_COLLISION_TYPE,
-            begin=self._on_obstacle,
-            separate=self._on_separate,
+            begin=_weak_callback(self, World._on_obstacle),
+            separate=separate,
         )
         self.space.on_collision(
             _ROBOT_COLLISION_TYPE,
             _ROBOT_COLLISION_TYPE,
-            begin=self._on_robot,
-            separate=self._on_separate,
+            begin=_weak_callback(self, World._on_robot),
+            separate=separate,
         )
         if self.moving_bodies:
             self.space.on_collision(
                 _ROBOT_COLLISION_TYPE,
                 _MOVING_COLLISION_TYPE,
-                begin=self._on_moving,
-                separate=self._on_separate,
+                begin=_weak_callback(self, World._on_moving),
+                separate=separate,
             )
         self._buffer = pymunk.batch.Buffer()
         self._rows = self._batch_rows()
@@ -277,13 +334,25 @@ class World:
         self._logged = 0
         self._log_failures = []
 
+    def _take_obstacles(self) -> None:
+        """Takes a free set of this map's obstacle shapes from its pool, or builds one, and
+        has it given back when this World is dropped (see the module docstring)."""
+        pool = self.grid.derived(_POOL_KEY, list)
+        try:
+            self._obstacles = pool.pop()
+        except IndexError:
+            self._obstacles = _Obstacles(*self._obstacle_shapes(self._boxes))
+        weakref.finalize(self, _give_back, pool, self._obstacles).atexit = False
+
     @staticmethod
     def _obstacle_shapes(boxes) -> tuple[pymunk.Body, list[pymunk.Poly]]:
         """A static body and one frictionless, inelastic box shape per corner list on it.
 
         The body stands where a space's own static body does (at the origin, unrotated), so
         contacts are computed exactly as with that one. Friction and elasticity are pymunk's
-        defaults, 0, and left unset: two fewer calls per box.
+        defaults, 0, and left unset: two fewer calls per box. Nothing of a space stays with a
+        shape that leaves it (Chipmunk recomputes its bounding box and gives it a new id when
+        it is added), so a shape reused from the pool is as good as a fresh one.
         """
         body = pymunk.Body(body_type=pymunk.Body.STATIC)
         shapes = [pymunk.Poly(body, corners) for corners in boxes]
@@ -477,10 +546,10 @@ class World:
         for name in ("dt", "substeps", "robot_radius", "rebase_after", "num_robots", "moving"):
             setattr(clone, name, getattr(self, name))
         # Immutable: the map (a frozen GridMap) and the box corners built from it are shared;
-        # the pymunk shapes are not (a shape belongs to one space).
+        # the pymunk shapes are not (a shape belongs to one space): the clone takes a free set.
         clone.grid, clone._boxes = self.grid, self._boxes
         clone.num_obstacle_shapes = self.num_obstacle_shapes
-        clone._static, clone._static_shapes = self._obstacle_shapes(self._boxes)
+        clone._take_obstacles()
         clone.space = None
         clone._log_commands = np.zeros_like(self._log_commands)
         clone._log_headings = np.zeros_like(self._log_headings)

@@ -1,4 +1,6 @@
 import copy
+import gc
+import weakref
 
 import numpy as np
 import pytest
@@ -180,3 +182,52 @@ def test_a_rebuild_moves_the_same_box_shapes_into_the_new_space():
 def test_rebase_after_defaults_to_1024_steps_on_small_maps():
     assert _busy_world(rebase_after=None).rebase_after == 1024
     assert _busy_world(rebase_after=7).rebase_after == 7
+
+
+# -- obstacle shapes: reused from the map's pool by the next World ---------------------------
+def _world_on(grid: GridMap, rebase_after: int = 1024) -> World:
+    poses = [[14.6, 10.0, 0.0], [14.6, 10.7, 0.3], [12.0, 10.3, 1.0], [7, 9, 0], [7, 4, 0]]
+    return World(grid, np.array(poses), 0.3, 0.1, 4, rebase_after=rebase_after)
+
+
+def _box_ids(world: World) -> set:
+    return {id(s) for s in world.space.shapes if s.collision_type == 2}
+
+
+def test_a_dropped_world_is_freed_at_once_and_leaves_its_shapes_to_the_next():
+    grid = _busy_world().grid
+    first = _world_on(grid)
+    boxes, gone = _box_ids(first), weakref.ref(first)
+    for command in _commands(30):
+        first.step(command, first.poses[:, 2])
+    gc.disable()  # freed by its reference count, with no collection to wait for
+    try:
+        del first
+        assert gone() is None
+        second = _world_on(grid)
+    finally:
+        gc.enable()
+    assert _box_ids(second) == boxes  # the same shape objects, in a new space
+    assert all(s.space is second.space for s in second.space.shapes)
+
+
+def test_worlds_alive_together_never_share_a_shape():
+    grid = _busy_world().grid
+    worlds = [_world_on(grid) for _ in range(3)]
+    worlds.append(copy.deepcopy(worlds[0]))
+    ids = [_box_ids(world) for world in worlds]
+    assert all(len(i) == worlds[0].num_obstacle_shapes for i in ids)
+    assert len(set().union(*ids)) == len(worlds) * worlds[0].num_obstacle_shapes
+
+
+def test_a_world_on_reused_shapes_steps_bit_identically_to_one_on_fresh_shapes():
+    grid = _busy_world().grid
+    used = _world_on(grid, rebase_after=5)
+    for command in _commands(200, seed=4):  # contacts, rebuilds of the space
+        used.step(command, used.poses[:, 2])
+    boxes = _box_ids(used)
+    del used
+    reused = _world_on(grid)
+    fresh = _world_on(GridMap(grid.occupancy, grid.resolution, grid.origin))
+    assert _box_ids(reused) == boxes and not _box_ids(fresh) & boxes
+    assert _assert_same_steps(reused, fresh, _commands(240, seed=5)) > 0
