@@ -1,19 +1,17 @@
 """The 2-D physics: omni robots among grid obstacles, simulated with pymunk.
 
-This is the only module that touches pymunk. Each episode gets a fresh :class:`World`:
+This module and :mod:`vform_env.obstacle_shapes` are the only ones that touch pymunk. Each
+episode gets a fresh :class:`World`:
 
 * obstacles are static boxes on a static body of the World's own, built from the occupancy
   grid with runs of occupied cells merged into rectangles (:func:`merge_cells`), so a 200x200
   map becomes a few hundred shapes at most, a 1674 x 1006 warehouse scan at 0.03 m ~9,000.
   The rectangles are computed once per map (kept with the :class:`GridMap`), and so, in effect,
   are the pymunk shapes: a World that is dropped gives its shapes back to a pool kept with the
-  map, and the next World on that map takes them from there (:class:`_Obstacles`). A pymunk
-  shape is ~4 objects for Python's garbage collector, and it holds a handle to itself, so only
-  a full collection can free it: building ~8,400 fresh boxes per reset made ~34,000 objects
-  that set off a full collection every other reset, a 60-90 ms pause in the middle of some
-  later step, and left as many for it to free. A rebuild of the space (below) and a new World
-  both move the shapes into the new space in the same order, so they get the same ids as
-  fresh shapes would;
+  map, and the next World on that map takes them (:mod:`vform_env.obstacle_shapes` says why:
+  garbage-collector pauses). A rebuild of the space (below) and a new World both move the
+  shapes into the new space in the same order, so they get the same ids as fresh shapes
+  would;
 * robots are dynamic discs with infinite moment of inertia (contacts never spin them), no
   friction and no bounce. Every physics substep the body-frame command is rotated by the
   body's *current* heading and written to the body's velocity, so free motion follows the
@@ -65,6 +63,7 @@ import pymunk.batch
 from vform_env.config import FAILURE_MODES
 from vform_env.gridmap import GridMap
 from vform_env.moving import MovingSet
+from vform_env.obstacle_shapes import merge_cells, obstacle_boxes, take
 
 __all__ = ["FAILURE_MODES", "StepContacts", "World", "merge_cells"]
 
@@ -75,11 +74,6 @@ _MOVING_COLLISION_TYPE = 3
 _ALIVE, _STOPPED, _REMOVED = 0, 1, 2
 _VELOCITY_FIELDS = pymunk.batch.BodyFields.VELOCITY | pymunk.batch.BodyFields.ANGULAR_VELOCITY
 _POSE_FIELDS = pymunk.batch.BodyFields.POSITION | pymunk.batch.BodyFields.ANGLE
-# Free obstacle shape sets are kept with their GridMap under this name, at most _POOL_SIZE of
-# them: as many as Worlds on one map were dropped while others lived (an env's reset builds its
-# new World before it drops the old one: two sets then serve it for ever).
-_POOL_KEY = "world.obstacle_shape_pool"
-_POOL_SIZE = 4
 
 
 @numba.njit(cache=True)
@@ -99,69 +93,6 @@ def _velocity_plan(
             plan[k, r, 0] = c * commands[i, 0] - s * commands[i, 1]
             plan[k, r, 1] = s * commands[i, 0] + c * commands[i, 1]
             plan[k, r, 2] = commands[i, 2]
-
-
-def merge_cells(occupancy: np.ndarray) -> list[tuple[int, int, int, int]]:
-    """Covers the occupied cells with axis-aligned rectangles of cells.
-
-    Runs of occupied cells along each row are merged first, then identical runs in
-    consecutive rows are stacked.
-
-    Args:
-        occupancy: ``(rows, cols)`` bool grid.
-
-    Returns:
-        Rectangles ``(row0, col0, row1, col1)``, inclusive-exclusive, disjoint, covering
-        exactly the occupied cells.
-    """
-    grid = np.asarray(occupancy, dtype=bool)
-    padded = np.zeros((grid.shape[0], grid.shape[1] + 2), dtype=np.int8)
-    padded[:, 1:-1] = grid
-    edges = np.diff(padded, axis=1)
-    open_runs: dict[tuple[int, int], int] = {}
-    rectangles: list[tuple[int, int, int, int]] = []
-    for row in range(grid.shape[0]):
-        starts = np.flatnonzero(edges[row] == 1)
-        ends = np.flatnonzero(edges[row] == -1)
-        runs = set(zip(starts.tolist(), ends.tolist(), strict=True))
-        for run in list(open_runs):
-            if run not in runs:
-                rectangles.append((open_runs.pop(run), run[0], row, run[1]))
-        for run in runs:
-            open_runs.setdefault(run, row)
-    for run, row0 in open_runs.items():
-        rectangles.append((row0, run[0], grid.shape[0], run[1]))
-    return sorted(rectangles)
-
-
-class _Obstacles:
-    """One World's obstacle shapes: a static body, its box shapes, and the space they are in.
-
-    Held by the World and by its finalizer (which must not hold the World), so that a World
-    that is dropped takes its shapes out of its space and leaves them to the next World on the
-    same map (:func:`_give_back`).
-    """
-
-    __slots__ = ("body", "shapes", "space")
-
-    def __init__(self, body: pymunk.Body, shapes: list[pymunk.Poly]) -> None:
-        self.body, self.shapes = body, shapes
-        self.space: pymunk.Space | None = None
-
-    def move_to(self, space: pymunk.Space | None) -> None:
-        """Takes the shapes out of their space and, unless ``space`` is ``None``, into it."""
-        if self.space is not None:  # a shape belongs to one space at a time
-            self.space.remove(self.body, *self.shapes)
-        self.space = space
-        if space is not None:
-            space.add(self.body, *self.shapes)
-
-
-def _give_back(pool: list, obstacles: _Obstacles) -> None:
-    """A dropped World's finalizer: its shapes leave its space and wait in the map's pool."""
-    obstacles.move_to(None)
-    if len(pool) < _POOL_SIZE:
-        pool.append(obstacles)
 
 
 def _weak_callback(world: World, method):
@@ -234,7 +165,7 @@ class World:
             raise ValueError(f"poses must have shape (N, 3), got {poses.shape}")
         self.num_robots = len(poses)
         self.moving = MovingSet(()) if moving is None else moving
-        self._boxes = grid.derived("world.obstacle_boxes", lambda: self._obstacle_boxes(grid))
+        self._boxes = grid.derived("world.obstacle_boxes", lambda: obstacle_boxes(grid))
         self.num_obstacle_shapes = len(self._boxes)
         self.rebase_after = (
             max(1024, self.num_obstacle_shapes) if rebase_after is None else int(rebase_after)
@@ -335,42 +266,9 @@ class World:
         self._log_failures = []
 
     def _take_obstacles(self) -> None:
-        """Takes a free set of this map's obstacle shapes from its pool, or builds one, and
-        has it given back when this World is dropped (see the module docstring)."""
-        pool = self.grid.derived(_POOL_KEY, list)
-        try:
-            self._obstacles = pool.pop()
-        except IndexError:
-            self._obstacles = _Obstacles(*self._obstacle_shapes(self._boxes))
-        weakref.finalize(self, _give_back, pool, self._obstacles).atexit = False
-
-    @staticmethod
-    def _obstacle_shapes(boxes) -> tuple[pymunk.Body, list[pymunk.Poly]]:
-        """A static body and one frictionless, inelastic box shape per corner list on it.
-
-        The body stands where a space's own static body does (at the origin, unrotated), so
-        contacts are computed exactly as with that one. Friction and elasticity are pymunk's
-        defaults, 0, and left unset: two fewer calls per box. Nothing of a space stays with a
-        shape that leaves it (Chipmunk recomputes its bounding box and gives it a new id when
-        it is added), so a shape reused from the pool is as good as a fresh one.
-        """
-        body = pymunk.Body(body_type=pymunk.Body.STATIC)
-        shapes = [pymunk.Poly(body, corners) for corners in boxes]
-        for shape in shapes:
-            shape.collision_type = _OBSTACLE_COLLISION_TYPE
-        return body, shapes
-
-    @staticmethod
-    def _obstacle_boxes(grid: GridMap) -> tuple[tuple[tuple[float, float], ...], ...]:
-        """The corners of one box per merged rectangle of occupied cells."""
-        res = grid.resolution
-        ox, oy = grid.origin
-        boxes = []
-        for row0, col0, row1, col1 in merge_cells(grid.occupancy):
-            x0, x1 = ox + col0 * res, ox + col1 * res
-            y0, y1 = oy + row0 * res, oy + row1 * res
-            boxes.append(((x0, y0), (x1, y0), (x1, y1), (x0, y1)))
-        return tuple(boxes)
+        """Takes a free set of this map's obstacle shapes (or a new one), given back to the
+        map's pool when this World is dropped (:func:`vform_env.obstacle_shapes.take`)."""
+        self._obstacles = take(self, self.grid, self._boxes, _OBSTACLE_COLLISION_TYPE)
 
     def _batch_rows(self) -> np.ndarray:
         """Where each robot's record sits in pymunk's batch iteration order."""
