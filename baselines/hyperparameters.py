@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from baselines.sb3 import ALGORITHMS
+from baselines.sb3 import ALGORITHMS, IMITATION_ALGOS
 
 __all__ = [
     "HYPERPARAMETER_RULES",
@@ -65,6 +65,20 @@ def default_hyperparameters(algo: str) -> dict[str, Any]:
             "gradient_steps": 1,
             "policy_kwargs": {"net_arch": [64, 64]},
         }
+    if algo in IMITATION_ALGOS:
+        # The student is PPO's actor, so `vform train --algo ppo --init` starts from it
+        # with PPO's defaults; MSE regression of its mean on the DMPC's commands with Adam.
+        params = {
+            "epochs": 10,
+            "batch_size": 256,
+            "learning_rate": 1e-3,
+            "policy_kwargs": {"net_arch": [64, 64], "log_std_init": -1.0},
+        }
+        if algo == "dagger":
+            # Round 0 is the DMPC's (behaviour cloning's data); from round 1 the learner
+            # drives alone (beta_i = beta_decay ** i, the probability of the DMPC's command).
+            params |= {"rounds": 4, "beta_decay": 0.0}
+        return params
     raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
 
 
@@ -192,6 +206,17 @@ HYPERPARAMETER_RULES: dict[str, dict[str, tuple[str, Callable[[Any], bool]]]] = 
         "replay_buffer_kwargs": _KWARGS,
     },
 }
+_IMITATION = {
+    "epochs": ("a whole number in [1, 10000]", lambda v: _whole(v) and 1 <= v <= 10_000),
+    "batch_size": _count(1, _MAX_BUFFER),
+    "learning_rate": ("a number > 0", _in(0, open_low=True)),
+    "policy_kwargs": _COMMON["policy_kwargs"],
+}
+HYPERPARAMETER_RULES["bc"] = dict(_IMITATION)
+HYPERPARAMETER_RULES["dagger"] = _IMITATION | {
+    "rounds": ("a whole number in [1, 1000]", lambda v: _whole(v) and 1 <= v <= 1000),
+    "beta_decay": ("a number in [0, 1]", _in(0, 1)),
+}
 # Constructor arguments train() sets itself, and where they come from.
 _SET_BY_TRAIN = {
     "policy": "train always uses MlpPolicy",
@@ -222,7 +247,10 @@ def check_hyperparameters(algo: str, hyperparameters: dict) -> dict:
     """
     if algo not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
-    accepted = set(inspect.signature(ALGORITHMS[algo].__init__).parameters) - {"self"}
+    if algo in IMITATION_ALGOS:  # the imitation loop's own settings, not PPO's
+        accepted = set(default_hyperparameters(algo))
+    else:
+        accepted = set(inspect.signature(ALGORITHMS[algo].__init__).parameters) - {"self"}
     rules = HYPERPARAMETER_RULES[algo]
     checked = {}
     for key, value in hyperparameters.items():

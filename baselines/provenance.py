@@ -31,6 +31,7 @@ __all__ = [
     "EnvMismatchError",
     "ProvenanceWarning",
     "check_env_options",
+    "check_init_options",
     "env_options",
     "load_trained",
     "model_file",
@@ -195,6 +196,50 @@ def check_env_options(spec: str, model: str | Path, env, allow_mismatch: bool = 
     return messages
 
 
+def _covers(trained: Any, now: Any) -> bool:
+    """Every value of ``now`` (a list: a suite's, which differ) is one ``trained`` had."""
+    values = now if isinstance(now, list) else [now]
+    return all(_matches(trained, value) for value in values)
+
+
+def check_init_options(spec: str, model: str | Path, options: dict[str, Any]) -> list[str]:
+    """Refuses to start a training of env options ``options`` (:func:`baselines.
+    training_envs.training_options`: a list where a suite's tasks differ) from the model
+    file ``model`` when its ``train.json`` records other ones (``vform train --init``):
+    a policy is only a head start on the observations and commands it was trained on.
+
+    Returns:
+        The warnings to give (:func:`warn_provenance`): what could not be checked.
+
+    Raises:
+        EnvMismatchError: A compared option differs (the message lists each one).
+        ValueError: The ``train.json`` found is unreadable.
+    """
+    summary_path, summary = training_summary(model)
+    recorded = None if summary is None else summary.get("env_options")
+    if not isinstance(recorded, dict):
+        return [
+            f"{spec}: no train.json with env_options beside the model, so the env options "
+            "it was trained under are unknown and were not checked"
+        ]
+    recorded = {RENAMED_OPTIONS.get(name, name): value for name, value in recorded.items()}
+    differences = [
+        f"{name}: {recorded[name]!r} trained vs {options[name]!r} now"
+        for name in EnvConfig.field_names()
+        if name in recorded
+        and name in options
+        and name not in UNCOMPARED_OPTIONS
+        and not _covers(recorded[name], options[name])
+    ]
+    if differences:
+        raise EnvMismatchError(
+            f"{spec} was trained under other env options ({summary_path}): "
+            + "; ".join(differences)
+            + " (train with the same --set options and scenarios)"
+        )
+    return []
+
+
 def warn_provenance(messages: list[str]) -> None:
     """Gives each message of :func:`check_env_options` as a :class:`ProvenanceWarning`;
     Python's default filter shows a message once per place it is warned from."""
@@ -209,11 +254,11 @@ def load_trained(
     allow_mismatch: bool = False,
     name: str | None = None,
 ):
-    """The saved ``kind`` (``"ppo"`` / ``"sac"``) model at ``path`` as a policy for
-    ``envs[0]``, after checking it against every env of ``envs`` (options, then spaces);
-    each warning is given once however many envs share it. The caller has parsed the policy
-    spec (:meth:`vform_eval.policies.PolicySpec.parse`); ``name`` is how messages call the
-    model (default ``KIND:PATH``).
+    """The saved ``kind`` (``"ppo"``, ``"sac"``, ``"bc"``, ``"dagger"``) model at ``path``
+    as a policy for ``envs[0]``, after checking it against every env of ``envs`` (options,
+    then spaces); each warning is given once however many envs share it. The caller has
+    parsed the policy spec (:meth:`vform_eval.policies.PolicySpec.parse`); ``name`` is how
+    messages call the model (default ``KIND:PATH``).
 
     Raises:
         FileNotFoundError: No model at ``path``.

@@ -41,7 +41,9 @@ from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper
 from vform_env.infos import REWARD_KEYS
 
 __all__ = [
+    "ALGORITHMS",
     "DEFAULT_INFO_KEYS",
+    "IMITATION_ALGOS",
     "AgentVecEnv",
     "SB3Policy",
     "SubprocAgentVecEnv",
@@ -54,7 +56,11 @@ __all__ = [
 # would be pickled through the pipes on every step for nothing.
 DEFAULT_INFO_KEYS = (*REWARD_KEYS, "collisions")
 
-ALGORITHMS = {"ppo": PPO, "sac": SAC}
+IMITATION_ALGOS = ("bc", "dagger")
+"""Trained by imitation of the DMPC (:mod:`baselines.imitation`); saved as PPO models."""
+# What loads each kind's model.zip: a bc / dagger model is a PPO model whose actor was
+# trained by imitation.
+ALGORITHMS = {"ppo": PPO, "sac": SAC, "bc": PPO, "dagger": PPO}
 
 EnvFn = Callable[[], Any]
 
@@ -420,7 +426,7 @@ class SB3Policy:
     Args:
         model: A loaded SB3 model.
         agents: The env's agent names, in order.
-        kind: ``"ppo"`` or ``"sac"`` (for display).
+        kind: ``"ppo"``, ``"sac"``, ``"bc"`` or ``"dagger"`` (for display).
     """
 
     def __init__(self, model, agents: Sequence[str], kind: str = "") -> None:

@@ -1,5 +1,8 @@
 """Train PPO or SAC with one policy shared by every robot (``vform train``).
 
+(``bc`` and ``dagger``, the DMPC as teacher, are :mod:`baselines.imitation`'s, reached
+through :func:`train` as well; ``init`` starts PPO from such a model's policy.)
+
 :func:`train` builds ``n_envs`` sub-envs behind the agent-slot adapter of
 :mod:`baselines.sb3`, learns for ``timesteps`` *agent* transitions (one robot for one
 control step; an env step of N robots is N of them), and leaves in ``out_dir``:
@@ -62,7 +65,8 @@ from baselines.hyperparameters import (
     check_rollout,
     default_hyperparameters,
 )
-from baselines.sb3 import ALGORITHMS
+from baselines.imitation import load_init, start_from, train_imitation
+from baselines.sb3 import ALGORITHMS, IMITATION_ALGOS
 from baselines.train_output import MODEL, TrainingOutput, TrainingWrite, check_training_output
 from baselines.training_envs import (
     DEFAULT_MAX_STEPS,
@@ -175,11 +179,18 @@ def train(
     overwrite: bool = False,
     command: str | None = None,
     verbose: int = 0,
+    init: str | Path | None = None,
 ) -> TrainResult:
     """Trains ``algo`` on a scenario or a suite and saves it in ``out_dir``.
 
+    ``"bc"`` and ``"dagger"`` (imitation of the DMPC) are trained by
+    :func:`baselines.imitation.train_imitation`, given ``scenario_or_suite``, ``timesteps``
+    (labelled transitions), ``seed``, ``out_dir``, ``max_steps``, ``overrides``,
+    ``hyperparameters``, ``torch_threads``, ``progress``, ``overwrite`` and ``command``; the
+    other arguments are the RL algorithms' (``resume`` and ``init`` must stay ``None``).
+
     Args:
-        algo: ``"ppo"`` or ``"sac"``.
+        algo: ``"ppo"`` or ``"sac"`` (or ``"bc"`` / ``"dagger"``, above).
         scenario_or_suite: A scenario name (built with ``seed``), a suite name, or
             ``suite:NAME``.
         timesteps: Total agent transitions to reach; when resuming, training continues from
@@ -210,6 +221,14 @@ def train(
             folder holding a training is refused.
         command: The command line, recorded in ``train.json``.
         verbose: SB3 verbosity.
+        init: A PPO ``.zip`` (or a training folder holding one), typically a ``bc`` or
+            ``dagger`` model, whose policy — actor, action mean, ``log_std`` and value net
+            — a new PPO model starts from (``algo`` ``"ppo"`` only, not with ``resume``);
+            its ``policy_kwargs`` are the run's (an ``--hp policy_kwargs`` that differs is
+            an error), and its ``train.json`` env options must match the training's
+            (:func:`baselines.provenance.check_init_options`). Nothing else is carried
+            over: the models here never normalise observations, so there are no
+            statistics to carry.
 
     Raises:
         ValueError: Unknown algorithm, scenario, suite or hyperparameter; a bad
@@ -219,6 +238,25 @@ def train(
         FileExistsError: ``out_dir`` holds a training (without ``resume`` or ``overwrite``).
         FileNotFoundError: ``resume`` does not exist.
     """
+    if algo in IMITATION_ALGOS:
+        for given, flag in ((resume, "resume"), (init, "init")):
+            if given is not None:
+                raise ValueError(f"{flag} is for ppo/sac training, not for {algo} (imitation)")
+        result = train_imitation(
+            algo,
+            scenario_or_suite,
+            timesteps,
+            seed,
+            out_dir,
+            max_steps=max_steps,
+            overrides=overrides,
+            hyperparameters=hyperparameters,
+            torch_threads=torch_threads,
+            progress=progress,
+            overwrite=overwrite,
+            command=command,
+        )
+        return TrainResult(result.model, result.model_path, result.summary)
     plan = _check_and_resolve(
         algo,
         scenario_or_suite,
@@ -233,6 +271,7 @@ def train(
         checkpoint_every,
         torch_threads,
         overwrite,
+        init,
     )
     torch.set_num_threads(plan.threads)
     start = time.perf_counter()
@@ -282,6 +321,8 @@ class _Plan:
     tasks: tuple[SuiteEntry, ...]
     options: dict  # the resolved env options (train.json's env_options)
     output: TrainingOutput  # what in out_dir is replaced or continued
+    init: Any = None  # the loaded --init model (its policy starts the new one)
+    init_path: Path | None = None  # its file
 
 
 def _check_and_resolve(
@@ -298,11 +339,16 @@ def _check_and_resolve(
     checkpoint_every: int,
     torch_threads: int | None,
     overwrite: bool,
+    init: str | Path | None = None,
 ) -> _Plan:
     """Every check of :func:`train` that needs no worker and writes nothing, in the order
     their errors are reported; resolves the tasks and their env options."""
-    if algo not in ALGORITHMS:
+    if algo not in ALGORITHMS or algo in IMITATION_ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
+    if init is not None and (algo != "ppo" or resume is not None):
+        raise ValueError(
+            "init starts a new PPO training from a saved policy: it needs algo ppo and no resume"
+        )
     for name, value, low in (
         ("timesteps", timesteps, 1),
         ("n_envs", n_envs, 1),
@@ -325,6 +371,9 @@ def _check_and_resolve(
         raise FileNotFoundError(f"checkpoint {resume} not found")
     source, name, tasks = resolve_tasks(scenario_or_suite, seed)
     options = training_options(tasks, overrides, max_steps)
+    init_model, init_path = None, None
+    if init is not None:
+        init_model, init_path, params = load_init(init, options, given, params)
     if resume is None:
         check_rollout(algo, params, n_envs * options["num_robots"], n_envs)
     return _Plan(
@@ -346,6 +395,8 @@ def _check_and_resolve(
         tasks=tasks,
         options=options,
         output=output,
+        init=init_model,
+        init_path=init_path,
     )
 
 
@@ -369,6 +420,8 @@ def _build_or_load_model(plan: _Plan, env: VecNormalize, verbose: int) -> tuple[
             raise ValueError(
                 f"bad {plan.algo} hyperparameters {sorted(plan.given)}: {exc}"
             ) from None
+        if plan.init is not None:
+            start_from(model, plan.init, plan.init_path, env)
         return model, env
     model, env = _load_checkpoint(cls, Path(plan.resume), env, plan.algo, tb, verbose)
     # Fresh but reproducible randomness for the continuation.
@@ -433,6 +486,7 @@ def _summary(
         "env_options": plan.options,
         "hyperparameters": plan.params if resume is None else None,
         "torch_threads": plan.threads,
+        "init": None if plan.init_path is None else str(plan.init_path),
         "wall_time_s": round(wall, 3),
         "versions": _versions(),
         "command": command,

@@ -1,7 +1,10 @@
 """``vform train``: train PPO or SAC (SB3) or PPO, APPO or SAC (RLlib), one policy shared
-by every robot.
+by every robot; or imitate the DMPC (``bc``, ``dagger``: :mod:`baselines.imitation`).
 
 vform train --algo ppo --scenario open --timesteps 200000 --seed 0 --out /tmp/ppo_open
+vform train --algo bc --suite standard --timesteps 500000 --out /tmp/bc
+vform train --algo dagger --suite standard --timesteps 500000 --hp rounds=5 --out /tmp/dagger
+vform train --algo ppo --suite standard --timesteps 1e6 --init /tmp/dagger --out /tmp/ppo_init
 vform train --algo sac --suite smoke --timesteps 50000 --out /tmp/sac --envs 1
 vform train --algo ppo --scenario open --timesteps 400000 --out /tmp/ppo_open \
     --resume /tmp/ppo_open/checkpoints/ppo_200000_steps.zip
@@ -29,25 +32,44 @@ BACKENDS = ("sb3", "rllib")
 # baselines.rllib_hyperparameters.ALGORITHMS' keys; named here so that `vform --help` does
 # not import Ray.
 RLLIB_ALGOS = ("ppo", "appo", "sac")
+# baselines.sb3.IMITATION_ALGOS (named here for the same reason): trained by imitation of
+# the DMPC, saved as PPO models.
+IMITATION_ALGOS = ("bc", "dagger")
 # Flags of one backend only: given with the other, they are an error, not ignored.
-_SB3_ONLY = {"resume": "--resume", "vec": "--vec"}
+_SB3_ONLY = {"resume": "--resume", "vec": "--vec", "init": "--init"}
+# Flags of the RL algorithms that an imitation has no use for.
+_RL_ONLY = {
+    "resume": "--resume",
+    "vec": "--vec",
+    "init": "--init",
+    "envs": "--envs",
+    "checkpoint_every": "--checkpoint-every",
+}
+_RL_MAX_STEPS = 500  # the RL default episode cap (imitation: whole scenarios)
+_UNSET = object()
 _RLLIB_ONLY = {"env_runners": "--env-runners", "address": "--address", "num_cpus": "--num-cpus"}
 
 
 def add_parser(commands) -> None:
     parser = commands.add_parser(
         "train",
-        help="train a PPO/SAC (SB3) or PPO/APPO/SAC (RLlib) baseline (one shared policy)",
+        help="train a PPO/SAC (SB3) or PPO/APPO/SAC (RLlib) baseline, or imitate the DMPC "
+        "(bc, dagger); one shared policy",
         description="Train with parameter sharing; writes DIR/model.zip (SB3) or "
         "DIR/checkpoint (RLlib), DIR/train.json, TensorBoard logs in DIR/tb and checkpoints "
         "in DIR/checkpoints. Timesteps count robot transitions (an env step of N robots "
-        "counts N).",
+        "counts N). bc / dagger fit PPO's actor to the DMPC's commands (behaviour cloning; "
+        "DAgger: the learner drives, the DMPC labels every state, the data aggregate); "
+        "timesteps is then the budget of labelled transitions, and DIR holds model.zip "
+        "(a PPO model: bc:DIR/model.zip, or --init DIR) and train.json only.",
     )
     parser.add_argument(
         "--algo",
         required=True,
-        choices=sorted({*TRAINED_KINDS, *RLLIB_ALGOS}),
-        help="ppo or sac (sb3); ppo, appo or sac (rllib)",
+        choices=sorted({*TRAINED_KINDS, *IMITATION_ALGOS, *RLLIB_ALGOS}),
+        help="ppo or sac (sb3); bc or dagger (sb3: imitation of the DMPC; --hp epochs, "
+        "batch_size, learning_rate, policy_kwargs, and dagger's rounds, beta_decay); ppo, "
+        "appo or sac (rllib)",
     )
     parser.add_argument(
         "--backend",
@@ -77,10 +99,20 @@ def add_parser(commands) -> None:
         "differs from them is an error)",
     )
     parser.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="sb3 ppo: start from the policy of a PPO model .zip or training folder, e.g. "
+        "a bc or dagger one (its policy_kwargs are the run's; its train.json env options "
+        "must match)",
+    )
+    parser.add_argument(
         "--max-steps",
         type=cap,
-        default=500,
-        help="training episode cap in control steps, or 'none' (default 500)",
+        default=_UNSET,
+        help=f"training episode cap in control steps, or 'none' (default {_RL_MAX_STEPS}; "
+        "bc / dagger: none, whole scenarios)",
     )
     add_env_overrides(
         parser,
@@ -97,7 +129,10 @@ def add_parser(commands) -> None:
         "(key known to the algorithm, value's type and range) before training starts",
     )
     parser.add_argument(
-        "--checkpoint-every", type=count, default=50_000, help="robot transitions per checkpoint"
+        "--checkpoint-every",
+        type=count,
+        default=None,
+        help="robot transitions per checkpoint (default 50000)",
     )
     parser.add_argument(
         "--torch-threads",
@@ -148,7 +183,7 @@ def add_parser(commands) -> None:
 
 def _check_backend_flags(args: argparse.Namespace) -> None:
     """The flags of the other backend, or an algorithm this backend lacks: one line each."""
-    algos = RLLIB_ALGOS if args.backend == "rllib" else TRAINED_KINDS
+    algos = RLLIB_ALGOS if args.backend == "rllib" else (*TRAINED_KINDS, *IMITATION_ALGOS)
     if args.algo not in algos:
         raise UsageError(
             f"--algo {args.algo} needs --backend rllib"
@@ -164,10 +199,22 @@ def _check_backend_flags(args: argparse.Namespace) -> None:
         raise UsageError(f"--env-runners must be >= 0, got {args.env_runners}")
     if args.address is not None and args.num_cpus is not None:
         raise UsageError("--num-cpus sizes a Ray started here: it does not go with --address")
+    if args.algo in IMITATION_ALGOS and args.backend == "sb3":
+        for dest, flag in _RL_ONLY.items():
+            if getattr(args, dest) is not None:
+                raise UsageError(f"{flag} is for ppo/sac training, not for --algo {args.algo}")
+    if args.init is not None and args.algo != "ppo":
+        raise UsageError(f"--init starts a ppo training, not --algo {args.algo}")
+    if args.init is not None and args.resume is not None:
+        raise UsageError("--init starts a new training: it does not go with --resume")
 
 
 def run(args: argparse.Namespace) -> int:
     _check_backend_flags(args)
+    if args.max_steps is _UNSET:
+        args.max_steps = None if args.algo in IMITATION_ALGOS else _RL_MAX_STEPS
+    if args.checkpoint_every is None and args.algo not in IMITATION_ALGOS:
+        args.checkpoint_every = 50_000
     overrides = unique_pairs("--set", args.overrides)
     # The env option length_scale: recorded in train.json, so a model trained at one scale
     # is refused on envs of another (--allow-mismatch aside).
@@ -182,6 +229,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.resume is not None and not args.resume.is_file():
         raise UsageError(f"checkpoint {args.resume} not found")
+    if args.init is not None and not (args.init.is_file() or (args.init / "model.zip").is_file()):
+        raise UsageError(f"init model {args.init} not found (a .zip, or a folder with model.zip)")
+    if args.algo in IMITATION_ALGOS:
+        return _run_imitation(args, overrides, hyperparameters, train)
     result = train(
         args.algo,
         args.scenario if args.scenario is not None else f"suite:{args.suite}",
@@ -199,6 +250,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         overwrite=args.overwrite,
         command=shlex.join(["vform", *sys.argv[1:]]),
+        init=args.init,
     )
     summary = result.summary
     print(
@@ -207,6 +259,40 @@ def run(args: argparse.Namespace) -> int:
                 "model": str(result.model_path),
                 "num_timesteps": summary["num_timesteps"],
                 "wall_time_s": summary["wall_time_s"],
+            }
+        )
+    )
+    return 0
+
+
+def _run_imitation(args: argparse.Namespace, overrides: dict, hyperparameters: dict, train) -> int:
+    """bc / dagger; prints the model, the labelled transitions and each round's losses."""
+    result = train(
+        args.algo,
+        args.scenario if args.scenario is not None else f"suite:{args.suite}",
+        args.timesteps,
+        args.seed,
+        args.out,
+        max_steps=args.max_steps,
+        overrides=overrides,
+        hyperparameters=hyperparameters,
+        torch_threads=args.torch_threads,
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+        command=shlex.join(["vform", *sys.argv[1:]]),
+    )
+    summary = result.summary
+    rounds = [
+        {key: record[key] for key in ("round", "beta", "dataset", "loss_before", "loss")}
+        for record in summary["imitation"]["rounds"]
+    ]
+    print(
+        json.dumps(
+            {
+                "model": str(result.model_path),
+                "num_timesteps": summary["num_timesteps"],
+                "wall_time_s": summary["wall_time_s"],
+                "rounds": rounds,
             }
         )
     )

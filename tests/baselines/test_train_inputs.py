@@ -18,8 +18,9 @@ from support import file_tree as _tree
 
 from baselines import train as train_module
 from baselines.hyperparameters import check_hyperparameters
-from baselines.sb3 import ALGORITHMS
+from baselines.sb3 import ALGORITHMS, IMITATION_ALGOS
 from baselines.train import train
+from vform_cli import train_cmd
 from vform_cli.main import build_parser, main
 from vform_eval.policies import TRAINED_KINDS
 from vform_io.paths import OutputFolderError
@@ -213,11 +214,13 @@ def test_bad_thread_counts_are_refused(tmp_path, threads):
 
 
 def test_the_trained_policy_kinds_are_the_algorithms_vform_train_knows():
-    # vform_eval names them without importing SB3 (so `vform run --policy dmpc` loads no
-    # torch): the two lists must stay one.
-    assert tuple(ALGORITHMS) == TRAINED_KINDS
+    # vform_eval and the CLI name them without importing SB3 (so `vform run --policy dmpc`
+    # loads no torch): the lists must stay one. bc / dagger are imitation's (PPO models).
+    assert IMITATION_ALGOS == train_cmd.IMITATION_ALGOS
+    assert set(ALGORITHMS) == {*TRAINED_KINDS, *IMITATION_ALGOS}
+    assert set(TRAINED_KINDS) <= set(ALGORITHMS)
     parser = build_parser()
-    for kind in TRAINED_KINDS:
+    for kind in ALGORITHMS:
         argv = ["train", "--algo", kind, "--scenario", "open", "--timesteps", "1", "--out", "x"]
         assert parser.parse_args(argv).algo == kind
 
