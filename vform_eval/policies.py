@@ -1,13 +1,23 @@
 """Policies by name, as the command line spells them: ``dmpc``, ``pf``, ``random``,
-``ppo:PATH``, ``sac:PATH`` (SB3 models), ``rllib:PATH`` (an RLlib run or checkpoint), and
-the alternative MPC architectures ``dmpc-jacobi``, ``dmpc-flat``, ``cmpc``
-(:mod:`controllers.architectures`).
+``ppo:PATH``, ``sac:PATH``, ``bc:PATH``, ``dagger:PATH`` (saved models SB3's PPO loads),
+``rllib:PATH`` (an RLlib run or checkpoint), and the alternative MPC architectures
+``dmpc-jacobi``, ``dmpc-flat``, ``cmpc`` (:mod:`controllers.architectures`). Any of them
+may end in ``+shield`` (``random+shield``, ``ppo:PATH+shield``): its commands then pass
+through the DMPC's safety shield (:class:`controllers.shield.ShieldedPolicy`, a one-step
+MPC safety filter: each robot's local problem with the tracking replaced by a pull toward
+the policy's command, barriers, separation and bounds kept).
 
 Every MPC architecture is of kind ``dmpc``: it takes the DMPC's options (``--solver``,
 ``--dmpc``, the env's length scale) and records them like the DMPC; ``PolicySpec.architecture``
 says which one. ``dmpc`` itself is :class:`controllers.policy.DMPCPolicy`, the others
 :class:`controllers.architectures.ArchitecturePolicy` (which also counts each step's
 messages and communication rounds: :func:`controllers.architectures.traffic_of`).
+
+A shielded spec keeps its kind (``random+shield`` is of kind ``random``) and says
+``shield``; the shield takes the DMPC's config like the DMPC (``--dmpc``, the env's length
+scale: :meth:`PolicyFactory.config_for`, :attr:`PolicySpec.uses_dmpc`). The suffix is the
+last ``+shield`` of the spec; a path may contain ``+`` (only a plain kind's ``+`` is read
+as a suffix, and an unknown one is an error).
 
 This module owns the policy names (:data:`POLICY_NAMES`, :data:`TRAINED_KINDS`), the one
 parser of spec strings (:meth:`PolicySpec.parse`: nothing else in vform splits a spec),
@@ -26,6 +36,7 @@ asks for them, so ``vform run --policy dmpc`` loads neither ``baselines`` nor to
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -36,11 +47,13 @@ from typing import Any
 from controllers.architectures import ARCHITECTURES, ArchitecturePolicy
 from controllers.config import DMPCConfig
 from controllers.policy import DMPCPolicy
+from controllers.shield import ShieldedPolicy
 
 __all__ = [
     "BASELINE_FACTORIES",
     "POLICY_NAMES",
     "SAVED_KINDS",
+    "SHIELD_SUFFIX",
     "TRAINED_KINDS",
     "PolicyFactory",
     "PolicySpec",
@@ -48,8 +61,9 @@ __all__ = [
     "make_policy",
 ]
 
-TRAINED_KINDS = ("ppo", "sac")
-"""SB3 kinds that take a saved model as ``KIND:PATH`` (``baselines.sb3.ALGORITHMS``' keys)."""
+TRAINED_KINDS = ("ppo", "sac", "bc", "dagger")
+"""SB3 kinds that take a saved model as ``KIND:PATH`` (``baselines.sb3.ALGORITHMS``' keys;
+``bc`` and ``dagger`` are imitation-learned policies saved as PPO models)."""
 SAVED_KINDS = (*TRAINED_KINDS, "rllib")
 """Every kind that takes a saved model as ``KIND:PATH``."""
 _PLAIN_KINDS = ("dmpc", "pf", "random")
@@ -68,7 +82,14 @@ BASELINE_FACTORIES = MappingProxyType(
     }
 )
 _VARIANTS = tuple(a for a in ARCHITECTURES if a != "dmpc")  # the other MPC architectures
-POLICY_NAMES = (*_PLAIN_KINDS, *_VARIANTS, *(f"{kind}:PATH" for kind in SAVED_KINDS))
+SHIELD_SUFFIX = "+shield"
+"""Ends any spec whose commands pass through the DMPC's safety shield."""
+POLICY_NAMES = (
+    *_PLAIN_KINDS,
+    *_VARIANTS,
+    *(f"{kind}:PATH" for kind in SAVED_KINDS),
+    f"POLICY{SHIELD_SUFFIX}",
+)
 """Every policy spec, as help texts and error messages list them."""
 
 
@@ -102,18 +123,37 @@ class PolicySpec:
         architecture: For kind ``dmpc``, which of
             :data:`controllers.architectures.ARCHITECTURES` (``dmpc``, ``dmpc-jacobi``,
             ``dmpc-flat``, ``cmpc``); ``None`` for the other kinds.
+        shield: The spec ends in ``+shield``: the policy's commands pass through the
+            DMPC's safety shield (``text`` keeps the suffix, ``kind`` and ``path`` are the
+            inner policy's).
     """
 
     text: str
     kind: str
     path: str | None
     architecture: str | None = None
+    shield: bool = False
 
     @classmethod
     def parse(cls, text: str) -> PolicySpec:
-        """Raises a one-line ``ValueError`` for an unknown kind, a path where none belongs
-        or a trained kind without one (the message lists the valid names)."""
-        kind, sep, path = str(text).strip().partition(":")
+        """Raises a one-line ``ValueError`` for an unknown kind, a path where none belongs,
+        a trained kind without one (the message lists the valid names), ``+shield`` given
+        twice or another ``+`` suffix."""
+        full = str(text).strip()
+        if full.endswith(SHIELD_SUFFIX):
+            inner = full[: -len(SHIELD_SUFFIX)].rstrip()
+            if inner.endswith(SHIELD_SUFFIX):
+                raise ValueError(f"policy {full!r}: {SHIELD_SUFFIX} is given twice")
+            spec = cls.parse(inner)
+            return dataclasses.replace(spec, text=full, shield=True)
+        kind, sep, path = full.partition(":")
+        if not sep and "+" in kind:
+            suffix = kind.rpartition("+")[2]
+            example = kind.partition("+")[0] or "random"
+            raise ValueError(
+                f"policy {full!r}: unknown suffix '+{suffix}' (the one suffix is "
+                f"{SHIELD_SUFFIX}, e.g. {example}{SHIELD_SUFFIX})"
+            )
         if kind not in (*_PLAIN_KINDS, *_VARIANTS, *SAVED_KINDS):
             raise ValueError(f"unknown policy {text!r}; choose from {', '.join(POLICY_NAMES)}")
         if kind in SAVED_KINDS and not path:
@@ -124,13 +164,28 @@ class PolicySpec:
                 f"{' / '.join(f'{k}:PATH' for k in SAVED_KINDS)} do)"
             )
         if kind in ARCHITECTURES:  # dmpc and its variants: one kind, the DMPC's options
-            return cls(str(text).strip(), "dmpc", None, kind)
-        return cls(str(text).strip(), kind, path or None)
+            return cls(full, "dmpc", None, kind)
+        return cls(full, kind, path or None)
 
     @property
     def trained(self) -> bool:
-        """A saved model (``ppo:PATH`` / ``sac:PATH`` / ``rllib:PATH``)."""
+        """A saved model (``ppo:PATH`` / ``sac:PATH`` / ``bc:PATH`` / ``dagger:PATH`` /
+        ``rllib:PATH``)."""
         return self.kind in SAVED_KINDS
+
+    @property
+    def uses_dmpc(self) -> bool:
+        """Whether the policy runs the DMPC's config: an MPC architecture or a shield (so
+        ``--dmpc`` options apply and are recorded)."""
+        return self.kind == "dmpc" or self.shield
+
+    @property
+    def inner(self) -> PolicySpec:
+        """The spec without its shield (itself when it has none)."""
+        if not self.shield:
+            return self
+        text = self.text[: -len(SHIELD_SUFFIX)].rstrip()
+        return dataclasses.replace(self, text=text, shield=False)
 
     @property
     def factories(self) -> tuple[str, str]:
@@ -140,7 +195,10 @@ class PolicySpec:
     @property
     def short_name(self) -> str:
         """``ppo:runs/ppo_open/model.zip`` -> ``ppo:ppo_open`` (``rllib:runs/a/checkpoint`` ->
-        ``rllib:a``); the text itself otherwise."""
+        ``rllib:a``), with ``+shield`` kept (``ppo:ppo_open+shield``); the text itself
+        otherwise."""
+        if self.shield:
+            return self.inner.short_name + SHIELD_SUFFIX
         if self.path is None:
             return self.text
         where = Path(self.path)
@@ -196,9 +254,10 @@ class PolicyFactory:
         self._scaled: dict[float, DMPCConfig] = {}
         self._models: dict[str, Any] = {}
         for spec in self.specs:
-            if spec.trained:
-                self._models[spec.text] = _resolve(spec.factories[0])(
-                    spec.kind, spec.path, list(envs), allow_mismatch, spec.text
+            inner = spec.inner
+            if inner.trained and inner.text not in self._models:
+                self._models[inner.text] = _resolve(inner.factories[0])(
+                    inner.kind, inner.path, list(envs), allow_mismatch, inner.text
                 ).model
 
     def config_for(self, env) -> DMPCConfig:
@@ -213,8 +272,13 @@ class PolicyFactory:
         return self._scaled[scale]
 
     def make(self, spec: str | PolicySpec, env, seed: int = 0):
-        """A fresh policy ``spec`` for ``env`` (``seed``: the random policy's)."""
+        """A fresh policy ``spec`` for ``env`` (``seed``: the random policy's); a shielded
+        spec's inner policy wrapped in :class:`controllers.shield.ShieldedPolicy` with the
+        DMPC's config for ``env``."""
         spec = spec if isinstance(spec, PolicySpec) else PolicySpec.parse(spec)
+        if spec.shield:
+            inner = self.make(spec.inner, env, seed)
+            return ShieldedPolicy.from_env(env, inner, self.config_for(env))
         if spec.kind == "dmpc" and spec.architecture not in (None, "dmpc"):
             return ArchitecturePolicy.from_env(env, spec.architecture, self.config_for(env))
         if spec.kind == "dmpc":
