@@ -112,8 +112,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--policies is empty")
     if args.address is not None and args.backend != "ray":
         raise UsageError("--address names a Ray cluster: it needs --backend ray")
-    kinds = {PolicySpec.parse(p).kind for p in policies}
-    solver, dmpc = dmpc_options(args, uses_dmpc="dmpc" in kinds)
+    uses_dmpc = any(PolicySpec.parse(p).uses_dmpc for p in policies)  # a shield runs it too
+    solver, dmpc = dmpc_options(args, uses_dmpc=uses_dmpc)
     result = _compare(args, policies, solver, dmpc)
     summary = {
         p: {

@@ -33,6 +33,7 @@ from vform_eval.safe_output import check_output_folder
 # Above this many robots the printed summary gives the mean and worst error, not every one.
 _LISTED_ROBOTS = 20
 
+
 def add_parser(commands) -> None:
     parser = commands.add_parser(
         "run", help="run one episode and write a run folder (tables, figures, arrays)"
@@ -119,9 +120,9 @@ def run(args: argparse.Namespace) -> int:
     check_scenario_args(args)
     check_output_folder(args.out, args.overwrite)
     spec = PolicySpec.parse(args.policy)
-    solver, dmpc = dmpc_options(args, uses_dmpc=spec.kind == "dmpc")
+    solver, dmpc = dmpc_options(args, uses_dmpc=spec.uses_dmpc)
     env = build_env(args)
-    if spec.kind == "dmpc" and env.length_scale != 1:
+    if spec.uses_dmpc and env.length_scale != 1:
         # The DMPC at the env's length scale (--scale's, or the scenario's own).
         dmpc = scaled_dmpc(dmpc, {"length_scale": env.length_scale})
     policy = make_policy(
@@ -139,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         description=f"{args.policy} on {env.scenario.name}",
     )
-    record.meta.update({"policy": args.policy, "solver": solver if spec.kind == "dmpc" else None})
+    record.meta.update({"policy": args.policy, "solver": solver if spec.uses_dmpc else None})
     if dmpc:
         # Only the fields given, and only then: a default run's meta.json stays as it was.
         record.meta["dmpc"] = dmpc

@@ -167,8 +167,8 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--grid {key} given more than once")
         grid[key] = values
     fixed = _fixed(args)
-    kinds = {PolicySpec.parse(p).kind for p in policies}
-    solver, dmpc = dmpc_options(args, uses_dmpc="dmpc" in kinds)
+    uses_dmpc = any(PolicySpec.parse(p).uses_dmpc for p in policies)  # a shield runs it too
+    solver, dmpc = dmpc_options(args, uses_dmpc=uses_dmpc)
     outcome = sweep(
         args.out,
         grid,

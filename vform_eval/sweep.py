@@ -133,7 +133,7 @@ def _check_saved(settings: SweepSettings, saved, cache: dict, out: Path) -> None
     """Refuses saved episodes of other settings, or of a scenario that builds otherwise."""
     advice = f"use another --out than {out}, or --overwrite to replace what vform sweep wrote"
     for path, payload in saved:
-        expected = settings.recorded(PolicySpec.parse(payload["policy"]).kind)
+        expected = settings.recorded(PolicySpec.parse(payload["policy"]).uses_dmpc)
         there = payload["settings"]
         if there != expected:
             keys = sorted(set(expected) | set(there if isinstance(there, dict) else {}))

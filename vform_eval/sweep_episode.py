@@ -68,12 +68,13 @@ class SweepSettings:
             options["max_steps"] = self.max_steps
         return options
 
-    def recorded(self, kind: str) -> dict:
-        """What a cell file of a policy of ``kind`` records, as JSON reads it back: the
-        whole DMPC config for the DMPC (a changed default shows too), none for others; the
+    def recorded(self, uses_dmpc: bool) -> dict:
+        """What a cell file of a policy records, as JSON reads it back: the whole DMPC config
+        for one that runs it (an MPC architecture or a shield: ``PolicySpec.uses_dmpc``; a
+        changed default shows too), none for others; the
         map task (its file and grid hash) on a user map only, so that folders written
         before maps keep their settings."""
-        dmpc = dmpc_config(self.solver, self.dmpc).to_dict() if kind == "dmpc" else None
+        dmpc = dmpc_config(self.solver, self.dmpc).to_dict() if uses_dmpc else None
         record = {
             "scenario": self.scenario,
             "fixed": dict(self.fixed),
@@ -141,7 +142,7 @@ def run_cell(
                 "cell": dict(cell),
                 "cell_id": cell_id(cell),
                 "seed": int(seed),
-                "settings": settings.recorded(spec.kind),
+                "settings": settings.recorded(spec.uses_dmpc),
                 "row": row,
             },
             allow_nan=False,

@@ -112,11 +112,12 @@ def cell_id(cell: dict) -> str:
 
 
 def _policy_slug(policy: str) -> str:
-    """``dmpc`` / ``pf`` / ``random`` as they are; a saved model's spec (a path) as its
-    kind and 8 hex digits of the spec's hash (``ppo-1a2b3c4d``)."""
+    """A plain spec as it is, ``+`` as ``-`` (``dmpc``, ``dmpc-jacobi``, ``random-shield``:
+    each policy its own files); a saved model's spec (a path) as its kind and 8 hex digits of
+    the spec's hash (``ppo-1a2b3c4d``)."""
     spec = PolicySpec.parse(policy)
     if spec.path is None:
-        return spec.kind
+        return spec.text.replace("+", "-")
     return f"{spec.kind}-{hashlib.sha256(spec.text.encode()).hexdigest()[:8]}"
 
 

@@ -22,6 +22,7 @@ from vform_eval.policies import (
     PolicySpec,
     make_policy,
 )
+from vform_eval.sweep_folder import cell_file_name
 
 
 @pytest.mark.parametrize(
@@ -153,3 +154,18 @@ def test_a_saved_model_behind_the_shield_is_loaded_once(monkeypatch):
     policy = factory.make(specs[1], env)
     assert isinstance(policy, ShieldedPolicy) and isinstance(policy.inner, Bound)
     assert binds == [("the model", "dagger", "dagger:runs/d/model.zip")]
+
+
+def test_vform_run_passes_dmpc_options_to_the_shield(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["run", "--scenario", "open", "--policy", "random+shield", "--steps", "5", "--quiet"]
+    assert main([*args, "--dmpc", "safety_radius=3.5", "--out", str(out)]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["dmpc"]["safety_radius"] == 3.5 and meta["solver"] == "sqp"
+
+
+def test_every_policy_of_a_sweep_has_its_own_cell_files():
+    names = ["dmpc", "dmpc-jacobi", "random", "random+shield", "pf+shield"]
+    files = {cell_file_name(name, {"comm_loss": 0.1}, 0) for name in names}
+    assert len(files) == len(names)
+    assert cell_file_name("dmpc", {"comm_loss": 0.1}, 0).startswith("dmpc__")
