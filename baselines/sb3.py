@@ -44,6 +44,7 @@ __all__ = [
     "ALGORITHMS",
     "DEFAULT_INFO_KEYS",
     "IMITATION_ALGOS",
+    "AgentSlots",
     "AgentVecEnv",
     "SB3Policy",
     "SubprocAgentVecEnv",
@@ -184,7 +185,29 @@ class _LocalPipe:
         return reply
 
 
-class AgentVecEnv(VecEnv):
+class AgentSlots:
+    """What the agent-slot ``VecEnv`` s share (this one's and :mod:`baselines.sb3_vector`'s):
+    slot ``k * N + j`` is robot ``j`` of sub-env ``k``, and the seeds are per sub-env."""
+
+    num_envs: int
+    num_agents: int
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        """Sub-env ``k`` gets ``seed + k`` at its next reset (every slot of it reports that)."""
+        if seed is None:
+            seed = int(np.random.default_rng().integers(0, np.iinfo(np.uint32).max))
+        self._seeds = [seed + i // self.num_agents for i in range(self.num_envs)]
+        return list(self._seeds)
+
+    def _get_indices(self, indices) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        if isinstance(indices, int | np.integer):
+            return [int(indices)]
+        return [int(i) for i in indices]
+
+
+class AgentVecEnv(AgentSlots, VecEnv):
     """``K`` parallel envs as one SB3 ``VecEnv`` with a slot per agent, stepped in-process.
 
     Args:
@@ -249,21 +272,7 @@ class AgentVecEnv(VecEnv):
         owners = [i // self.num_agents for i in slots]
         return sorted(set(owners)), owners
 
-    def _get_indices(self, indices) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        if isinstance(indices, int | np.integer):
-            return [int(indices)]
-        return [int(i) for i in indices]
-
     # -- VecEnv API -------------------------------------------------------------------------
-    def seed(self, seed: int | None = None) -> list[int | None]:
-        """Sub-env ``k`` gets ``seed + k`` at its next reset (every slot of it reports that)."""
-        if seed is None:
-            seed = int(np.random.default_rng().integers(0, np.iinfo(np.uint32).max))
-        self._seeds = [seed + i // self.num_agents for i in range(self.num_envs)]
-        return list(self._seeds)
-
     def reset(self) -> np.ndarray:
         a = self.num_agents
         data = [(self._seeds[k * a], self._options[k * a]) for k in range(self.num_sub_envs)]

@@ -20,13 +20,13 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env import VecEnv
 
-from baselines.sb3 import DEFAULT_INFO_KEYS
+from baselines.sb3 import DEFAULT_INFO_KEYS, AgentSlots
 from vform_env.vector import VectorVFormationEnv
 
 __all__ = ["VectorAgentVecEnv"]
 
 
-class VectorAgentVecEnv(VecEnv):
+class VectorAgentVecEnv(AgentSlots, VecEnv):
     """A :class:`~vform_env.VectorVFormationEnv` (``SAME_STEP`` autoreset) as an SB3
     ``VecEnv`` with a slot per robot.
 
@@ -64,13 +64,6 @@ class VectorAgentVecEnv(VecEnv):
         return [{key: column[j] for key, column in columns} for j in range(self.num_agents)]
 
     # -- VecEnv API -------------------------------------------------------------------------
-    def seed(self, seed: int | None = None) -> list[int | None]:
-        """Env ``k`` gets ``seed + k`` at its next reset (every slot of it reports that)."""
-        if seed is None:
-            seed = int(np.random.default_rng().integers(0, np.iinfo(np.uint32).max))
-        self._seeds = [seed + i // self.num_agents for i in range(self.num_envs)]
-        return list(self._seeds)
-
     def reset(self) -> np.ndarray:
         a = self.num_agents
         seeds = [self._seeds[k * a] for k in range(self.num_sub_envs)]
@@ -117,10 +110,10 @@ class VectorAgentVecEnv(VecEnv):
 
     def get_attr(self, attr_name: str, indices=None) -> list[Any]:
         envs = self.vector.envs
-        return [getattr(envs[i // self.num_agents], attr_name) for i in self._idx(indices)]
+        return [getattr(envs[i // self.num_agents], attr_name) for i in self._get_indices(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-        for k in sorted({i // self.num_agents for i in self._idx(indices)}):
+        for k in sorted({i // self.num_agents for i in self._get_indices(indices)}):
             setattr(self.vector.envs[k], attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs):
@@ -128,18 +121,11 @@ class VectorAgentVecEnv(VecEnv):
             getattr(self.vector.envs[i // self.num_agents], method_name)(
                 *method_args, **method_kwargs
             )
-            for i in self._idx(indices)
+            for i in self._get_indices(indices)
         ]
 
     def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
-        return [False] * len(self._idx(indices))
+        return [False] * len(self._get_indices(indices))
 
     def get_images(self) -> list[np.ndarray | None]:
         return [None] * self.num_sub_envs
-
-    def _idx(self, indices) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        if isinstance(indices, int | np.integer):
-            return [int(indices)]
-        return [int(i) for i in indices]
