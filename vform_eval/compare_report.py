@@ -77,6 +77,7 @@ def comparison_markdown(result: dict) -> str:
         digits = {"compute_time_per_step_s": 2}
         cells = " | ".join(_cell(agg[k], digits.get(k, 3)) for k in keys)
         lines.append(f"| {names[p]} | {cells} |")
+    lines += _extras(result, policies, names)
     main = ("mean_pos_error", "collisions", "goal_reached")
     lines += ["", "## Per entry", ""]
     lines += ["| entry | policy | " + " | ".join(labels[k] for k in main) + " |"]
@@ -94,3 +95,35 @@ def comparison_markdown(result: dict) -> str:
             f"{entry['max_steps'] or 'scenario'} |"
         )
     return "\n".join(lines) + "\n"
+
+
+# Figures only some policies have (vform_eval.stats.episode_row): their means over episodes.
+_EXTRAS = (
+    ("messages_per_step", "messages / step", 1),
+    ("rounds_per_step", "communication rounds / step", 1),
+    ("shield_changed_fraction", "commands the shield changed [fraction]", 3),
+)
+
+
+def _extras(result: dict, policies: list[str], names: dict) -> list[str]:
+    """A table of the architectures' traffic and the shields' interventions, for the
+    policies that have them (none: no table)."""
+    rows = []
+    for p in policies:
+        values = {}
+        for key, _, _ in _EXTRAS:
+            got = [r[key] for r in result["rows"] if r["policy"] == p and r.get(key) is not None]
+            values[key] = sum(got) / len(got) if got else None
+        if any(v is not None for v in values.values()):
+            rows.append((p, values))
+    if not rows:
+        return []
+    lines = ["", "| policy | " + " | ".join(label for _, label, _ in _EXTRAS) + " |"]
+    lines += ["|---" * (len(_EXTRAS) + 1) + "|"]
+    for p, values in rows:
+        cells = " | ".join(
+            "-" if values[key] is None else f"{values[key]:.{digits}f}"
+            for key, _, digits in _EXTRAS
+        )
+        lines.append(f"| {names[p]} | {cells} |")
+    return lines

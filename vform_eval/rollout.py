@@ -19,6 +19,8 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
+from controllers.architectures import traffic_of
+from controllers.shield import shield_of
 from vform_env.config import EnvConfig, parse_failure
 from vform_env.env import VFormationEnv
 from vform_eval.record import EpisodeRecord
@@ -176,6 +178,10 @@ def record_episode(
         "fallbacks": dict(fallbacks) if fallbacks is not None else None,
         "env_options": env_options(env),
     }
+    # What an MPC architecture sent and what a shield changed, for the episode (else none).
+    for key, summary in (("traffic", traffic_of(policy)), ("shield", shield_of(policy))):
+        if summary is not None:
+            meta[key] = summary
     if env.scenario.moving_obstacles:
         meta["moving_obstacles"] = [o.as_dict() for o in env.scenario.moving_obstacles]
     fit = env.scenario.fit_for(env.formation_spec, env.config.obstacle_radius)

@@ -57,7 +57,17 @@ def episode_row(record: EpisodeRecord, policy: str, entry, episode: int) -> dict
         "mean_reward": float(record.rewards[record.flying()[:-1]].mean())
         if record.rewards.size
         else 0.0,
+        # Not compared metrics (None where a policy has none): an MPC architecture's traffic
+        # and the share of a shielded policy's commands its shield changed.
+        "messages_per_step": _meta_value(record, "traffic", "messages_per_step"),
+        "rounds_per_step": _meta_value(record, "traffic", "rounds_per_step"),
+        "shield_changed_fraction": _meta_value(record, "shield", "changed_fraction"),
     }
+
+
+def _meta_value(record: EpisodeRecord, group: str, key: str) -> float | None:
+    value = (record.meta.get(group) or {}).get(key)
+    return None if value is None or not math.isfinite(value) else float(value)
 
 
 def interval(values: list[float], binary: bool = False) -> dict:

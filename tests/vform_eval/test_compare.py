@@ -102,6 +102,21 @@ def test_episodes_use_consecutive_seeds_and_the_cap():
     assert result["per_entry"]["pf"][entry.label]["mean_pos_error"]["n"] == 2
 
 
+def test_rows_carry_traffic_and_shield_interventions_where_a_policy_has_them(tmp_path):
+    entry = suites.suite("smoke")[3]  # paper: obstacles within reach of the random V
+    out = tmp_path / "cmp"
+    policies = ["random", "random+shield", "dmpc-jacobi"]
+    result = compare([entry], policies, max_steps=25, out=out, plots=False)
+    rows = {r["policy"]: r for r in result["rows"]}
+    assert rows["random"]["shield_changed_fraction"] is None
+    assert rows["random"]["messages_per_step"] is None
+    assert 0 < rows["random+shield"]["shield_changed_fraction"] <= 1
+    assert rows["dmpc-jacobi"]["rounds_per_step"] == 1.0  # every robot solves at once
+    assert rows["dmpc-jacobi"]["messages_per_step"] > 0
+    table = (out / "comparison.md").read_text()
+    assert "commands the shield changed" in table
+
+
 def test_aggregate_intervals():
     rows = [
         {key: value for key in ("mean_pos_error", "max_pos_error") for value in [v]}
