@@ -8,7 +8,9 @@ bus; ``batch``, the whole step in one compiled call, over ``packing`` / ``packed
 problem data of every robot in arrays) -> ``local`` (solve one problem) -> ``cost`` (the
 local cost and its gradient) / ``sqp`` and ``boxqp`` (the generic solver) -> ``problem``
 and ``config`` (data). The other architectures (centralised MPC, Jacobi, flat) are in
-``architectures`` and ``central`` (with ``joint_cost`` / ``joint_kernel``).
+``architectures`` and ``central`` (with ``joint_cost`` / ``joint_kernel``); the DMPC as a
+safety shield for any other policy (its commands filtered through each robot's local
+problem, the tracking replaced by a pull toward them) in ``shield`` (with ``shield_cost``).
 """
 
 from controllers.config import DMPCConfig
