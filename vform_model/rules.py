@@ -50,9 +50,17 @@ def formation_at_goal(
         # One step before the reference ends, the env's case at almost every step: nothing
         # else to look at (a NaN time has not "ended" either).
         return np.False_
+    goal = np.asarray(goal, dtype=float)
+    if poses.ndim == 2:
+        # One step after the reference's end: while the leader is still on its way (most
+        # such steps), nothing else to look at either. The same subtraction and np.hypot as
+        # below, on scalars: the same bits.
+        dx, dy = poses[leader, 0] - goal[0], poses[leader, 1] - goal[1]
+        if not np.hypot(dx, dy) <= goal_tolerance:
+            return np.False_
     targets = np.asarray(targets, dtype=float)
     followers = np.arange(poses.shape[-2]) != leader
-    to_goal = poses[..., leader, :2] - np.asarray(goal, dtype=float)
+    to_goal = poses[..., leader, :2] - goal
     leader_at_goal = np.hypot(to_goal[..., 0], to_goal[..., 1]) <= goal_tolerance
     to_slot = poses[..., followers, :2] - targets[..., followers, :2]
     in_slot = np.all(np.hypot(to_slot[..., 0], to_slot[..., 1]) <= slot_tolerance, axis=-1)

@@ -71,3 +71,23 @@ def test_a_history_gives_one_answer_per_step_the_same_as_step_by_step():
     ]
     assert answers.tolist() == [bool(a) for a in one_by_one]
     assert answers[9:].all() and not answers[:8].any()
+
+
+def test_step_by_step_matches_the_history_at_the_tolerance_boundary():
+    """The one-step path exits early on the leader; its answers are the history's, also for
+    distances that land on the tolerance to the last bit."""
+    poses, targets = _in_place()
+    rng = np.random.default_rng(1)
+    steps = 400
+    history = np.repeat(poses[None], steps, axis=0)
+    history[:, :, :2] += rng.choice([-0.2, -0.1, 0.0, 0.1, 0.2], (steps, 3, 2))
+    target_history = np.repeat(targets[None], steps, axis=0)
+    times = np.full(steps, DURATION)
+    kwargs = {"goal_tolerance": 0.2, "slot_tolerance": 0.2}
+    answers = _at_goal(history, target_history, times, **kwargs)
+    one_by_one = [
+        _at_goal(p, q, t, **kwargs) for p, q, t in zip(history, target_history, times, strict=True)
+    ]
+    assert answers.tolist() == [bool(a) for a in one_by_one]
+    assert 0 < answers.sum() < steps  # both answers occur
+    assert all(isinstance(a, np.bool_) for a in one_by_one)
