@@ -109,6 +109,18 @@ class Channel:
             np.zeros(slot_owner.shape, dtype=np.int64),
         )
 
+    def use_storage(
+        self, held_pose: np.ndarray, held_command: np.ndarray, held_step: np.ndarray
+    ) -> None:
+        """Keeps the held messages in the caller's ``(N, M, 3)``, ``(N, M, 3)`` and ``(N, M)``
+        arrays from now on (their current values copied in): the vector env keeps every
+        env's in rows of one batch array (:mod:`vform_env.batched`). Every later update is in
+        place."""
+        held_pose[:] = self._held_pose
+        held_command[:] = self._held_command
+        held_step[:] = self._held_step
+        self._held_pose, self._held_command, self._held_step = held_pose, held_command, held_step
+
     def relink(self, slot_owner: np.ndarray) -> None:
         """The topology changed (a re-formed V): a slot whose sender changed holds nothing."""
         changed = slot_owner != self._owner

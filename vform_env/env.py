@@ -533,28 +533,48 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
     ) -> tuple[np.ndarray, bool, bool, list[str]]:
         """One control step on ``(N, 3)`` checked commands (a failed robot's ignored): the
         observations into ``observations`` ``(N, obs_dim)``, the infos into ``out``
-        (:meth:`InfoBuilder.allocate`'s arrays). The array-native half of :meth:`step`, which
-        the vector env (:mod:`vform_env.vector`) drives directly.
+        (:meth:`InfoBuilder.allocate`'s arrays). The array-native half of :meth:`step`:
+        :meth:`_move`, :meth:`_sense`, :meth:`_conclude`, which the vector env
+        (:mod:`vform_env.vector`) drives directly (sensing its common case in one batch).
 
         Returns:
             ``(reward (N,), terminated, truncated, failed)``: ``failed`` names the robots that
             failed on this step; the episode's ``agents`` are updated.
         """
-        clipped = np.minimum(
-            np.maximum(commands, self._spaces.action_low), self._spaces.action_high
-        )
-        was_clipped = (clipped != commands).any(axis=1)
+        new, was_clipped, failed_now = self._move(commands)
+        terms = self._sense(new, was_clipped, out, observations)
+        return self._conclude(terms, failed_now)
+
+    def _move(
+        self,
+        commands: np.ndarray,
+        clipped: np.ndarray | None = None,
+        was_clipped: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """The physics half of :meth:`_advance`: clips and applies ``(N, 3)`` commands for one
+        control step and fails the robots due. Returns ``(new contacts (N,), was_clipped (N,),
+        robots failed now)``; sensing (:meth:`_sense`, or the vector env's batched
+        :mod:`vform_env.batched`) and :meth:`_conclude` follow. The vector env may pass the
+        clipped commands and ``was_clipped``, computed for all its envs at once."""
+        if clipped is None:
+            clipped = np.minimum(
+                np.maximum(commands, self._spaces.action_low), self._spaces.action_high
+            )
+            was_clipped = (clipped != commands).any(axis=1)
         self.clipped_total += was_clipped
-        contacts = self.world.step(clipped, self._true_poses[:, 2])
+        new = self.world.advance(clipped, self._true_poses[:, 2])
         self._true_poses = self.world.poses
         self._commands = clipped
         self.steps += 1
         self.time = self.steps * self.config.dt
-        new = contacts.obstacle + contacts.robot + contacts.moving
         self.collisions_total += new
         # A robot failing now moved under this step's command; from the next on it is sent 0.
-        failed_now = self._fail_due()
-        terms = self._sense(new, was_clipped, out, observations)
+        return new, was_clipped, self._fail_due()
+
+    def _conclude(
+        self, terms: np.ndarray, failed_now: list[int]
+    ) -> tuple[np.ndarray, bool, bool, list[str]]:
+        """The end of :meth:`_advance` from the sensed reward terms: its return value."""
         reward = -(terms @ self._weights)
         done = self._at_goal()
         truncated = self.steps >= self.max_steps

@@ -18,9 +18,12 @@ Env ``b`` is exactly a parallel env of the same scenario and options: with
 leaves each generator's stream running), and every later step's observations, rewards,
 terminations, truncations and infos are bit-identical to those of that parallel env driven
 with the same actions (``tests/vform_env/test_vector_env.py`` checks it, failures and a
-lossy channel included). It is one code path: each env's
-:meth:`vform_env.env.VFormationEnv._advance` writes straight into this env's batch arrays,
-which are allocated once.
+lossy channel included). Each env moves by its own
+:meth:`vform_env.env.VFormationEnv._move` (its pymunk world); the common case (ideal
+channel, no sensor dropout, no moving obstacles sensed, no robot failed) is then sensed for
+all envs at once by :mod:`vform_env.batched`, one compiled pass over the batch, and every
+other env by its own :meth:`~vform_env.perception.Perception._sense`; both write straight
+into this env's batch arrays, which are allocated once, and give the same bits.
 
 **Autoreset** (``autoreset_mode``, gymnasium's :class:`gymnasium.vector.AutoresetMode`):
 
@@ -58,6 +61,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from vform_env.batched import BatchSensing
 from vform_env.env import VFormationEnv
 from vform_env.scenario import Scenario
 
@@ -170,6 +174,13 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         self._infos = first._info_builder.allocate((b,))
         self._views = [{key: array[k] for key, array in self._infos.items()} for k in range(b)]
         self._ended = np.zeros(b, dtype=bool)  # NEXT_STEP: reset on the next step
+        # The common case is sensed for all envs at once (vform_env.batched); a cycling
+        # vector env's slots hold several envs, which would share a row: sensed one by one.
+        self._batch = None
+        self._batchable = [False] * b
+        if all(len(slot) == 1 for slot in slots):
+            self._batch = BatchSensing(first, b)
+            self._batchable = [self._batch.adopt(env, k) for k, env in enumerate(self.envs)]
         self._started = False
         if self.autoreset_mode is AutoresetMode.SAME_STEP:
             self._final_obs = np.zeros_like(self._obs)
@@ -204,6 +215,12 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         same_step = self.autoreset_mode is AutoresetMode.SAME_STEP
         if same_step:
             self._final_mask[:] = False
+        batched: list[tuple[int, VFormationEnv, np.ndarray, np.ndarray]] = []
+        if self._batch is not None:  # every env's clipping at once (same action bounds)
+            clipped = np.minimum(
+                np.maximum(commands, self._batch.action_low), self._batch.action_high
+            )
+            was_clipped = (clipped != commands).any(axis=2)
         for k, env in enumerate(self.envs):
             if self._ended[k]:
                 if self.autoreset_mode is AutoresetMode.DISABLED:
@@ -215,27 +232,34 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
                 self._ended[k] = False
                 continue
             row = commands[k]
-            failed = env.world.failed
-            if failed.any():  # the parallel env sends a failed robot 0, whatever it got
-                row = np.where(failed[:, None], 0.0, row)
-            reward, done, truncated, _ = env._advance(row, self._views[k], self._obs[k])
-            # A robot failed before this step gets nothing; one failing on it, its reward.
-            self._rewards[k] = np.where(env.failed_at >= 0, 0.0, reward)
-            fresh = env.failed_at == env.steps
-            self._rewards[k, fresh] = reward[fresh]
-            gone = env.failed_at >= 0
-            self._terminations[k] = done | gone
-            self._truncations[k] = truncated and not done
-            self._truncations[k, gone] = False
-            if done or truncated:
-                if same_step:
-                    self._final_obs[k] = self._obs[k]
-                    for key, array in self._final_info.items():
-                        array[k] = self._infos[key][k]
-                    self._final_mask[k] = True
-                    self._reset_one(k, None)
-                else:
-                    self._ended[k] = True
+            if env._failed_names:  # the parallel env sends a failed robot 0, whatever it got
+                row = np.where(env.world.failed[:, None], 0.0, row)
+                result = env._advance(row, self._views[k], self._obs[k])
+            elif self._batchable[k]:
+                new, clipped_k, failed_now = env._move(row, clipped[k], was_clipped[k])
+                if not failed_now:  # sensed below, with the others
+                    batched.append((k, env, new, clipped_k))
+                    continue
+                terms = env._sense(new, clipped_k, self._views[k], self._obs[k])
+                result = env._conclude(terms, failed_now)
+            else:
+                result = env._advance(row, self._views[k], self._obs[k])
+            self._finish(k, env, *result[:3], same_step)
+        if batched:
+            ks = [k for k, _, _, _ in batched]
+            envs = [env for _, env, _, _ in batched]
+            terms = self._batch.sense(
+                envs,
+                slice(None) if len(ks) == self.num_envs else np.array(ks),
+                np.stack([env._true_poses for env in envs]),
+                np.stack([env._commands for env in envs]),
+                np.stack([new for _, _, new, _ in batched]),
+                np.stack([clipped for _, _, _, clipped in batched]),
+                self._obs,
+                self._infos,
+            )
+            for j, (k, env, _, _) in enumerate(batched):
+                self._finish(k, env, *env._conclude(terms[j], [])[:3], same_step)
         infos = self._info_out()
         if same_step:
             infos["final_obs"] = self._out(self._final_obs)
@@ -252,6 +276,40 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
             self._truncations.copy(),
             infos,
         )
+
+    def _finish(
+        self,
+        k: int,
+        env: VFormationEnv,
+        reward: np.ndarray,
+        done: bool,
+        truncated: bool,
+        same_step: bool,
+    ) -> None:
+        """Env ``k``'s rewards and flags for the step it just took; an ended episode is reset
+        now (``SAME_STEP``) or marked for the next step."""
+        if not env._failed_names:  # no robot has failed: the common case
+            self._rewards[k] = reward
+            self._terminations[k] = done
+            self._truncations[k] = truncated and not done
+        else:
+            # A robot failed before this step gets nothing; one failing on it, its reward.
+            self._rewards[k] = np.where(env.failed_at >= 0, 0.0, reward)
+            fresh = env.failed_at == env.steps
+            self._rewards[k, fresh] = reward[fresh]
+            gone = env.failed_at >= 0
+            self._terminations[k] = done | gone
+            self._truncations[k] = truncated and not done
+            self._truncations[k, gone] = False
+        if done or truncated:
+            if same_step:
+                self._final_obs[k] = self._obs[k]
+                for key, array in self._final_info.items():
+                    array[k] = self._infos[key][k]
+                self._final_mask[k] = True
+                self._reset_one(k, None)
+            else:
+                self._ended[k] = True
 
     def close_extras(self, **kwargs: Any) -> None:
         for slot in getattr(self, "_slots", ()):  # () when __init__ refused its arguments

@@ -59,6 +59,8 @@ import numba
 import numpy as np
 import pymunk
 import pymunk.batch
+from pymunk._chipmunk import ffi as _ffi
+from pymunk._chipmunk import lib as _lib
 
 from vform_env.config import FAILURE_MODES
 from vform_env.gridmap import GridMap
@@ -74,6 +76,25 @@ _MOVING_COLLISION_TYPE = 3
 _ALIVE, _STOPPED, _REMOVED = 0, 1, 2
 _VELOCITY_FIELDS = pymunk.batch.BodyFields.VELOCITY | pymunk.batch.BodyFields.ANGULAR_VELOCITY
 _POSE_FIELDS = pymunk.batch.BodyFields.POSITION | pymunk.batch.BodyFields.ANGLE
+# pymunk's batch iterators, called straight through its cffi library (what
+# pymunk.batch.get_space_bodies / set_space_bodies call, without their per-call set-up).
+_GET_BODIES = _ffi.addressof(_lib, "pmSpaceBodyGetIteratorFuncBatched")
+_SET_BODIES = _ffi.addressof(_lib, "pmSpaceBodySetIteratorFuncBatched")
+# That path reads pymunk's private state (tested with pymunk 7.4): where a release lacks any
+# of it, the World steps through the public API instead (the same physics, slower).
+_SPACE_STATE = ("_space", "_bodies_to_check", "_removed_shapes", "_add_later", "_remove_later")
+DIRECT = all(hasattr(pymunk.Space(), a) for a in (*_SPACE_STATE, "_post_step_callbacks")) and all(
+    hasattr(pymunk.batch.Buffer(), a) for a in ("_float_arr", "_int_arr")
+)
+
+
+def _batch_data(fields: pymunk.batch.BodyFields, buffer: pymunk.batch.Buffer):
+    """The ``pmBatchedData`` record pymunk.batch builds on every call, built once."""
+    data = _ffi.new("pmBatchedData *")
+    data.fields = fields.value
+    data.floatArray = buffer._float_arr
+    data.intArray = buffer._int_arr
+    return data
 
 
 @numba.njit(cache=True)
@@ -221,9 +242,9 @@ class World:
             shape.moving_index = index
             self.space.add(body, shape)
             self.moving_bodies.append(body)
-        self._obstacle_hits = np.zeros(self.num_robots, dtype=np.int64)
-        self._robot_hits = np.zeros(self.num_robots, dtype=np.int64)
-        self._moving_hits = np.zeros(self.num_robots, dtype=np.int64)
+        # Rows of one array, zeroed with one assignment per step.
+        self._hits = np.zeros((3, self.num_robots), dtype=np.int64)
+        self._obstacle_hits, self._robot_hits, self._moving_hits = self._hits
         self._open_contacts = np.zeros(self.num_robots, dtype=np.int64)
         # Substeps run since the checkpoint (counted at the end of each step), and that count
         # at the end of the step in which a contact last ended: pymunk keeps an ended contact
@@ -251,14 +272,22 @@ class World:
                 separate=separate,
             )
         self._buffer = pymunk.batch.Buffer()
+        self._direct = DIRECT  # read once: a World keeps the path it was built for
+        self._pose_data = _batch_data(_POSE_FIELDS, self._buffer) if DIRECT else None
         self._rows = self._batch_rows()
-        # One record per body the batch API iterates (the static body included). The write
-        # buffer wraps this array for the space's lifetime; it is updated in place and must
-        # never share a pymunk Buffer with reads, which would reallocate foreign memory.
-        self._velocity = np.zeros((self._num_records, 3))
-        self._write_buffer = pymunk.batch.Buffer()
-        self._write_buffer.set_float_buf(self._velocity)
+        # One record per body the batch API iterates (the static body included), per
+        # substep. Each substep's write buffer wraps its row of the plan for the space's
+        # lifetime; the plan is updated in place, and a write buffer must never share a
+        # pymunk Buffer with reads, which would reallocate foreign memory.
         self._plan = np.zeros((self.substeps, self._num_records, 3))
+        self._write_buffers = []
+        self._writes = []  # per substep: (its float array's record, its pmBatchedData)
+        for k in range(self.substeps):
+            buffer = pymunk.batch.Buffer()
+            buffer.set_float_buf(self._plan[k])
+            self._write_buffers.append(buffer)
+            if self._direct:
+                self._writes.append((buffer._float_arr, _batch_data(_VELOCITY_FIELDS, buffer)))
         self._pose_index = (self._rows[:, None] * 3 + np.array([1, 2, 0])).ravel()
         self._moving_rows = self._record_rows(self.moving_bodies)
         self._checkpoint = (poses.copy(), velocities.copy(), self.steps, self._state.copy())
@@ -310,7 +339,10 @@ class World:
     def poses(self) -> np.ndarray:
         """``(N, 3)`` true poses ``[x, y, theta]`` (theta unwrapped)."""
         self._buffer.clear()
-        pymunk.batch.get_space_bodies(self.space, _POSE_FIELDS, self._buffer)
+        if self._direct:
+            _lib.cpSpaceEachBody(self.space._space, _GET_BODIES, self._pose_data)
+        else:
+            pymunk.batch.get_space_bodies(self.space, _POSE_FIELDS, self._buffer)
         raw = np.frombuffer(self._buffer.float_buf(), dtype=np.float64)
         # Records are (angle, x, y); one gather reorders them to (x, y, angle) per robot.
         return raw.take(self._pose_index).reshape(self.num_robots, 3)
@@ -390,6 +422,18 @@ class World:
         Returns:
             The contacts that began during the period.
         """
+        self.advance(commands, headings)
+        return StepContacts(
+            self._obstacle_hits.copy(),
+            self._robot_hits.copy(),
+            self._open_contacts > 0,
+            self._moving_hits.copy(),
+        )
+
+    def advance(self, commands: np.ndarray, headings: np.ndarray) -> np.ndarray:
+        """:meth:`step` without building its result: returns ``(N,)`` the new contacts of
+        every kind per robot (``obstacle + robot + moving`` of :class:`StepContacts`), a
+        fresh array. The env's hot path."""
         commands = np.asarray(commands, dtype=float)
         if self._state.any():  # a failed robot moves no more, whatever it is sent
             commands = np.where((self._state != _ALIVE)[:, None], 0.0, commands)
@@ -402,9 +446,7 @@ class World:
         self._log_commands[logged] = commands
         self._log_headings[logged] = headings
         self._logged = logged + 1
-        self._obstacle_hits[:] = 0
-        self._robot_hits[:] = 0
-        self._moving_hits[:] = 0
+        self._hits[:] = 0
         h = self.dt / self.substeps
         plan = self._plan
         _velocity_plan(headings, commands, h, self._rows, plan)
@@ -417,16 +459,34 @@ class World:
             plan[:, self._moving_rows, :2] = chord
         self.steps += 1
         self._substep += self.substeps
-        for k in range(self.substeps):
-            self._velocity[...] = plan[k]
-            pymunk.batch.set_space_bodies(self.space, _VELOCITY_FIELDS, self._write_buffer)
-            self.space.step(h)
-        return StepContacts(
-            self._obstacle_hits.copy(),
-            self._robot_hits.copy(),
-            self._open_contacts > 0,
-            self._moving_hits.copy(),
-        )
+        space = self.space
+        if not self._direct:
+            for buffer in self._write_buffers:
+                pymunk.batch.set_space_bodies(space, _VELOCITY_FIELDS, buffer)
+                space.step(h)
+            hits = self._hits
+            return hits[0] + hits[1] + hits[2]
+        cspace = space._space
+        each_body, space_step = _lib.cpSpaceEachBody, _lib.cpSpaceStep
+        for array, data in self._writes:
+            # pymunk.batch.set_space_bodies, then Space.step: straight to Chipmunk while the
+            # space has nothing queued that Space.step handles around cpSpaceStep (bodies to
+            # check, shapes removed since the last step, deferred additions / removals,
+            # post-step callbacks); the collision handlers run inside cpSpaceStep either way.
+            array.num = 0
+            each_body(cspace, _SET_BODIES, data)
+            if (
+                space._bodies_to_check
+                or space._removed_shapes
+                or space._add_later
+                or space._remove_later
+                or space._post_step_callbacks
+            ):
+                space.step(h)
+            else:
+                space_step(cspace, h)
+        hits = self._hits
+        return hits[0] + hits[1] + hits[2]
 
     def __deepcopy__(self, memo: dict) -> World:
         """An independent World in the same state, stepping bit-identically to this one.

@@ -37,8 +37,31 @@ def _check_row(vector, k, obs, rewards, terminations, truncations, infos, step):
 
 @pytest.mark.parametrize("options", [{"max_steps": 17}, HARD], ids=["plain", "conditions"])
 def test_equals_independent_parallel_envs_step_for_step(options):
+    vector = _compare(options)
+    # An ideal channel is sensed in one batch for every env (vform_env.batched), a lossy
+    # one env by env.
+    assert all(vector._batchable) == (options is not HARD)
+
+
+# Batched sensing (vform_env.batched) with a sensor bias, and a failure, after which an env
+# is sensed on its own; `mixed` senses env 1 on its own throughout, so that every step mixes
+# both paths (the batch then covers a subset of the rows).
+BATCHED = {"max_steps": 17, "sensor_bias_pos": 0.05, "failures": ["robot_1@0.6:stop"]}
+
+
+@pytest.mark.parametrize("mixed", [False, True], ids=["batched", "mixed"])
+def test_batched_sensing_equals_parallel_envs(mixed):
+    vector = _compare(BATCHED, unbatched=(1,) if mixed else ())
+    assert sum(vector._batchable) == 3 - mixed
+
+
+def _compare(options, unbatched=()):
+    """Steps a vector env of 3 envs beside 3 parallel envs and checks every row, every step
+    (envs ``unbatched`` are sensed one by one); returns the vector env."""
     b, seed = 3, 40
     vector = VectorVFormationEnv("paper", num_envs=b, **options)
+    for k in unbatched:
+        vector._batchable[k] = False
     envs = [vform_env.parallel_env("paper", **options) for _ in range(b)]
     n = vector.num_robots
     high = envs[0].action_space("robot_0").high
@@ -87,6 +110,7 @@ def test_equals_independent_parallel_envs_step_for_step(options):
             episodes += ended[k]
     assert episodes >= b  # every env ended and was reset at least once
     assert (failed_rows > 0) == ("failures" in options)
+    return vector
 
 
 def test_same_step_autoreset_keeps_the_final_observation():

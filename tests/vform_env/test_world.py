@@ -5,6 +5,7 @@ import weakref
 import numpy as np
 import pytest
 
+from vform_env import world as world_module
 from vform_env.gridmap import GridMap
 from vform_env.world import World, merge_cells
 
@@ -231,3 +232,24 @@ def test_a_world_on_reused_shapes_steps_bit_identically_to_one_on_fresh_shapes()
     fresh = _world_on(GridMap(grid.occupancy, grid.resolution, grid.origin))
     assert _box_ids(reused) == boxes and not _box_ids(fresh) & boxes
     assert _assert_same_steps(reused, fresh, _commands(240, seed=5)) > 0
+
+
+def test_the_direct_chipmunk_path_steps_bit_identically_to_pymunks_public_api(monkeypatch):
+    """World.step calls Chipmunk through pymunk's cffi library where pymunk has the private
+    state it reads (world.DIRECT); the public API is the fallback. Same physics, bit for bit,
+    with contacts (the callbacks fire inside cpSpaceStep either way)."""
+    assert world_module.DIRECT  # the pinned pymunk has it: the fast path is the one tested
+    grid = _busy_world().grid
+    direct = _world_on(grid)
+    monkeypatch.setattr(world_module, "DIRECT", False)
+    public = _world_on(GridMap(grid.occupancy, grid.resolution, grid.origin))
+    assert direct._direct and not public._direct
+    hits = 0
+    for command in _commands(240, seed=6):
+        a = direct.step(command, direct.poses[:, 2])
+        b = public.step(command, public.poses[:, 2])
+        assert np.array_equal(a.obstacle, b.obstacle) and np.array_equal(a.robot, b.robot)
+        assert np.array_equal(direct.poses, public.poses)
+        assert np.array_equal(direct.velocities, public.velocities)
+        hits += int(a.obstacle.sum() + a.robot.sum())
+    assert hits > 0
