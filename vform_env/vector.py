@@ -119,7 +119,9 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         (several scenarios of a suite, say), like ``baselines.training_envs.TaskCycle``:
         ``reset(seed=s)`` starts the first with seed s and seeds a stream from which each
         later reset of that slot draws its env's seed. A slot of one env is a plain env.
-        Every env must have the same robots, spaces and info layout.
+        Every env must have the same robots, observation size and info layout; each clips
+        actions to its own bounds, and ``single_action_space`` is the smallest box holding
+        every env's.
 
         Raises:
             ValueError: No slots, an empty slot, or envs that differ in shape.
@@ -139,11 +141,10 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
                     env.possible_agents != first.possible_agents
                     or env.obs_size != first.obs_size
                     or env.info_layout != first.info_layout
-                    or not np.array_equal(env._spaces.action_high, first._spaces.action_high)
                 ):
                     raise ValueError(
                         "every env of a vector env must have the same robots, observation "
-                        "size, action bounds and info layout"
+                        "size and info layout"
                     )
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
         self._slots = slots
@@ -155,7 +156,11 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         self.render_mode = None
         self.possible_agents = list(first.possible_agents)
         n = self.num_robots = len(self.possible_agents)
-        low, high = first._spaces.action_low, first._spaces.action_high
+        # Each env clips to its own bounds (a cycling slot's scenarios may differ: a map at
+        # another length scale); the space is the smallest box holding every env's.
+        every = [env for slot in slots for env in slot]
+        low = np.min([env._spaces.action_low for env in every], axis=0)
+        high = np.max([env._spaces.action_high for env in every], axis=0)
         self.single_action_space = spaces.Box(
             np.tile(low, (n, 1)).astype(np.float32), np.tile(high, (n, 1)).astype(np.float32)
         )

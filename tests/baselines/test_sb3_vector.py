@@ -59,3 +59,27 @@ def test_make_training_env_in_process_runs_on_the_vector_env():
 def test_vector_adapter_needs_same_step_autoreset():
     with pytest.raises(ValueError, match="SAME_STEP"):
         VectorAgentVecEnv(VectorVFormationEnv("open", num_envs=1))
+
+
+def test_tasks_with_other_action_bounds_cycle_in_one_vector_env():
+    """`warehouse` flies at length scale 0.25 (speeds x 0.25): each env clips to its own
+    bounds, the vector env's space holds them all, and SB3 sees what the per-env adapter
+    gives one sub-env cycling over both (it refuses two that start on different tasks)."""
+    standard = {entry.scenario: entry for entry in suites.suite("standard")}
+    tasks = (standard["open"], standard["warehouse"])
+    two = training_vector_env(tasks, 2, {}, 8)  # slots starting on either task
+    assert two.single_action_space.high.max() > two.envs[1]._spaces.action_high.max()
+    vector = training_vector_env(tasks, 1, {}, 8)
+    highs = [env._spaces.action_high for slot in vector._slots for env in slot]
+    assert min(h[0] for h in highs) < max(h[0] for h in highs)
+    assert np.array_equal(vector.single_action_space.high[0], np.max(highs, axis=0))
+    old = AgentVecEnv([EnvFactory(tasks, {}, 8)])
+    new = VectorAgentVecEnv(vector)
+    for env in (old, new):
+        env.seed(1)
+    assert np.array_equal(old.reset(), new.reset())
+    actions = np.full((old.num_envs, 3), 0.9, dtype=np.float32)  # clipped in the warehouse
+    for _ in range(20):  # open, then warehouse after 8 steps, then open again
+        o1, r1, d1, _ = old.step(actions)
+        o2, r2, d2, _ = new.step(actions)
+        assert np.array_equal(o1, o2) and np.array_equal(r1, r2) and np.array_equal(d1, d2)
