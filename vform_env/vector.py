@@ -179,13 +179,16 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         self._infos = first._info_builder.allocate((b,))
         self._views = [{key: array[k] for key, array in self._infos.items()} for k in range(b)]
         self._ended = np.zeros(b, dtype=bool)  # NEXT_STEP: reset on the next step
-        # The common case is sensed for all envs at once (vform_env.batched); a cycling
-        # vector env's slots hold several envs, which would share a row: sensed one by one.
-        self._batch = None
-        self._batchable = [False] * b
-        if all(len(slot) == 1 for slot in slots):
-            self._batch = BatchSensing(first, b)
-            self._batchable = [self._batch.adopt(env, k) for k, env in enumerate(self.envs)]
+        # The common case is sensed at once for all envs on one task (vform_env.batched): one
+        # BatchSensing per task, row k of it for slot k's env of that task (a slot cycles
+        # over distinct tasks, so no two envs share a row); None: sensed one by one.
+        self._batches: list[BatchSensing] = []
+        self._batch_of: dict[int, BatchSensing | None] = {}
+        for k, slot in enumerate(slots):
+            for env in slot:
+                self._batch_of[id(env)] = self._adopt(env, k)
+        # Copies of one env (no cycling): every env's actions clipped at once.
+        self._batch = self._batches[0] if len(self._batches) == 1 and len(slots[0]) == 1 else None
         self._started = False
         if self.autoreset_mode is AutoresetMode.SAME_STEP:
             self._final_obs = np.zeros_like(self._obs)
@@ -220,7 +223,7 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         same_step = self.autoreset_mode is AutoresetMode.SAME_STEP
         if same_step:
             self._final_mask[:] = False
-        batched: list[tuple[int, VFormationEnv, np.ndarray, np.ndarray]] = []
+        batched: dict[int, list[tuple[int, VFormationEnv, np.ndarray, np.ndarray]]] = {}
         if self._batch is not None:  # every env's clipping at once (same action bounds)
             clipped = np.minimum(
                 np.maximum(commands, self._batch.action_low), self._batch.action_high
@@ -237,33 +240,39 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
                 self._ended[k] = False
                 continue
             row = commands[k]
+            batch = self._batch_of[id(env)]
             if env._failed_names:  # the parallel env sends a failed robot 0, whatever it got
                 row = np.where(env.world.failed[:, None], 0.0, row)
                 result = env._advance(row, self._views[k], self._obs[k])
-            elif self._batchable[k]:
-                new, clipped_k, failed_now = env._move(row, clipped[k], was_clipped[k])
-                if not failed_now:  # sensed below, with the others
-                    batched.append((k, env, new, clipped_k))
+            elif batch is not None:
+                if self._batch is not None:
+                    clipped_row, clipped_any = clipped[k], was_clipped[k]
+                else:  # each task its own bounds
+                    clipped_row = np.minimum(np.maximum(row, batch.action_low), batch.action_high)
+                    clipped_any = (clipped_row != row).any(axis=1)
+                new, clipped_k, failed_now = env._move(row, clipped_row, clipped_any)
+                if not failed_now:  # sensed below, with the others on its task
+                    batched.setdefault(id(batch), []).append((k, env, new, clipped_k))
                     continue
                 terms = env._sense(new, clipped_k, self._views[k], self._obs[k])
                 result = env._conclude(terms, failed_now)
             else:
                 result = env._advance(row, self._views[k], self._obs[k])
             self._finish(k, env, *result[:3], same_step)
-        if batched:
-            ks = [k for k, _, _, _ in batched]
-            envs = [env for _, env, _, _ in batched]
-            terms = self._batch.sense(
+        for group in batched.values():
+            ks = [k for k, _, _, _ in group]
+            envs = [env for _, env, _, _ in group]
+            terms = self._batch_of[id(envs[0])].sense(
                 envs,
                 slice(None) if len(ks) == self.num_envs else np.array(ks),
                 np.stack([env._true_poses for env in envs]),
                 np.stack([env._commands for env in envs]),
-                np.stack([new for _, _, new, _ in batched]),
-                np.stack([clipped for _, _, _, clipped in batched]),
+                np.stack([new for _, _, new, _ in group]),
+                np.stack([clipped for _, _, _, clipped in group]),
                 self._obs,
                 self._infos,
             )
-            for j, (k, env, _, _) in enumerate(batched):
+            for j, (k, env, _, _) in enumerate(group):
                 self._finish(k, env, *env._conclude(terms[j], [])[:3], same_step)
         infos = self._info_out()
         if same_step:
@@ -322,6 +331,18 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
                 env.close()
 
     # -- internals ------------------------------------------------------------------------
+    def _adopt(self, env: VFormationEnv, k: int) -> BatchSensing | None:
+        """The batch that senses ``env`` (slot ``k``'s) with the others on its task, a new
+        one if none shares its task; ``None`` if it is never in the common case."""
+        for batch in self._batches:
+            if batch.adopt(env, k):
+                return batch
+        batch = BatchSensing(env, self.num_envs)
+        if not batch.adopt(env, k):
+            return None
+        self._batches.append(batch)
+        return batch
+
     def _seeds(self, seed: int | Sequence[int | None] | None) -> list[int | None]:
         b = self.num_envs
         if seed is None:

@@ -25,6 +25,8 @@ def test_vector_adapter_equals_the_per_env_adapter_across_task_cycles_and_resets
     old = AgentVecEnv([EnvFactory(tasks, {}, max_steps, start=k) for k in range(n_envs)])
     new = VectorAgentVecEnv(training_vector_env(tasks, n_envs, {}, max_steps))
     assert new.num_envs == old.num_envs and new.observation_space == old.observation_space
+    # Each task's envs are sensed in one batch (vform_env.batched), the old adapter's one by one.
+    assert len(new.vector._batches) == len(tasks)
     for env in (old, new):
         env.seed(5)
     obs_old, obs_new = old.reset(), new.reset()

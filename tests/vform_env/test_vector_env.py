@@ -40,7 +40,7 @@ def test_equals_independent_parallel_envs_step_for_step(options):
     vector = _compare(options)
     # An ideal channel is sensed in one batch for every env (vform_env.batched), a lossy
     # one env by env.
-    assert all(vector._batchable) == (options is not HARD)
+    assert all(_batched(vector)) == (options is not HARD)
 
 
 # Batched sensing (vform_env.batched) with a sensor bias, and a failure, after which an env
@@ -52,7 +52,12 @@ BATCHED = {"max_steps": 17, "sensor_bias_pos": 0.05, "failures": ["robot_1@0.6:s
 @pytest.mark.parametrize("mixed", [False, True], ids=["batched", "mixed"])
 def test_batched_sensing_equals_parallel_envs(mixed):
     vector = _compare(BATCHED, unbatched=(1,) if mixed else ())
-    assert sum(vector._batchable) == 3 - mixed
+    assert sum(_batched(vector)) == 3 - mixed
+
+
+def _batched(vector) -> list[bool]:
+    """Whether each env is sensed with a batch (vform_env.batched)."""
+    return [vector._batch_of[id(env)] is not None for env in vector.envs]
 
 
 def _compare(options, unbatched=()):
@@ -61,7 +66,7 @@ def _compare(options, unbatched=()):
     b, seed = 3, 40
     vector = VectorVFormationEnv("paper", num_envs=b, **options)
     for k in unbatched:
-        vector._batchable[k] = False
+        vector._batch_of[id(vector.envs[k])] = None
     envs = [vform_env.parallel_env("paper", **options) for _ in range(b)]
     n = vector.num_robots
     high = envs[0].action_space("robot_0").high
