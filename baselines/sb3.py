@@ -224,15 +224,18 @@ class AgentVecEnv(AgentSlots, VecEnv):
         if not specs:
             raise ValueError("need at least one env")
         agents, observation_space, action_space, _ = specs[0]
+        # Shapes, not bounds: a task cycle's scenarios may bound actions differently (a map at
+        # another length scale), each env clips to its own, and SB3 gets sub-env 0's spaces
+        # (as VectorAgentVecEnv does).
         for k, spec in enumerate(specs[1:], start=1):
             if (
                 len(spec[0]) != len(agents)
-                or spec[1] != observation_space
-                or spec[2] != action_space
+                or spec[1].shape != observation_space.shape
+                or spec[2].shape != action_space.shape
             ):
                 raise ValueError(
                     f"sub-env {k} differs from sub-env 0 (agents {spec[0]} vs {agents}, or "
-                    "its spaces): all sub-envs must share agents count and spaces"
+                    "its space shapes): all sub-envs must share agents count and shapes"
                 )
         self.agents = list(agents)
         self.num_agents = len(agents)

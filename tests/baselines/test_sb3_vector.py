@@ -66,16 +66,15 @@ def test_vector_adapter_needs_same_step_autoreset():
 def test_tasks_with_other_action_bounds_cycle_in_one_vector_env():
     """`warehouse` flies at length scale 0.25 (speeds x 0.25): each env clips to its own
     bounds, the vector env's space holds them all, and SB3 sees what the per-env adapter
-    gives one sub-env cycling over both (it refuses two that start on different tasks)."""
+    gives (sub-envs starting on either task)."""
     standard = {entry.scenario: entry for entry in suites.suite("standard")}
     tasks = (standard["open"], standard["warehouse"])
-    two = training_vector_env(tasks, 2, {}, 8)  # slots starting on either task
-    assert two.single_action_space.high.max() > two.envs[1]._spaces.action_high.max()
-    vector = training_vector_env(tasks, 1, {}, 8)
+    vector = training_vector_env(tasks, 2, {}, 8)  # slots starting on either task
+    assert vector.single_action_space.high.max() > vector.envs[1]._spaces.action_high.max()
     highs = [env._spaces.action_high for slot in vector._slots for env in slot]
     assert min(h[0] for h in highs) < max(h[0] for h in highs)
     assert np.array_equal(vector.single_action_space.high[0], np.max(highs, axis=0))
-    old = AgentVecEnv([EnvFactory(tasks, {}, 8)])
+    old = AgentVecEnv([EnvFactory(tasks, {}, 8, start=k) for k in range(2)])
     new = VectorAgentVecEnv(vector)
     for env in (old, new):
         env.seed(1)
