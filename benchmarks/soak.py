@@ -8,7 +8,8 @@ and every prediction it reads from the bus is at most one step old (the leader's
 published first in each step), so only the first step of an episode starts from a stale
 guess. Whatever the policy or env keeps per step shows up as memory growth.
 
-After ``--warmup`` untimed steps (kernels loaded, caches and allocator pools filled) the
+After ``--warmup`` untimed steps (kernels loaded, caches and allocator pools filled; the env
+is reset twice at the start, which fills the map's box-shape pool) the
 resident set size is read from ``/proc/self/statm`` (``resource`` where there is no /proc)
 every ``--sample-every`` steps. Reported as the last line, one JSON object:
 
@@ -77,6 +78,10 @@ class Soak:
     def __init__(self, scenario: str, seed: int) -> None:
         self.env = vform_env.parallel_env(scenario)
         self.policy = DMPCPolicy.from_env(self.env)
+        # Reset twice: replacing the first World fills the map's pool of box shapes
+        # (vform_env.obstacle_shapes), a cache of one set kept for the run (like the kernels),
+        # which the measured steps would otherwise count at their first episode boundary.
+        self.env.reset(seed=seed)
         self.observations, self.infos = self.env.reset(seed=seed)
         self.policy.reset()  # once, before the first step: from then on it never resets
         self.episodes = 0
