@@ -73,10 +73,16 @@ def test_compare_on_the_smoke_suite_writes_every_row_and_plot(tmp_path, untraine
     assert list(saved) == COMPARISON_KEYS  # the content of comparison.json, as before
     markdown = (out / "comparison.md").read_text()
     assert all(f"| {p} |" in markdown for p in ("dmpc", "pf", "random"))
-    header = next(line for line in markdown.splitlines() if line.startswith("| policy |"))
-    for line in markdown.splitlines():
-        if line.startswith(("| policy |", "| dmpc |")):
-            assert line.count("|") == len(result["metrics"]) + 2, header
+    lines = markdown.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("| policy |"))
+    table = lines[start : lines.index("", start)]  # the metrics table, up to its blank line
+    for line in table:
+        assert line.count("|") == len(result["metrics"]) + 2, table[0]
+    assert len(table) == 2 + len(policies)
+    # Then the DMPC's traffic (the only policy here that has any) in a table of its own.
+    extras = lines[lines.index("", start) + 1 :]
+    assert extras[0].startswith("| policy | messages / step")
+    assert [line.split(" | ")[0] for line in extras[2:3]] == ["| dmpc"]
     assert len(list(out.glob("bars_*.png"))) == len(result["metrics"])
     assert {p.name for p in out.glob("trajectories_*.png")} == {
         f"trajectories_{e.scenario}-{e.seed}.png" for e in entries
