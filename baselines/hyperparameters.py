@@ -73,6 +73,11 @@ def default_hyperparameters(algo: str) -> dict[str, Any]:
             "batch_size": 256,
             "learning_rate": 1e-3,
             "policy_kwargs": {"net_arch": [64, 64], "log_std_init": -1.0},
+            # Std of the noise on the commands the DMPC applies while collecting, as a
+            # fraction of the action bound (its labels stay clean; DART). On `standard`
+            # (1M transitions, [64, 64]) 0.2 cut BC's contacts from 2.62 to 0.375 per
+            # episode, all goals kept; 0 leaves the student blind to its own drift.
+            "noise": 0.2,
         }
         if algo == "dagger":
             # Round 0 is the DMPC's (behaviour cloning's data); from round 1 the learner
@@ -211,6 +216,7 @@ _IMITATION = {
     "batch_size": _count(1, _MAX_BUFFER),
     "learning_rate": ("a number > 0", _in(0, open_low=True)),
     "policy_kwargs": _COMMON["policy_kwargs"],
+    "noise": ("a number in [0, 1]", _in(0, 1)),
 }
 HYPERPARAMETER_RULES["bc"] = dict(_IMITATION)
 HYPERPARAMETER_RULES["dagger"] = _IMITATION | {

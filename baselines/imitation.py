@@ -16,6 +16,11 @@ every state visited.
   0: always, behaviour cloning's data), else the current student's; the DMPC labels every
   state all the same; the new states join all earlier ones, and the student (warm, the
   same optimiser) is fitted for ``epochs`` passes over the whole aggregate.
+* ``noise`` (both, default 0.2): where the DMPC drives, the command it applies (never its
+  label) is jittered by Gaussian noise of that std, as a fraction of the action bound
+  (DART), so the data hold its corrections from the states a slightly wrong student drifts
+  into; on ``paper`` these are the V's sharp turns, where the wings pass within a robot
+  diameter of each other.
 
 Observations are the env's own, unnormalised: ``vform train``'s PPO normalises rewards
 only (:func:`baselines.training_envs.make_training_env`), so a model here carries no
@@ -262,6 +267,7 @@ def train_imitation(
             np.random.default_rng([seed, index]),
             progress,
             f"round {index + 1}/{rounds}: labelling",
+            float(params.get("noise", 0.0)),
         )
         before = student.loss(batch.observations, batch.labels)
         data.add(batch, index)

@@ -11,7 +11,11 @@ env's infos — also where its commands are not the ones applied, so that its pl
 message bus stay those of a controller running on these robots — and its command for each
 robot is that robot's label. The command applied is the DMPC's with probability ``beta``,
 else the learner's (drawn per robot and step): ``beta = 1`` is behaviour cloning's data,
-``beta = 0`` DAgger's learner driving alone. :class:`Dataset` aggregates the batches.
+``beta = 0`` DAgger's learner driving alone. Where the DMPC drives, ``noise`` > 0 perturbs
+the command it applies (not its label) with Gaussian noise, DART-style (Laskey et al.,
+2017): the data then hold the DMPC's corrections from states near its route that a
+slightly wrong student reaches, at no cost of a learner in the loop. :class:`Dataset`
+aggregates the batches.
 """
 
 from __future__ import annotations
@@ -158,6 +162,7 @@ class Collector:
         rng: np.random.Generator | None = None,
         progress: bool = False,
         description: str = "collecting",
+        noise: float = 0.0,
     ) -> Batch:
         """Labelled transitions, at least ``transitions`` (whole env steps: at most one
         step's robots more), from episodes that start fresh.
@@ -172,9 +177,15 @@ class Collector:
                 episode count).
             progress: Show a progress bar over the transitions.
             description: Its label.
+            noise: Standard deviation of the Gaussian noise added, independently per robot,
+                step and entry, to the commands the DMPC applies (its labels stay clean),
+                as a fraction of the action box's half-width; the result is clipped to
+                the box.
         """
         if not 0.0 <= beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {beta!r}")
+        if not 0.0 <= noise <= 1.0:
+            raise ValueError(f"noise must be in [0, 1], got {noise!r}")
         if beta < 1.0 and learner is None:
             raise ValueError("a learner is needed to drive where the DMPC does not (beta < 1)")
         if rng is None:
@@ -185,7 +196,9 @@ class Collector:
         bar = tqdm(total=transitions, unit="step", desc=description, disable=not progress)
         try:
             while count < transitions:
-                labelled = self._episode(transitions - count, learner, beta, rng, rows, batch, bar)
+                labelled = self._episode(
+                    transitions - count, learner, beta, rng, rows, batch, bar, noise
+                )
                 if labelled == 0:
                     raise RuntimeError(f"episode {self.episode - 1} ended before its first step")
                 count += labelled
@@ -199,7 +212,7 @@ class Collector:
         batch.episode = np.concatenate(rows["ep"]).astype(np.int64)
         return batch
 
-    def _episode(self, budget, learner, beta, rng, rows, batch: Batch, bar) -> int:
+    def _episode(self, budget, learner, beta, rng, rows, batch: Batch, bar, noise=0.0) -> int:
         """Runs one episode, until it ends or ``budget`` transitions are labelled; returns
         how many were."""
         k = self.episode % len(self.envs)
@@ -220,6 +233,11 @@ class Collector:
             if beta < 1.0:
                 driven = rng.random(len(agents)) >= beta
             applied = labels.copy()
+            if noise > 0.0:
+                low, high = self.action_space.low, self.action_space.high
+                jitter = rng.normal(0.0, noise, labels.shape) * (high - low) / 2
+                expert = ~driven
+                applied[expert] = np.clip(labels[expert] + jitter[expert], low, high)
             if driven.any():
                 applied[driven] = np.asarray(learner(matrix[driven]), dtype=np.float32)
             observations, _, terminations, _, infos = env.step(

@@ -177,6 +177,38 @@ def test_the_command_line_trains_bc_then_ppo_from_it(tmp_path, capsys):
 
 
 BASE = ["train", "--scenario", "open", "--timesteps", "400", "--quiet"]
+
+
+def test_noise_perturbs_the_dmpcs_applied_commands_but_never_its_labels():
+    _, _, tasks = resolve_tasks("open", 0)
+    clean = Collector(tasks, max_steps=STEPS, seed=0).collect(300)
+    collector = Collector(tasks, max_steps=STEPS, seed=0)
+    noisy = collector.collect(300, noise=0.2, rng=np.random.default_rng(0))
+    box = collector.action_space
+    assert not noisy.driven.any()
+    assert np.all(noisy.actions >= box.low) and np.all(noisy.actions <= box.high)
+    # Each applied command is its label jittered by about 0.2 of the half-width.
+    spread = np.std((noisy.actions - noisy.labels) / ((box.high - box.low) / 2), axis=0)
+    assert np.all((spread > 0.1) & (spread < 0.3)), spread
+    # The same reset, then other commands: the states part from the DMPC's own run, and
+    # every label is still the DMPC's command (replayed from the same states below).
+    np.testing.assert_array_equal(noisy.observations[:5], clean.observations[:5])
+    assert not np.allclose(noisy.observations[-5:], clean.observations[-5:])
+    env = EnvFactory(tasks, {}, STEPS)()
+    dmpc = DMPCPolicy.from_env(env)
+    observations, infos = env.reset(seed=0)
+    dmpc.reset()
+    for step in range(10):
+        rows = slice(step * 5, (step + 1) * 5)
+        commands = dmpc.act(observations, infos)
+        agents = env.possible_agents
+        np.testing.assert_array_equal(np.stack([commands[a] for a in agents]), noisy.labels[rows])
+        applied = dict(zip(agents, noisy.actions[rows], strict=True))
+        observations, _, _, _, infos = env.step(applied)
+    with pytest.raises(ValueError, match="noise"):
+        collector.collect(10, noise=1.5)
+
+
 BAD = {
     "envs": (["--algo", "bc", "--envs", "2"], "--envs"),
     "resume": (["--algo", "dagger", "--resume", "x.zip"], "--resume"),
@@ -188,6 +220,7 @@ BAD = {
     "rounds-0": (["--algo", "dagger", "--hp", "rounds=0"], "rounds=0"),
     "beta": (["--algo", "dagger", "--hp", "beta_decay=1.5"], "beta_decay=1.5"),
     "epochs": (["--algo", "bc", "--hp", "epochs=0"], "epochs=0"),
+    "noise": (["--algo", "bc", "--hp", "noise=2"], "noise=2"),
     "ppo-key": (["--algo", "bc", "--hp", "n_steps=8"], "n_steps=8"),
     "budget": (["--algo", "dagger", "--hp", "rounds=500"], "rounds=500"),
     "init-missing": (["--algo", "ppo", "--init", "nowhere"], "nowhere"),
