@@ -15,43 +15,34 @@ import math
 import numpy as np
 from numba import njit
 
-from controllers.config import PARAM_NAMES
-from controllers.cost import SEPARATION_RHO0
+# The kernel reads the packed parameter vector by the cost kernel's own indices (one table).
+from controllers.cost import (
+    _CLIP,
+    _COLL,
+    _DT,
+    _MU,
+    _QT,
+    _QX,
+    _QY,
+    _RHO0,
+    _ROBS,
+    _RSAFE,
+    _SEP_MU,
+    _SEP_R,
+    _SEP_SAFE,
+    _TINY,
+    _WD,
+    _WDT,
+    _WF,
+    _WFT,
+    _WV,
+    _WW,
+    SEPARATION_RHO0,
+)
 from controllers.joint_cost import JointProblem
 from vform_model.geometry import wrap_to_pi
 
 __all__ = ["joint_arrays", "joint_cost_and_grad", "joint_gauss_newton_kernel"]
-
-(_DT, _WF, _WFT, _WD, _WDT, _WV, _QX, _QY, _QT, _ROBS, _RSAFE, _MU, _COLL, _CLIP, _RHO0) = (
-    PARAM_NAMES.index(name)
-    for name in (
-        "dt",
-        "formation_weight",
-        "formation_heading_weight",
-        "consensus_distance_weight",
-        "consensus_heading_weight",
-        "effort_weight",
-        "terminal_weight_x",
-        "terminal_weight_y",
-        "terminal_weight_theta",
-        "obstacle_radius",
-        "safety_radius",
-        "barrier_weight",
-        "collision_cost",
-        "rho_clip",
-        "barrier_smoothing_rho",
-    )
-)
-_SEP_R, _SEP_SAFE, _SEP_MU, _WW = (
-    PARAM_NAMES.index(name)
-    for name in (
-        "separation_radius",
-        "separation_safety_radius",
-        "separation_weight",
-        "effort_turn_weight",
-    )
-)
-_TINY = 1e-12
 
 
 def joint_arrays(problem: JointProblem) -> tuple:
