@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 import numba
 import numpy as np
 
+from vform_env.channel import deliver_at_once
 from vform_env.infos import REWARD_KEYS, fill_nearby
 from vform_env.observation import fill_observations, targets_from_parents
 from vform_env.rewards import stage_terms
@@ -103,7 +104,6 @@ def _sense_kernel(
     """:meth:`Perception._sense`'s compiled calls for every env ``b`` of the batch (the
     leading axis of every array but the V's and the reference's tables)."""
     n = true.shape[1]
-    m = owner.shape[1]
     parent_poses = np.empty((n, 3))
     for b in range(true.shape[0]):
         k = ref_index[b]
@@ -116,12 +116,8 @@ def _sense_kernel(
                 targets[b, i, c] = true[b, i, c]
         targets_from_parents(parent_poses, parent, relative, leader, ref_table[k], targets[b])
         # The ideal channel: every link holds what its sender sent now (zeros: empty slot).
+        deliver_at_once(owner, measured[b], commands[b], held_pose[b], held_command[b])
         for i in range(n):
-            for s in range(m):
-                j = owner[i, s]
-                for c in range(3):
-                    held_pose[b, i, s, c] = measured[b, j, c] if j >= 0 else 0.0
-                    held_command[b, i, s, c] = commands[b, j, c] if j >= 0 else 0.0
             for c in range(3):
                 obs_targets[b, i, c] = measured[b, i, c]
         targets_from_parents(

@@ -37,7 +37,21 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["Channel"]
+__all__ = ["Channel", "deliver_at_once"]
+
+
+@numba.njit(cache=True)
+def deliver_at_once(owner, measured, commands, pose, command):
+    """What every link of an ideal channel holds: its sender's message of now, into
+    ``pose`` and ``command`` ``(N, M, 3)`` (zeros on an empty slot). Also the vector env's
+    batched sensing (:mod:`vform_env.batched`), env by env."""
+    n, m = owner.shape
+    for i in range(n):
+        for s in range(m):
+            j = owner[i, s]
+            for c in range(3):
+                pose[i, s, c] = measured[j, c] if j >= 0 else 0.0
+                command[i, s, c] = commands[j, c] if j >= 0 else 0.0
 
 
 @numba.njit(cache=True)
@@ -46,15 +60,12 @@ def _deliver_at_once(owner, measured, commands, step, held_pose, held_command, h
     empty slot, whose held step is kept); returns fresh ``(pose, command, age)``. One
     compiled pass: at the env's size numpy's per-call cost, not arithmetic, dominates."""
     n, m = owner.shape
-    pose = np.zeros((n, m, 3))
-    command = np.zeros((n, m, 3))
+    pose = np.empty((n, m, 3))
+    command = np.empty((n, m, 3))
+    deliver_at_once(owner, measured, commands, pose, command)
     for i in range(n):
         for s in range(m):
-            j = owner[i, s]
-            if j >= 0:
-                for c in range(3):
-                    pose[i, s, c] = measured[j, c]
-                    command[i, s, c] = commands[j, c]
+            if owner[i, s] >= 0:
                 held_step[i, s] = step
     held_pose[:] = pose
     held_command[:] = command
