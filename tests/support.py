@@ -22,3 +22,14 @@ def file_tree(root: Path) -> dict[str, str]:
         else:
             out[key] = "dir"
     return out
+
+
+def one_line(capsys, status: int, expected: str) -> str:
+    """The command's exit status was 2 and stderr one line holding ``expected``, with no
+    traceback; returns that line."""
+    assert status == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert "Traceback" not in captured.err and expected in lines[0], lines[0]
+    return lines[0]

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from support import file_tree
+from support import one_line as _one_line
 
 from vform_cli import run_cmd
 from vform_cli.main import build_parser, main
@@ -81,15 +82,6 @@ def _status(argv: list[str]) -> int:
         return main(argv)
     except SystemExit as exit_:
         return exit_.code
-
-
-def _one_line(capsys, status: int, expected: str) -> str:
-    assert status == 2
-    captured = capsys.readouterr()
-    lines = captured.err.strip().splitlines()
-    assert len(lines) == 1, captured.err
-    assert "Traceback" not in captured.err and expected in lines[0], lines[0]
-    return lines[0]
 
 
 def _is_png(path: Path) -> bool:

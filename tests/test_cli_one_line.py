@@ -4,18 +4,10 @@ errors, repeated keys, sizes too large to allocate, and memory the machine does 
 from __future__ import annotations
 
 import pytest
+from support import one_line as _one_line
 
 from vform_cli import run_cmd
 from vform_cli.main import main
-
-
-def _one_line(capsys, status: int, expected: str) -> str:
-    assert status == 2
-    captured = capsys.readouterr()
-    lines = captured.err.strip().splitlines()
-    assert len(lines) == 1, captured.err
-    assert "Traceback" not in captured.err and expected in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.mark.parametrize(

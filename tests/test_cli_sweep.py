@@ -8,20 +8,12 @@ import json
 
 import pytest
 from support import file_tree
+from support import one_line as _one_line
 
 from vform_cli.main import main
 from vform_cli.sweep_cmd import grid_axis, seed_list, split_values
 
 BASE = ["sweep", "--scenario", "open", "--max-steps", "8", "--quiet", "--no-plots"]
-
-
-def _one_line(capsys, status: int, expected: str) -> str:
-    assert status == 2
-    captured = capsys.readouterr()
-    lines = captured.err.strip().splitlines()
-    assert len(lines) == 1, captured.err
-    assert "Traceback" not in captured.err and expected in lines[0], lines[0]
-    return lines[0]
 
 
 def test_grid_values_are_parsed_like_set_values():
