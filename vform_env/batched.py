@@ -29,6 +29,7 @@ import numba
 import numpy as np
 
 from vform_env.channel import deliver_at_once
+from vform_env.gridcache import NearbyCells
 from vform_env.infos import REWARD_KEYS, fill_nearby
 from vform_env.observation import fill_observations, targets_from_parents
 from vform_env.rewards import stage_terms
@@ -204,6 +205,8 @@ class BatchSensing:
             key: getattr(env._full_info_builder, name) for key, name in _CONSTANT_INFOS
         }
         self.cell_slots = env._cells_buffer.shape[1]
+        # Robot j of row b is point b N + j of the caches (used when the whole batch senses).
+        self.nearby = NearbyCells(env.grid, batch * n, cfg.obstacle_filter_radius)
         self.obstacle_slots = np.arange(cfg.max_obstacles)
         p = cfg.max_moving
         self.moving = (np.zeros((n, p, 2)), np.zeros((n, p, 2)), np.zeros((n, p)))
@@ -280,9 +283,12 @@ class BatchSensing:
         cells = np.zeros((s, n, self.cell_slots, 2))
         counts = np.zeros((s, n), dtype=np.int64)
         points = measured[:, :, :2].reshape(s * n, 2)
-        envs[0].grid.nearest_cells_into(
-            points, cfg.obstacle_filter_radius, cells.reshape(s * n, -1, 2), counts.reshape(-1)
-        )
+        if s * n == len(self.nearby):
+            self.nearby.query(points, cells.reshape(s * n, -1, 2), counts.reshape(-1))
+        else:
+            envs[0].grid.nearest_cells_into(
+                points, cfg.obstacle_filter_radius, cells.reshape(s * n, -1, 2), counts.reshape(-1)
+            )
         steps = np.array([env.steps for env in envs], dtype=np.int64)
         last = len(envs[0]._reference_table) - cfg.reference_horizon - 1
         ref_index = np.minimum(steps, last)

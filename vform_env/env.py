@@ -287,6 +287,7 @@ from vform_env.agents import AgentTopology, Lineup, check_start_poses
 from vform_env.channel import Channel
 from vform_env.config import EnvConfig, scaled_spacing, with_max_cycles
 from vform_env.failures import FailureSchedule
+from vform_env.gridcache import NearbyCells
 from vform_env.infos import InfoBuilder
 from vform_env.moving import MovingSet
 from vform_env.perception import Perception
@@ -427,6 +428,8 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         self._terms_buffer = np.zeros((n, len(TERM_NAMES)))
         self._cells_buffer = np.zeros((n, max(config.max_obstacles, config.obs_obstacles), 2))
         self._cells_count = np.zeros(n, dtype=np.int64)
+        # The robots' obstacle cells, from caches of the cells around each (same answers).
+        self._nearby = NearbyCells(self.grid, n, config.obstacle_filter_radius)
         self._full_info_builder = InfoBuilder(
             self._full_topology,
             self._full_lineup,
@@ -475,6 +478,7 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
             self._channel_rng = np.random.default_rng([seed, _CHANNEL_STREAM])
         n = self.formation.num_robots
         self._sensors.reset(self._rng)
+        self._nearby.reset()
         self.agents = list(self.possible_agents)
         self.world = World(
             self.grid,

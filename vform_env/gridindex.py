@@ -52,8 +52,9 @@ _SLACK = 1e-6
 _LOW_BIT = np.array([(b & -b).bit_length() - 1 for b in range(256)], dtype=np.int64)
 _LOW_BIT.setflags(write=False)
 _POPCOUNT = np.array([bin(b).count("1") for b in range(256)], dtype=np.uint8)
-# Up to this many candidates an insertion sort alone is faster than :func:`_sort`'s bucket pass
-# (they arrive nearly in order: ~90 of them sort in ~0.9 us by insertion, ~1.3 us by buckets).
+# Up to this many candidates an insertion sort alone is faster than the bucket pass of
+# :func:`sort_candidates` (they arrive nearly in order: ~90 of them sort in ~0.9 us by
+# insertion, ~1.3 us by buckets).
 _INSERTION_MAX = 96
 
 
@@ -131,7 +132,7 @@ def _insertion_sort(dist, index, size) -> None:
 
 
 @numba.njit(cache=True)
-def _sort(dist, index, size, spare_dist, spare_index, bins) -> None:
+def sort_candidates(dist, index, size, spare_dist, spare_index, bins) -> None:
     """Sorts ``dist[:size], index[:size]`` best first: a bucket pass, then an insertion pass.
 
     The buckets split ``[min, max]`` of ``dist`` evenly, two per entry, so after the
@@ -213,8 +214,11 @@ def _queue_line(line, counts, empty, window, geometry, limit, queue_lb, queue_bl
 
 
 @numba.njit(cache=True)
-def _nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch) -> int:
+def nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch, bound):
     """The up to ``k`` nearest occupied cells within ``radius`` of ``(px, py)``.
+
+    ``bound`` is a ``d2`` that the ``k``-th nearest occupied cell of the whole map is known not
+    to exceed (``inf`` if none is known): cells beyond it are never candidates.
 
     Leaves their ``d2`` and row-major indices in ``scratch[0]`` and ``scratch[1]``, nearest
     first (ties: lower index first), and returns how many it found. Candidates are appended
@@ -239,7 +243,7 @@ def _nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scra
     found = 0
     # The k-th best of the candidates at the last cut: cells ranking after it cannot be in the
     # answer. (Cutting before each ring as well tightens it sooner but costs more than it saves.)
-    limit, limit_index = r2, rows * cols
+    limit, limit_index = min(r2, bound), rows * cols
     for ring in range(first, last + 1):
         if ring > 0:
             # Cells in ring j are at least (j - 1) BLOCK + 1/2 cells away along one axis.
@@ -288,11 +292,27 @@ def _nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scra
                     best[found], index[found] = d2, flat
                     found += 1
                     if found == capacity:
-                        _sort(best, index, found, spare_dist, spare_index, bins)
+                        sort_candidates(best, index, found, spare_dist, spare_index, bins)
                         found = k
                         limit, limit_index = best[k - 1], index[k - 1]
-    _sort(best, index, found, spare_dist, spare_index, bins)
+    sort_candidates(best, index, found, spare_dist, spare_index, bins)
     return min(found, k)
+
+
+@numba.njit(cache=True)
+def nearest_scratch(k, counts) -> tuple:
+    """The work arrays of :func:`nearest_one` for up to ``k`` cells (its ``scratch``)."""
+    capacity = 2 * k + 64
+    ring = 2 * (counts.shape[0] + counts.shape[1]) + 8  # the most blocks a ring can meet
+    return (
+        np.empty(capacity),  # candidates' d2
+        np.empty(capacity, dtype=np.int64),  # candidates' row-major index
+        np.empty(capacity),  # the sort's spare arrays and bins
+        np.empty(capacity, dtype=np.int64),
+        np.empty(2 * capacity + 1, dtype=np.int64),
+        np.empty(ring),  # a ring's queued blocks: lower bound, block index
+        np.empty(ring, dtype=np.int64),
+    )
 
 
 @numba.njit(cache=True)
@@ -306,22 +326,11 @@ def nearest_kernel(bits, counts, empty, cols, res, ox, oy, points, radius, centr
     if k == 0:
         found[:] = 0
         return
-    capacity = 2 * k + 64
-    ring = 2 * (counts.shape[0] + counts.shape[1]) + 8  # the most blocks a ring can meet
-    scratch = (
-        np.empty(capacity),  # candidates' d2
-        np.empty(capacity, dtype=np.int64),  # candidates' row-major index
-        np.empty(capacity),  # the sort's spare arrays and bins
-        np.empty(capacity, dtype=np.int64),
-        np.empty(2 * capacity + 1, dtype=np.int64),
-        np.empty(ring),  # a ring's queued blocks: lower bound, block index
-        np.empty(ring, dtype=np.int64),
-    )
+    scratch = nearest_scratch(k, counts)
     index = scratch[1]
     for p in range(points.shape[0]):
-        n = _nearest_one(
-            bits, counts, empty, cols, res, ox, oy, points[p, 0], points[p, 1], radius, k, scratch
-        )
+        px, py = points[p, 0], points[p, 1]
+        n = nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch, np.inf)
         for s in range(n):
             row, col = index[s] // cols, index[s] % cols
             centres[p, s, 0] = ox + (col + 0.5) * res

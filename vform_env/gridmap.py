@@ -205,7 +205,8 @@ class GridMap:
     # -- obstacle queries --------------------------------------------------------------
     # Exact answers from ring scans over the block counts (vform_env.gridindex): the cells
     # ranked by d2 = dx**2 + dy**2, ties in row-major order.
-    def _kernel_args(self) -> tuple:
+    def kernel_args(self) -> tuple:
+        """The index arrays, resolution and origin, as the gridindex kernels take them."""
         return *self._index, self.resolution, *self.origin
 
     def cells_within(self, point: np.ndarray, radius: float) -> np.ndarray:
@@ -259,7 +260,7 @@ class GridMap:
                 centres, nearest first; the rest is left as it was.
             counts: ``(P,)`` int64 output.
         """
-        nearest_kernel(*self._kernel_args(), points, radius, centres, counts)
+        nearest_kernel(*self.kernel_args(), points, radius, centres, counts)
 
     def clearance(self, points: np.ndarray, radius: float = 0.0) -> np.ndarray:
         """Distance from discs at ``points`` to the nearest occupied cell's square.
@@ -277,7 +278,7 @@ class GridMap:
             return np.full(points.shape[:-1], np.inf)
         flat = np.ascontiguousarray(points.reshape(-1, 2))
         dist = np.empty(len(flat))
-        clearance_kernel(*self._kernel_args(), flat, dist)
+        clearance_kernel(*self.kernel_args(), flat, dist)
         return (dist - radius).reshape(points.shape[:-1])
 
     def with_cells(self, cells: np.ndarray) -> GridMap:

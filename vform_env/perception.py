@@ -71,7 +71,7 @@ class Perception:
         moving = self._sense_moving(measured, out)
         cells, counts = self._cells_buffer, self._cells_count
         cells[:] = 0.0  # the padding infos hand out after each robot's cells
-        self.grid.nearest_cells_into(measured[:, :2], cfg.obstacle_filter_radius, cells, counts)
+        self._nearby.query(measured[:, :2], cells, counts)
         out["obstacles"][:] = cells[:, : cfg.max_obstacles]
         self._info_builder.obstacle_mask(counts, out["obstacle_mask"])
         self._fill_observations(

@@ -55,19 +55,27 @@ def test_batched_sensing_equals_parallel_envs(mixed):
     assert sum(_batched(vector)) == 3 - mixed
 
 
+def test_batched_sensing_with_obstacles_in_view():
+    """On the warehouse the robots see rack and pillar cells from the start: the batch's
+    per-robot cell lists (vform_env.gridcache) answer as each env's own, across resets."""
+    vector = _compare({"max_steps": 15}, scenario="warehouse")
+    assert all(_batched(vector))
+
+
 def _batched(vector) -> list[bool]:
     """Whether each env is sensed with a batch (vform_env.batched)."""
     return [vector._batch_of[id(env)] is not None for env in vector.envs]
 
 
-def _compare(options, unbatched=()):
+def _compare(options, unbatched=(), scenario="paper"):
     """Steps a vector env of 3 envs beside 3 parallel envs and checks every row, every step
     (envs ``unbatched`` are sensed one by one); returns the vector env."""
     b, seed = 3, 40
-    vector = VectorVFormationEnv("paper", num_envs=b, **options)
+    vector = VectorVFormationEnv(scenario, num_envs=b, **options)
     for k in unbatched:
         vector._batch_of[id(vector.envs[k])] = None
-    envs = [vform_env.parallel_env("paper", **options) for _ in range(b)]
+    envs = [vform_env.parallel_env(scenario, **options) for _ in range(b)]
+    seen = 0
     n = vector.num_robots
     high = envs[0].action_space("robot_0").high
     obs, infos = vector.reset(seed=seed)
@@ -107,6 +115,7 @@ def _compare(options, unbatched=()):
                 continue
             step = env.step({a: actions[k, env.agent_name_mapping[a]] for a in env.agents})
             _check_row(vector, k, obs, rewards, terminations, truncations, infos, step)
+            seen += int(infos["obstacle_mask"][k].sum())
             for i, name in enumerate(vector.possible_agents):
                 if name not in step[0]:  # failed on an earlier step: no reward, terminated
                     assert terminations[k, i] and rewards[k, i] == 0.0 and not truncations[k, i]
@@ -115,6 +124,7 @@ def _compare(options, unbatched=()):
             episodes += ended[k]
     assert episodes >= b  # every env ended and was reset at least once
     assert (failed_rows > 0) == ("failures" in options)
+    assert (seen > 0) == (scenario != "paper")  # the paper's start sees no obstacle cell
     return vector
 
 
