@@ -124,12 +124,31 @@ def build_shapes(boxes, collision_type: int) -> tuple[pymunk.Body, list[pymunk.P
     return body, shapes
 
 
+def _morton(rectangle: tuple[int, int, int, int]) -> int:
+    """The Z-order (Morton) key of a rectangle's centre cell: its row and column bits
+    interleaved, so that rectangles near each other on the map get near keys."""
+    row, col = (rectangle[0] + rectangle[2]) // 2, (rectangle[1] + rectangle[3]) // 2
+    key = 0
+    for bit in range(32):
+        key |= ((col >> bit) & 1) << (2 * bit) | ((row >> bit) & 1) << (2 * bit + 1)
+    return key
+
+
 def obstacle_boxes(grid: GridMap) -> tuple[tuple[tuple[float, float], ...], ...]:
-    """The corners of one box per merged rectangle of occupied cells."""
+    """The corners of one box per merged rectangle of occupied cells, in Z-order.
+
+    Chipmunk puts static shapes into a bounding-box tree in the order they are added, and
+    does not rebalance it. Row by row (``merge_cells``'s order), the 8,376 boxes of a 1674 x
+    1006 warehouse scan made a tree whose queries cost 7.7 us per control step more than on
+    the paper map (Chipmunk's step, profiled); in Z-order neighbours enter together, and
+    that is 2.3 us.
+    The order changes no result in the checks run on it (every scenario's robots pushed
+    into walls, and ``random`` and ``pf`` on the ``standard`` suite, bit for bit).
+    """
     res = grid.resolution
     ox, oy = grid.origin
     boxes = []
-    for row0, col0, row1, col1 in merge_cells(grid.occupancy):
+    for row0, col0, row1, col1 in sorted(merge_cells(grid.occupancy), key=_morton):
         x0, x1 = ox + col0 * res, ox + col1 * res
         y0, y1 = oy + row0 * res, oy + row1 * res
         boxes.append(((x0, y0), (x1, y0), (x1, y1), (x0, y1)))
