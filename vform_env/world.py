@@ -52,6 +52,7 @@ replays at most about three times as long as it builds.
 
 from __future__ import annotations
 
+import atexit
 import weakref
 from dataclasses import dataclass
 
@@ -86,6 +87,20 @@ _SPACE_STATE = ("_space", "_bodies_to_check", "_removed_shapes", "_add_later", "
 DIRECT = all(hasattr(pymunk.Space(), a) for a in (*_SPACE_STATE, "_post_step_callbacks")) and all(
     hasattr(pymunk.batch.Buffer(), a) for a in ("_float_arr", "_int_arr")
 )
+
+# Every World alive, emptied when the interpreter exits (before it tears modules down). A World
+# collected after that (one reachable from a module's globals through a cycle, as when a
+# function of ``__main__`` is patched into this class) is freed by pymunk after cffi's
+# callbacks are gone: pymunk then cannot list what is left in the space it frees ("...
+# IteratorFunc() called, but @ffi.def_extern() was not called") and the process crashes on
+# exit. An empty space needs no listing.
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _empty_live_worlds() -> None:
+    for world in list(_LIVE):
+        world._empty()
 
 
 def _batch_data(fields: pymunk.batch.BodyFields, buffer: pymunk.batch.Buffer):
@@ -208,6 +223,7 @@ class World:
         Also the checkpoint a copy starts from: the log of steps since is emptied.
         """
         self.space = pymunk.Space()
+        _LIVE.add(self)
         # Push-out speed: most of a penetration is removed within one substep, so a robot
         # pressing on a wall at full speed sinks in by only a few percent of its radius.
         self.space.collision_bias = 0.2 ** (1.0 / (self.dt / self.substeps))
@@ -293,6 +309,12 @@ class World:
         self._checkpoint = (poses.copy(), velocities.copy(), self.steps, self._state.copy())
         self._logged = 0
         self._log_failures = []
+
+    def _empty(self) -> None:
+        """Takes every body and shape out of the space (at exit: :func:`_empty_live_worlds`)."""
+        self._obstacles.move_to(None)
+        space = self.space
+        space.remove(*space.shapes, *space.bodies, *space.constraints)
 
     def _take_obstacles(self) -> None:
         """Takes a free set of this map's obstacle shapes (or a new one), given back to the

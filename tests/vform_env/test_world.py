@@ -1,4 +1,6 @@
 import copy
+import subprocess
+import sys
 import gc
 import weakref
 
@@ -253,3 +255,20 @@ def test_the_direct_chipmunk_path_steps_bit_identically_to_pymunks_public_api(mo
         assert np.array_equal(direct.velocities, public.velocities)
         hits += int(a.obstacle.sum() + a.robot.sum())
     assert hits > 0
+
+
+def test_a_world_alive_at_exit_does_not_crash_the_interpreter():
+    """A World still reachable when modules are torn down (here through a function of
+    ``__main__`` patched into its class) is emptied at exit, so pymunk never frees a space
+    with bodies in it after cffi's callbacks are gone (a segfault before)."""
+    script = (
+        "import vform_env, vform_env.world as w\n"
+        "def advance(self, *a): return advance.original(self, *a)\n"
+        "advance.original, w.World.advance = w.World.advance, advance\n"
+        "env = vform_env.parallel_env('paper')\n"
+        "env.reset(seed=0)\n"
+        "env.step({a: [0.1, 0.0, 0.0] for a in env.agents})\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-500:]
+    assert "def_extern" not in done.stderr
