@@ -1,7 +1,7 @@
 import copy
+import gc
 import subprocess
 import sys
-import gc
 import weakref
 
 import numpy as np
