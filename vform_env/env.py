@@ -573,7 +573,7 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         self.time = self.steps * self.config.dt
         self.collisions_total += new
         # A robot failing now moved under this step's command; from the next on it is sent 0.
-        return new, was_clipped, self._fail_due()
+        return new, was_clipped, self._fail_due() if self._failures else []
 
     def _conclude(
         self, terms: np.ndarray, failed_now: list[int]

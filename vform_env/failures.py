@@ -58,6 +58,10 @@ class FailureSchedule:
     def reset(self) -> None:
         self._pending = list(self._all)
 
+    def __bool__(self) -> bool:
+        """Whether a failure is still to come in this episode."""
+        return bool(self._pending)
+
     def due(self, time: float) -> list[tuple[int, str]]:
         """``(robot, mode)`` of the failures whose time is ``<= time`` [s] not yet handed out."""
         out = []

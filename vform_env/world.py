@@ -83,8 +83,14 @@ _GET_BODIES = _ffi.addressof(_lib, "pmSpaceBodyGetIteratorFuncBatched")
 _SET_BODIES = _ffi.addressof(_lib, "pmSpaceBodySetIteratorFuncBatched")
 # That path reads pymunk's private state (tested with pymunk 7.4): where a release lacks any
 # of it, the World steps through the public API instead (the same physics, slower).
-_SPACE_STATE = ("_space", "_bodies_to_check", "_removed_shapes", "_add_later", "_remove_later")
-DIRECT = all(hasattr(pymunk.Space(), a) for a in (*_SPACE_STATE, "_post_step_callbacks")) and all(
+_QUEUES = (
+    "_bodies_to_check",
+    "_removed_shapes",
+    "_add_later",
+    "_remove_later",
+    "_post_step_callbacks",
+)
+DIRECT = all(hasattr(pymunk.Space(), a) for a in ("_space", *_QUEUES)) and all(
     hasattr(pymunk.batch.Buffer(), a) for a in ("_float_arr", "_int_arr")
 )
 
@@ -289,6 +295,10 @@ class World:
             )
         self._buffer = pymunk.batch.Buffer()
         self._direct = DIRECT  # read once: a World keeps the path it was built for
+        # What Space.step handles around cpSpaceStep (pymunk empties them in place, never
+        # replaces them): the direct path checks them before each substep.
+        self._queued = tuple(getattr(self.space, a) for a in _QUEUES) if DIRECT else ()
+        self._any_failed = bool(self._state.any())
         self._pose_data = _batch_data(_POSE_FIELDS, self._buffer) if DIRECT else None
         self._rows = self._batch_rows()
         # One record per body the batch API iterates (the static body included), per
@@ -405,6 +415,7 @@ class World:
     def _apply_failure(self, robot: int, state: int) -> None:
         body = self.bodies[robot]
         self._state[robot] = state
+        self._any_failed = True
         body.velocity, body.angular_velocity = (0.0, 0.0), 0.0
         if state == _STOPPED:
             body.body_type = pymunk.Body.KINEMATIC
@@ -457,7 +468,7 @@ class World:
         every kind per robot (``obstacle + robot + moving`` of :class:`StepContacts`), a
         fresh array. The env's hot path."""
         commands = np.asarray(commands, dtype=float)
-        if self._state.any():  # a failed robot moves no more, whatever it is sent
+        if self._any_failed:  # a failed robot moves no more, whatever it is sent
             commands = np.where((self._state != _ALIVE)[:, None], 0.0, commands)
         headings = np.asarray(headings, dtype=float)
         if self._logged >= self.rebase_after and self._quiet():
@@ -488,7 +499,7 @@ class World:
                 space.step(h)
             hits = self._hits
             return hits[0] + hits[1] + hits[2]
-        cspace = space._space
+        cspace, queued = space._space, self._queued
         each_body, space_step = _lib.cpSpaceEachBody, _lib.cpSpaceStep
         for array, data in self._writes:
             # pymunk.batch.set_space_bodies, then Space.step: straight to Chipmunk while the
@@ -497,13 +508,7 @@ class World:
             # post-step callbacks); the collision handlers run inside cpSpaceStep either way.
             array.num = 0
             each_body(cspace, _SET_BODIES, data)
-            if (
-                space._bodies_to_check
-                or space._removed_shapes
-                or space._add_later
-                or space._remove_later
-                or space._post_step_callbacks
-            ):
+            if any(queued):
                 space.step(h)
             else:
                 space_step(cspace, h)
