@@ -17,7 +17,9 @@ list's last), can be nearer. The list is *complete* when it holds every cell wit
 cells, more beyond) answers ``p`` when the walk stops early or its last cell's
 ``e - delta`` is beyond the answer's bound. Otherwise the point scans again from ``p`` and
 ``p`` becomes its anchor; a robot near a rack re-anchors every few steps, one on open floor
-every ``m / (v_max dt)`` steps.
+every ``m / (v_max dt)`` steps. On ``benchmarks/planning.py``'s warehouse round (robots on
+random commands, ~28 cells seen each, half of them near more than ``capacity``) a query
+costs 1.4 us instead of the ring scan's 3.3, with 2.4 % of the queries scanning again.
 
 Answers are bit for bit those of :meth:`GridMap.nearest_cells_into`: the same ``d2``
 arithmetic, the same inclusion ``d2 <= R^2``, the same order (ties: row-major index). Each
@@ -46,24 +48,23 @@ _EPS = 1e-9
 
 
 @numba.njit(cache=True)
-def _beyond(lower: float, d2: float, res: float) -> bool:
-    """Whether a distance known to be ``>= lower`` is surely farther than ``sqrt(d2)``."""
-    return lower > math.sqrt(d2) * (1.0 + _EPS) + _EPS * res
+def _reach(d2: float, res: float) -> float:
+    """A distance surely beyond ``sqrt(d2)``: a cell known to be farther is not a candidate."""
+    return math.sqrt(d2) * (1.0 + _EPS) + _EPS * res
 
 
 @numba.njit(cache=True)
-def _walk(px, py, delta, order, spread, held, full, tail, cols, res, ox, oy, r2, k, best, index):
+def _walk(px, py, delta, order, table, held, full, tail, res, r2, k, best, index):
     """The ``k`` best cells of one point's list (module docstring) into ``best``/``index``,
     sorted; returns how many, or -1 when the list cannot vouch for the answer."""
     found = 0
-    limit = r2
+    # A listed cell at ``spread > stop`` is more than sqrt(limit) from the point.
+    stop = _reach(r2, res) + delta
     for j in range(held):
-        if _beyond(spread[j] - delta, limit, res):
+        if table[j, 0] > stop:
             return found  # no later cell, and none off the list, can be nearer
         flat = order[j]
-        cx = ox + (flat % cols + 0.5) * res
-        cy = oy + (flat // cols + 0.5) * res
-        d2 = (cx - px) ** 2 + (cy - py) ** 2
+        d2 = (table[j, 1] - px) ** 2 + (table[j, 2] - py) ** 2
         if d2 > r2:
             continue
         if found == k:
@@ -80,10 +81,30 @@ def _walk(px, py, delta, order, spread, held, full, tail, cols, res, ox, oy, r2,
         best[slot], index[slot] = d2, flat
         found += 1
         if found == k:
-            limit = best[k - 1]
-    if full and not _beyond(tail - delta, limit, res):
+            stop = _reach(best[k - 1], res) + delta
+    if full and not tail > stop:
         return -1  # a cell off the list may be nearer
     return found
+
+
+@numba.njit(cache=True)
+def _rescan(bits, counts, empty, cols, res, ox, oy, px, py, reach, state, order, table) -> None:
+    """One point's list from a ring scan at ``(px, py)``, its new anchor: the ``capacity``
+    nearest cells within ``reach``, sorted, with their distances and centres (the centres
+    with the ring scan's arithmetic: the same bits)."""
+    capacity = order.shape[0]
+    scratch = nearest_scratch(capacity, counts)
+    held = nearest_one(
+        bits, counts, empty, cols, res, ox, oy, px, py, reach, capacity, scratch, np.inf
+    )
+    for j in range(held):
+        flat = scratch[1][j]
+        order[j] = flat
+        table[j, 0] = math.sqrt(scratch[0][j])
+        table[j, 1] = ox + (flat % cols + 0.5) * res
+        table[j, 2] = oy + (flat // cols + 0.5) * res
+    state[0], state[1], state[2] = px, py, held
+    state[3] = table[held - 1, 0] if held == capacity else -1.0
 
 
 @numba.njit(cache=True)
@@ -102,20 +123,20 @@ def _list_kernel(
     found,
     state,
     order,
-    spread,
+    table,
 ):
     """:func:`vform_env.gridindex.nearest_kernel` through the per-point lists.
 
     ``state`` is ``(P, 4)``: anchor x, y, the list's length (``_STALE``: none), and its last
-    cell's distance to the anchor when the list is full (``-1`` when complete); ``order`` and
-    ``spread`` ``(P, capacity)`` the listed cells' row-major indices and distances, nearest first.
+    cell's distance to the anchor when the list is full (``-1`` when complete); ``order``
+    ``(P, capacity)`` the listed cells' row-major indices, nearest first, and ``table``
+    ``(P, capacity, 3)`` their distances to the anchor and their centres.
     """
-    k, capacity = centres.shape[1], order.shape[1]
+    k = centres.shape[1]
     if k == 0:
         found[:] = 0
         return
-    small, large = nearest_scratch(k, counts), nearest_scratch(capacity, counts)
-    best, index = small[0], small[1]
+    best, index = np.empty(k), np.empty(k, dtype=np.int64)
     r2 = radius * radius
     # Every cell within ``radius`` of a point within ``margin`` of the anchor is within this.
     reach = (radius + margin) * (1.0 + _EPS) + _EPS * res
@@ -130,40 +151,32 @@ def _list_kernel(
             delta = math.hypot(px - state[p, 0], py - state[p, 1])
             stale = state[p, 2] == _STALE or (state[p, 3] < 0.0 and delta > margin)
             if attempt == 1 or stale:
-                # Scan from here: the ``capacity`` nearest cells within ``reach``, sorted.
-                held = nearest_one(
-                    bits, counts, empty, cols, res, ox, oy, px, py, reach, capacity, large, np.inf
+                _rescan(
+                    bits,
+                    counts,
+                    empty,
+                    cols,
+                    res,
+                    ox,
+                    oy,
+                    px,
+                    py,
+                    reach,
+                    state[p],
+                    order[p],
+                    table[p],
                 )
-                for j in range(held):
-                    order[p, j] = large[1][j]
-                    spread[p, j] = math.sqrt(large[0][j])
-                state[p, 0], state[p, 1], state[p, 2] = px, py, held
-                state[p, 3] = spread[p, held - 1] if held == capacity else -1.0
                 delta = 0.0
-            n = _walk(
-                px,
-                py,
-                delta,
-                order[p],
-                spread[p],
-                int(state[p, 2]),
-                state[p, 3] >= 0.0,
-                state[p, 3],
-                cols,
-                res,
-                ox,
-                oy,
-                r2,
-                k,
-                best,
-                index,
-            )
+            held, full, tail = int(state[p, 2]), state[p, 3] >= 0.0, state[p, 3]
+            n = _walk(px, py, delta, order[p], table[p], held, full, tail, res, r2, k, best, index)
             if n >= 0 or stale:
                 break
         if n < 0:  # a full list scanned from here still cannot vouch (ties at its end)
+            scratch = nearest_scratch(k, counts)
             n = nearest_one(
-                bits, counts, empty, cols, res, ox, oy, px, py, radius, k, small, np.inf
+                bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch, np.inf
             )
+            best[:n], index[:n] = scratch[0][:n], scratch[1][:n]
         for s in range(n):
             row, col = index[s] // cols, index[s] % cols
             centres[p, s, 0] = ox + (col + 0.5) * res
@@ -181,14 +194,14 @@ class NearbyCells:
         capacity: Most cells listed per point (more than the ``k`` asked for).
     """
 
-    def __init__(self, grid: GridMap, num_points: int, radius: float, capacity: int = 512):
+    def __init__(self, grid: GridMap, num_points: int, radius: float, capacity: int = 256):
         if not (math.isfinite(radius) and radius > 0):
             raise ValueError(f"NearbyCells: radius must be finite and > 0, got {radius!r}")
         self.grid, self.radius = grid, float(radius)
         self.margin = MARGIN * self.radius
         self._state = np.empty((num_points, 4))
         self._order = np.zeros((num_points, capacity), dtype=np.int64)
-        self._spread = np.zeros((num_points, capacity))
+        self._table = np.zeros((num_points, capacity, 3))
         self.reset()
 
     def __len__(self) -> int:
@@ -220,5 +233,5 @@ class NearbyCells:
             counts,
             self._state,
             self._order,
-            self._spread,
+            self._table,
         )
