@@ -1,7 +1,9 @@
 """Env steps per second, each vform env beside its peer, in interleaved rounds.
 
 1. Parallel env: vform (5 robots, the paper map) beside mpe2's ``simple_spread`` (N = 5,
-   continuous); goal 15x.
+   continuous); goal 15x. Beside them, the rate of a step that only builds the parallel
+   API's outputs (fresh info arrays of every key, the per-agent dicts): the ceiling of any
+   step that keeps those outputs.
 2. Vector env: :class:`vform_env.VectorVFormationEnv` (64 envs of the paper map, 5 robots)
    beside VMAS ``navigation`` (5 agents, 64 envs, CPU, one torch thread); env-steps/s (one
    env-step = one step of one env), goal 2x.
@@ -53,6 +55,22 @@ def _rate(env, actions: list[dict], steps: int) -> float:
         env.step(actions[k % len(actions)])
         if not env.agents:
             env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def _output_rate(env, steps: int) -> float:
+    """Steps/s of a step that did nothing but build ``env``'s outputs as ``step`` returns
+    them: fresh ``(N, ...)`` arrays of every info key handed out as per-agent dicts, and the
+    observation, reward, termination and truncation dicts (its InfoBuilder, read here)."""
+    builder, names = env._info_builder, env.possible_agents
+    observations = np.zeros((len(names), env.obs_size), dtype=np.float32)
+    reward = np.zeros(len(names))
+    start = time.perf_counter()
+    for _ in range(steps):
+        builder.dicts(names, builder.allocate())
+        dict(zip(names, observations.copy(), strict=True))
+        dict(zip(names, reward.tolist(), strict=True))
+        dict.fromkeys(names, False), dict.fromkeys(names, False)
     return steps / (time.perf_counter() - start)
 
 
@@ -136,11 +154,14 @@ def main(argv: list[str] | None = None) -> dict:
     ]
     _rate(ours, our_actions, args.warmup)  # compile the numba kernels, warm caches
     _rate(mpe, mpe_actions, args.warmup)
-    vform_rates, mpe_rates = [], []
+    _output_rate(ours, args.warmup)
+    vform_rates, mpe_rates, output_rates = [], [], []
     for _ in range(args.rounds):
         vform_rates.append(_rate(ours, our_actions, args.steps))
         mpe_rates.append(_rate(mpe, mpe_actions, args.steps))
+        output_rates.append(_output_rate(ours, args.steps))
     vform_rate, mpe_rate = statistics.median(vform_rates), statistics.median(mpe_rates)
+    output_rate = statistics.median(output_rates)
     shapes = ours.world.num_obstacle_shapes
     print(
         f"vform  paper map, 5 robots, {ours.grid.occupancy.sum()} occupied cells as {shapes} "
@@ -148,6 +169,11 @@ def main(argv: list[str] | None = None) -> dict:
     )
     print(f"mpe2   {MPE_ENV} ({version('mpe2')}), N=5, continuous: {mpe_rate:8.0f} steps/s")
     print(f"ratio  {vform_rate / mpe_rate:.2f}x (goal {PARALLEL_GOAL:g}x)")
+    print(
+        f"floor  the outputs alone (fresh infos of {len(ours._info_builder.layout)} keys, "
+        f"per-agent dicts): {output_rate:8.0f} steps/s = {output_rate / mpe_rate:.1f}x mpe2, "
+        "the ceiling of a step that keeps them"
+    )
     vector = vector_rates(args)
     return emit(
         {
@@ -156,6 +182,8 @@ def main(argv: list[str] | None = None) -> dict:
             "ratio": round(vform_rate / mpe_rate, 3),
             "goal_ratio": PARALLEL_GOAL,
             "goal_met": vform_rate / mpe_rate >= PARALLEL_GOAL,
+            "output_only_steps_per_s": round(output_rate, 1),
+            "output_only_ratio": round(output_rate / mpe_rate, 3),
             **vector,
             "robots": 5,
             "physics_substeps": ours.config.physics_substeps,

@@ -27,6 +27,8 @@ EXPECTED = {
             "vform_steps_per_s",
             "mpe2_steps_per_s",
             "ratio",
+            "output_only_steps_per_s",
+            "output_only_ratio",
             "rounds",
             "steps_per_round",
             "vector_env_steps_per_s",
@@ -165,6 +167,8 @@ def test_quick_mode_figures_agree_with_each_other(quick_run):
         ratio = report["vform_steps_per_s"] / report["mpe2_steps_per_s"]
         assert report["ratio"] == pytest.approx(ratio, rel=1e-2)
         assert report["goal_met"] == (report["ratio"] >= report["goal_ratio"])
+        ratio = report["output_only_steps_per_s"] / report["mpe2_steps_per_s"]
+        assert report["output_only_ratio"] == pytest.approx(ratio, rel=1e-2)
         ratio = report["vector_env_steps_per_s"] / report["vmas_env_steps_per_s"]
         assert report["vector_ratio"] == pytest.approx(ratio, rel=1e-2)
         assert report["vector_goal_met"] == (report["vector_ratio"] >= report["vector_goal_ratio"])
