@@ -12,7 +12,7 @@ later step. Shapes go into a space in the same order whether fresh or reused, so
 same ids and the physics is bit-identical (Chipmunk recomputes a shape's bounding box and id
 when it is added; nothing of a space stays with a shape that leaves it).
 
-With :mod:`vform_env.world`, the only module that touches pymunk.
+With :mod:`vform_env.world` and :mod:`vform_env.chipmunk`, the only modules that touch pymunk.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The 2-D physics: omni robots among grid obstacles, simulated with pymunk.
 
-This module and :mod:`vform_env.obstacle_shapes` are the only ones that touch pymunk. Each
-episode gets a fresh :class:`World`:
+This module, :mod:`vform_env.chipmunk` (its cffi layer) and :mod:`vform_env.obstacle_shapes`
+are the only ones that touch pymunk. Each episode gets a fresh :class:`World`:
 
 * obstacles are static boxes on a static body of the World's own, built from the occupancy
   grid with runs of occupied cells merged into rectangles (:func:`merge_cells`), so a 200x200
@@ -52,17 +52,25 @@ replays at most about three times as long as it builds.
 
 from __future__ import annotations
 
-import atexit
 import weakref
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 import pymunk
 import pymunk.batch
-from pymunk._chipmunk import ffi as _ffi
-from pymunk._chipmunk import lib as _lib
 
+from vform_env.chipmunk import (
+    DIRECT,
+    GET_BODIES,
+    POSE_FIELDS,
+    QUEUES,
+    SET_BODIES,
+    VELOCITY_FIELDS,
+    batch_data,
+    lib,
+    track,
+    velocity_plan,
+)
 from vform_env.config import FAILURE_MODES
 from vform_env.gridmap import GridMap
 from vform_env.moving import MovingSet
@@ -75,66 +83,6 @@ _OBSTACLE_COLLISION_TYPE = 2
 _MOVING_COLLISION_TYPE = 3
 # A robot's state in the world: 0 alive, then the failure modes by code (1 stop, 2 remove).
 _ALIVE, _STOPPED, _REMOVED = 0, 1, 2
-_VELOCITY_FIELDS = pymunk.batch.BodyFields.VELOCITY | pymunk.batch.BodyFields.ANGULAR_VELOCITY
-_POSE_FIELDS = pymunk.batch.BodyFields.POSITION | pymunk.batch.BodyFields.ANGLE
-# pymunk's batch iterators, called straight through its cffi library (what
-# pymunk.batch.get_space_bodies / set_space_bodies call, without their per-call set-up).
-_GET_BODIES = _ffi.addressof(_lib, "pmSpaceBodyGetIteratorFuncBatched")
-_SET_BODIES = _ffi.addressof(_lib, "pmSpaceBodySetIteratorFuncBatched")
-# That path reads pymunk's private state (tested with pymunk 7.4): where a release lacks any
-# of it, the World steps through the public API instead (the same physics, slower).
-_QUEUES = (
-    "_bodies_to_check",
-    "_removed_shapes",
-    "_add_later",
-    "_remove_later",
-    "_post_step_callbacks",
-)
-DIRECT = all(hasattr(pymunk.Space(), a) for a in ("_space", *_QUEUES)) and all(
-    hasattr(pymunk.batch.Buffer(), a) for a in ("_float_arr", "_int_arr")
-)
-
-# Every World alive, emptied when the interpreter exits (before it tears modules down). A World
-# collected after that (one reachable from a module's globals through a cycle, as when a
-# function of ``__main__`` is patched into this class) is freed by pymunk after cffi's
-# callbacks are gone: pymunk then cannot list what is left in the space it frees ("...
-# IteratorFunc() called, but @ffi.def_extern() was not called") and the process crashes on
-# exit. An empty space needs no listing.
-_LIVE: weakref.WeakSet = weakref.WeakSet()
-
-
-@atexit.register
-def _empty_live_worlds() -> None:
-    for world in list(_LIVE):
-        world._empty()
-
-
-def _batch_data(fields: pymunk.batch.BodyFields, buffer: pymunk.batch.Buffer):
-    """The ``pmBatchedData`` record pymunk.batch builds on every call, built once."""
-    data = _ffi.new("pmBatchedData *")
-    data.fields = fields.value
-    data.floatArray = buffer._float_arr
-    data.intArray = buffer._int_arr
-    return data
-
-
-@numba.njit(cache=True)
-def _velocity_plan(
-    headings: np.ndarray, commands: np.ndarray, h: float, rows: np.ndarray, plan: np.ndarray
-) -> None:
-    """World velocities of every robot at every substep, written into ``plan``.
-
-    Bodies spin at exactly the commanded rate (infinite inertia, no friction), so the
-    heading at substep ``k`` is ``theta + k h w`` in closed form.
-    """
-    for k in range(plan.shape[0]):
-        for i in range(commands.shape[0]):
-            theta = headings[i] + k * h * commands[i, 2]
-            c, s = np.cos(theta), np.sin(theta)
-            r = rows[i]
-            plan[k, r, 0] = c * commands[i, 0] - s * commands[i, 1]
-            plan[k, r, 1] = s * commands[i, 0] + c * commands[i, 1]
-            plan[k, r, 2] = commands[i, 2]
 
 
 def _weak_callback(world: World, method):
@@ -229,7 +177,7 @@ class World:
         Also the checkpoint a copy starts from: the log of steps since is emptied.
         """
         self.space = pymunk.Space()
-        _LIVE.add(self)
+        track(self)
         # Push-out speed: most of a penetration is removed within one substep, so a robot
         # pressing on a wall at full speed sinks in by only a few percent of its radius.
         self.space.collision_bias = 0.2 ** (1.0 / (self.dt / self.substeps))
@@ -295,11 +243,10 @@ class World:
             )
         self._buffer = pymunk.batch.Buffer()
         self._direct = DIRECT  # read once: a World keeps the path it was built for
-        # What Space.step handles around cpSpaceStep (pymunk empties them in place, never
-        # replaces them): the direct path checks them before each substep.
-        self._queued = tuple(getattr(self.space, a) for a in _QUEUES) if DIRECT else ()
+        # pymunk's queues (vform_env.chipmunk.QUEUES), checked before each direct substep.
+        self._queued = tuple(getattr(self.space, a) for a in QUEUES) if DIRECT else ()
         self._any_failed = bool(self._state.any())
-        self._pose_data = _batch_data(_POSE_FIELDS, self._buffer) if DIRECT else None
+        self._pose_data = batch_data(POSE_FIELDS, self._buffer) if DIRECT else None
         self._rows = self._batch_rows()
         # One record per body the batch API iterates (the static body included), per
         # substep. Each substep's write buffer wraps its row of the plan for the space's
@@ -313,7 +260,7 @@ class World:
             buffer.set_float_buf(self._plan[k])
             self._write_buffers.append(buffer)
             if self._direct:
-                self._writes.append((buffer._float_arr, _batch_data(_VELOCITY_FIELDS, buffer)))
+                self._writes.append((buffer._float_arr, batch_data(VELOCITY_FIELDS, buffer)))
         self._pose_index = (self._rows[:, None] * 3 + np.array([1, 2, 0])).ravel()
         self._moving_rows = self._record_rows(self.moving_bodies)
         self._checkpoint = (poses.copy(), velocities.copy(), self.steps, self._state.copy())
@@ -372,9 +319,9 @@ class World:
         """``(N, 3)`` true poses ``[x, y, theta]`` (theta unwrapped)."""
         self._buffer.clear()
         if self._direct:
-            _lib.cpSpaceEachBody(self.space._space, _GET_BODIES, self._pose_data)
+            lib.cpSpaceEachBody(self.space._space, GET_BODIES, self._pose_data)
         else:
-            pymunk.batch.get_space_bodies(self.space, _POSE_FIELDS, self._buffer)
+            pymunk.batch.get_space_bodies(self.space, POSE_FIELDS, self._buffer)
         raw = np.frombuffer(self._buffer.float_buf(), dtype=np.float64)
         # Records are (angle, x, y); one gather reorders them to (x, y, angle) per robot.
         return raw.take(self._pose_index).reshape(self.num_robots, 3)
@@ -383,7 +330,7 @@ class World:
     def velocities(self) -> np.ndarray:
         """``(N, 3)`` world-frame velocities ``[vx, vy, w]`` at the end of the last substep."""
         self._buffer.clear()
-        pymunk.batch.get_space_bodies(self.space, _VELOCITY_FIELDS, self._buffer)
+        pymunk.batch.get_space_bodies(self.space, VELOCITY_FIELDS, self._buffer)
         raw = np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 3)
         return raw[self._rows]
 
@@ -482,7 +429,7 @@ class World:
         self._hits[:] = 0
         h = self.dt / self.substeps
         plan = self._plan
-        _velocity_plan(headings, commands, h, self._rows, plan)
+        velocity_plan(headings, commands, h, self._rows, plan)
         if self.moving_bodies:
             # On the path at this step, then the chord to where it is at the next one.
             now = self.moving.state(self.steps * self.dt)[0]
@@ -495,19 +442,19 @@ class World:
         space = self.space
         if not self._direct:
             for buffer in self._write_buffers:
-                pymunk.batch.set_space_bodies(space, _VELOCITY_FIELDS, buffer)
+                pymunk.batch.set_space_bodies(space, VELOCITY_FIELDS, buffer)
                 space.step(h)
             hits = self._hits
             return hits[0] + hits[1] + hits[2]
         cspace, queued = space._space, self._queued
-        each_body, space_step = _lib.cpSpaceEachBody, _lib.cpSpaceStep
+        each_body, space_step = lib.cpSpaceEachBody, lib.cpSpaceStep
         for array, data in self._writes:
             # pymunk.batch.set_space_bodies, then Space.step: straight to Chipmunk while the
             # space has nothing queued that Space.step handles around cpSpaceStep (bodies to
             # check, shapes removed since the last step, deferred additions / removals,
             # post-step callbacks); the collision handlers run inside cpSpaceStep either way.
             array.num = 0
-            each_body(cspace, _SET_BODIES, data)
+            each_body(cspace, SET_BODIES, data)
             if any(queued):
                 space.step(h)
             else:
