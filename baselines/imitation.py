@@ -43,6 +43,7 @@ from __future__ import annotations
 import platform
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -204,7 +205,7 @@ def _say(progress: bool, text: str) -> None:
 
 def train_imitation(
     algo: str,
-    scenario_or_suite: str,
+    scenario_or_suite: str | Sequence,
     timesteps: int,
     seed: int,
     out_dir: str | Path,
@@ -221,8 +222,9 @@ def train_imitation(
 
     Args:
         algo: ``"bc"`` or ``"dagger"``.
-        scenario_or_suite: A scenario name (built with ``seed``), a suite name, or
-            ``suite:NAME``.
+        scenario_or_suite: A scenario name (built with ``seed``), a suite name,
+            ``suite:NAME``, or entries with their scenario built (a user's map:
+            :func:`baselines.training_envs.resolve_tasks`).
         timesteps: The budget of labelled robot transitions, over all rounds.
         seed: Seed of the student, the minibatches, the mixture, a single scenario's build;
             episode ``e`` is reset with ``seed + e``.
@@ -334,7 +336,7 @@ def _summary(algo, params, threads, source, name, tasks, timesteps, labelled, se
         "algo": algo,
         "backend": "sb3",
         "source": source,
-        "scenario": name if source == "scenario" else None,
+        "scenario": name if source in ("scenario", "map") else None,
         "suite": name if source == "suite" else None,
         "tasks": [task.as_dict() for task in tasks],
         "timesteps": int(timesteps),

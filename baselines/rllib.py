@@ -42,6 +42,7 @@ import logging
 import os
 import platform
 import time
+from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -190,7 +191,7 @@ def _shared(agent_id, episode, **kwargs) -> str:
 
 def _check_and_resolve(
     algo: str,
-    scenario_or_suite: str,
+    scenario_or_suite: str | Sequence,
     timesteps: int,
     seed: int,
     out_dir: str | Path,
@@ -252,7 +253,7 @@ def _check_and_resolve(
 
 def train_rllib(
     algo: str,
-    scenario_or_suite: str,
+    scenario_or_suite: str | Sequence,
     timesteps: int,
     seed: int,
     out_dir: str | Path,
@@ -275,8 +276,9 @@ def train_rllib(
 
     Args:
         algo: ``"ppo"``, ``"appo"`` or ``"sac"``.
-        scenario_or_suite: A scenario name (built with ``seed``), a suite name, or
-            ``suite:NAME``.
+        scenario_or_suite: A scenario name (built with ``seed``), a suite name,
+            ``suite:NAME``, or entries with their scenario built (a user's map:
+            :func:`baselines.training_envs.resolve_tasks`).
         timesteps: Agent transitions to reach (whole iterations: it may overshoot).
         seed: RLlib's seed (``debugging(seed=...)``: module weights and env resets) and a
             single scenario's build.
@@ -475,7 +477,7 @@ def _summary(plan: _Plan, steps: int, iterations: int, wall: float, command: str
         "algo": plan.algo,
         "backend": "rllib",
         "source": plan.source,
-        "scenario": plan.name if plan.source == "scenario" else None,
+        "scenario": plan.name if plan.source in ("scenario", "map") else None,
         "suite": plan.name if plan.source == "suite" else None,
         "tasks": [task.as_dict() for task in plan.tasks],
         "timesteps": plan.timesteps,

@@ -47,6 +47,7 @@ import importlib.util
 import platform
 import re
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -162,7 +163,7 @@ def _load_checkpoint(cls, resume: Path, env, algo: str, tb: str, verbose: int):
 
 def train(
     algo: str,
-    scenario_or_suite: str,
+    scenario_or_suite: str | Sequence,
     timesteps: int,
     seed: int,
     out_dir: str | Path,
@@ -191,8 +192,9 @@ def train(
 
     Args:
         algo: ``"ppo"`` or ``"sac"`` (or ``"bc"`` / ``"dagger"``, above).
-        scenario_or_suite: A scenario name (built with ``seed``), a suite name, or
-            ``suite:NAME``.
+        scenario_or_suite: A scenario name (built with ``seed``), a suite name,
+            ``suite:NAME``, or entries with their scenario built (a user's map:
+            :func:`baselines.training_envs.resolve_tasks`).
         timesteps: Total agent transitions to reach; when resuming, training continues from
             the checkpoint's count up to this total.
         seed: Seed of the model, the sub-envs' first resets (sub-env ``k``: ``seed + k``)
@@ -316,7 +318,7 @@ class _Plan:
     params: dict  # the defaults updated with them
     checkpoint_every: int
     threads: int
-    source: str  # "scenario" or "suite"
+    source: str  # "scenario", "suite" or "map"
     name: str
     tasks: tuple[SuiteEntry, ...]
     options: dict  # the resolved env options (train.json's env_options)
@@ -327,7 +329,7 @@ class _Plan:
 
 def _check_and_resolve(
     algo: str,
-    scenario_or_suite: str,
+    scenario_or_suite: str | Sequence,
     timesteps: int,
     seed: int,
     out_dir: str | Path,
@@ -471,7 +473,7 @@ def _summary(
         "algo": plan.algo,
         "backend": "sb3",
         "source": plan.source,
-        "scenario": plan.name if plan.source == "scenario" else None,
+        "scenario": plan.name if plan.source in ("scenario", "map") else None,
         "suite": plan.name if plan.source == "suite" else None,
         "tasks": [task.as_dict() for task in plan.tasks],
         "timesteps": int(plan.timesteps),

@@ -1,6 +1,7 @@
 """The training envs of ``vform train``: scenarios or a suite as the agent-slot ``VecEnv``.
 
-:func:`resolve_tasks` turns a scenario or suite name into frozen suite entries;
+:func:`resolve_tasks` turns a scenario or suite name into frozen suite entries (or takes
+entries whose scenario is built already: a user's map, ``vform train --map``);
 :class:`EnvFactory` builds one sub-env over them (picklable, for worker processes), a
 :class:`TaskCycle` when there are several, each sub-env starting at its own entry;
 :func:`make_training_env` puts ``n_envs`` of them behind an SB3 adapter — in-process, one
@@ -125,13 +126,29 @@ class EnvFactory:
             caps = [m for m in (task.max_steps, self.max_steps) if m is not None]
             overrides = {**self.overrides, "max_steps": min(caps) if caps else None}
             options = suites.env_options(task, overrides)  # the entry's own, e.g. its channel
-            envs.append(vform_env.parallel_env(suites.build(task), **options))
+            envs.append(vform_env.parallel_env(_scenario(task), **options))
         return envs[0] if len(envs) == 1 else TaskCycle(envs, self.start)
 
 
-def resolve_tasks(scenario_or_suite: str, seed: int) -> tuple[str, str, tuple[SuiteEntry, ...]]:
-    """``("scenario" | "suite", name, entries)`` for a scenario name, a suite name or
-    ``suite:NAME``. A single scenario is built with ``seed`` (like ``vform run``)."""
+def _scenario(task) -> vform_env.Scenario:
+    """A task's scenario: the one it carries built (a map entry's ``built``), or its registry
+    build, checked against the entry's frozen hash."""
+    built = getattr(task, "built", None)
+    return built if built is not None else suites.build(task)
+
+
+def resolve_tasks(
+    scenario_or_suite: str | Sequence, seed: int
+) -> tuple[str, str, tuple[SuiteEntry, ...]]:
+    """``("scenario" | "suite" | "map", name, entries)`` for a scenario name, a suite name or
+    ``suite:NAME``, or entries with their scenario built (``built``: one per seed of a user's
+    map, :class:`vform_eval.map_task.MapEntry`), which train as they are. A single scenario
+    is built with ``seed`` (like ``vform run``)."""
+    if not isinstance(scenario_or_suite, str):
+        entries = tuple(scenario_or_suite)
+        if not entries or any(getattr(entry, "built", None) is None for entry in entries):
+            raise ValueError("expected a scenario, a suite, or entries with a built scenario")
+        return "map", entries[0].scenario, entries
     kind, _, rest = scenario_or_suite.partition(":")
     if rest and kind == "suite":
         return "suite", rest, tuple(suites.suite(rest))

@@ -1,6 +1,6 @@
 """Every command takes a map the same way (issue 15): ``--map FILE --start X,Y --goal X,Y``,
-``--clearance``, ``--goal-heading`` and ``--scale`` on ``plan``, ``run``, ``compare`` and
-``sweep``, on ROS ``map_server`` maps; bad input is one line and exit status 2."""
+``--clearance``, ``--goal-heading`` and ``--scale`` on ``plan``, ``run``, ``compare``,
+``sweep`` and ``train``, on ROS ``map_server`` maps; bad input is one line and exit status 2."""
 
 from __future__ import annotations
 
@@ -173,6 +173,41 @@ def test_compare_on_a_map(tmp_path, depot, capsys):
     assert comparison_refusal(out) is None  # a folder vform compare may replace
 
 
+def test_train_on_a_map_then_run_the_model_there(tmp_path, depot, capsys):
+    """PPO and BC train on the map's scenario (planned for --seed at --scale), record the map
+    in train.json, and the PPO model then drives a run on the same map."""
+    model = tmp_path / "ppo"
+    argv = ["train", "--algo", "ppo", *_depot_args(depot), *SCALE, "--timesteps", "640"]
+    argv += ["--envs", "1", "--hp", "n_steps=64", "--hp", "batch_size=64", "--max-steps", "40"]
+    assert main([*argv, "--quiet", "--out", str(model)]) == 0
+    assert json.loads(capsys.readouterr().out)["num_timesteps"] >= 640
+    summary = json.loads((model / "train.json").read_text())
+    assert summary["source"] == "map" and summary["scenario"] == "depot"
+    (task,) = summary["tasks"]
+    assert task["map"]["file"] == str(depot) and task["map"]["start"] == [1.2, 3.0]
+    assert summary["env_options"]["length_scale"] == pytest.approx(0.3)
+    run_dir = tmp_path / "run"
+    argv = ["run", "--policy", f"ppo:{model / 'model.zip'}", *_depot_args(depot), *SCALE]
+    assert main([*argv, "--steps", "20", "--quiet", "--out", str(run_dir)]) == 0
+    assert load_run(run_dir).poses.shape[0] == 21  # the start and 20 steps
+    bc = tmp_path / "bc"
+    argv = ["train", "--algo", "bc", *_depot_args(depot), *SCALE, "--timesteps", "200"]
+    assert main([*argv, "--hp", "epochs=1", "--max-steps", "30", "--quiet", "--out", str(bc)]) == 0
+    capsys.readouterr()
+    summary = json.loads((bc / "train.json").read_text())
+    assert summary["source"] == "map" and summary["tasks"][0]["map"]["file"] == str(depot)
+
+
+def test_train_needs_a_source_and_checks_its_output_before_planning(tmp_path, depot, capsys):
+    argv = ["train", "--algo", "ppo", "--timesteps", "64", "--out", str(tmp_path / "m")]
+    _one_line(capsys, _status(argv), "give --scenario NAME, --suite NAME or --map FILE")
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    argv = ["train", "--algo", "ppo", *_depot_args(depot), *SCALE, "--timesteps", "64"]
+    _one_line(capsys, _status([*argv, "--out", str(blocker / "m")]), str(blocker))
+    assert blocker.read_text() == "not a folder"
+
+
 def test_sweep_on_a_map_resumes_and_refuses_a_changed_map(tmp_path, depot, capsys):
     out = tmp_path / "sweep"
     argv = ["sweep", *_depot_args(depot), *SCALE, "--grid", "sigma_pos=0,0.01"]
@@ -218,6 +253,7 @@ COMMANDS = {
     "plan": ["plan", "--out", "{out}.png"],
     "compare": ["compare", "--policies", "pf", "--quiet", "--out", "{out}"],
     "sweep": ["sweep", "--grid", "sigma_pos=0", "--quiet", "--out", "{out}"],
+    "train": ["train", "--algo", "ppo", "--timesteps", "64", "--quiet", "--out", "{out}"],
 }
 
 
@@ -246,6 +282,8 @@ def test_misuse_is_one_line_before_any_work(tmp_path, depot, capsys, command, ex
         ("plan", "--scenario"),
         ("sweep", "--scenario"),
         ("compare", "--suite"),
+        ("train", "--scenario"),
+        ("train", "--suite"),
     ],
 )
 def test_a_scenario_and_a_map_are_one_line(tmp_path, depot, capsys, command, source):

@@ -1,11 +1,10 @@
 """Where an episode flies, as every command takes it: ``--scenario NAME`` or ``--map FILE
 --start X,Y --goal X,Y [--clearance D] [--goal-heading DEG]``, and ``--scale S``.
 
-``vform run``, ``plan``, ``compare`` and ``sweep`` add these flags with
-:func:`add_scenario_args` (``vform train`` takes ``--scale`` alone: :func:`add_scale`),
-check them with :func:`check_scenario_args` before any work, and build the scenario with
-:func:`map_task` and :func:`build_scenario`, so a map is read and planned the same way
-everywhere.
+``vform run``, ``plan``, ``compare``, ``sweep`` and ``train`` add these flags with
+:func:`add_scenario_args`, check them with :func:`check_scenario_args` before any work, and
+build the scenario with :func:`map_task` and :func:`build_scenario`, so a map is read and
+planned the same way everywhere.
 
 ``--scale S`` (the env option ``length_scale``, :func:`apply_scale`) adapts the paper's
 setup to robots ``S`` times the paper's size: every length and speed default of the env,

@@ -6,6 +6,8 @@ vform train --algo bc --suite standard --timesteps 500000 --out /tmp/bc
 vform train --algo dagger --suite standard --timesteps 500000 --hp rounds=5 --out /tmp/dagger
 vform train --algo ppo --suite standard --timesteps 1e6 --init /tmp/dagger --out /tmp/ppo_init
 vform train --algo sac --suite smoke --timesteps 50000 --out /tmp/sac --envs 1
+vform train --algo bc --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 \
+    --timesteps 300000 --out /tmp/bc_depot
 vform train --algo ppo --scenario open --timesteps 400000 --out /tmp/ppo_open \
     --resume /tmp/ppo_open/checkpoints/ppo_200000_steps.zip
 vform train --backend rllib --algo appo --scenario open --timesteps 200000 --env-runners 2 \
@@ -24,8 +26,16 @@ from pathlib import Path
 
 from vform_cli.args import add_env_overrides, cap, count, key_value, unique_pairs
 from vform_cli.errors import UsageError
-from vform_cli.scenario_args import add_scale, apply_scale
+from vform_cli.scenario_args import (
+    add_scenario_args,
+    apply_scale,
+    build_scenario,
+    check_scenario_args,
+    map_task,
+)
+from vform_eval.map_task import MapEntry
 from vform_eval.policies import TRAINED_KINDS
+from vform_io.paths import check_writable_folder
 
 VEC_CHOICES = ("auto", "subproc", "inproc")
 BACKENDS = ("sb3", "rllib")
@@ -79,7 +89,7 @@ def add_parser(commands) -> None:
         "(the rllib extra; --hp keys are then RLlib's names, e.g. lr, "
         "train_batch_size_per_learner, fcnet_hiddens)",
     )
-    source = parser.add_mutually_exclusive_group(required=True)
+    source = parser.add_mutually_exclusive_group()
     source.add_argument("--scenario", help="train on one scenario (built with --seed)")
     source.add_argument("--suite", help="cycle training episodes over a suite's scenarios")
     parser.add_argument("--timesteps", type=count, required=True, help="total robot transitions")
@@ -118,7 +128,7 @@ def add_parser(commands) -> None:
         parser,
         "env override (EnvConfig field), repeatable, e.g. --set collision=20",
     )
-    add_scale(parser)
+    add_scenario_args(parser, scenario=False)  # --map ... (planned with --seed), --scale
     parser.add_argument(
         "--hp",
         type=key_value,
@@ -209,7 +219,20 @@ def _check_backend_flags(args: argparse.Namespace) -> None:
         raise UsageError("--init starts a new training: it does not go with --resume")
 
 
+def _target(args: argparse.Namespace, overrides: dict) -> str | tuple[MapEntry]:
+    """What to train on: ``--scenario``'s or ``--suite``'s name, or the ``--map`` entry
+    (planned here, for ``--seed``, the V and the length scale of the env options)."""
+    task = map_task(args)  # a bad file fails here, before the plan
+    if task is None:
+        return args.scenario if args.scenario is not None else f"suite:{args.suite}"
+    check_writable_folder(args.out)  # before the plan, the first work of a --map training
+    return (MapEntry(task, args.seed, build_scenario(args, args.seed, overrides, task)),)
+
+
 def run(args: argparse.Namespace) -> int:
+    check_scenario_args(args, "--suite" if args.suite is not None else "--scenario")
+    if args.map is None and args.scenario is None and args.suite is None:
+        raise UsageError("give --scenario NAME, --suite NAME or --map FILE")
     _check_backend_flags(args)
     if args.max_steps is _UNSET:
         args.max_steps = None if args.algo in IMITATION_ALGOS else _RL_MAX_STEPS
@@ -222,8 +245,9 @@ def run(args: argparse.Namespace) -> int:
     hyperparameters = unique_pairs("--hp", args.hp)
     if "max_steps" in overrides:
         raise UsageError("give the episode cap as --max-steps, not --set max_steps=...")
+    target = _target(args, overrides)
     if args.backend == "rllib":
-        return _run_rllib(args, overrides, hyperparameters)
+        return _run_rllib(args, target, overrides, hyperparameters)
     # SB3 and torch load only when a training actually starts: `vform --help` stays fast.
     from baselines.train import train
 
@@ -232,10 +256,10 @@ def run(args: argparse.Namespace) -> int:
     if args.init is not None and not (args.init.is_file() or (args.init / "model.zip").is_file()):
         raise UsageError(f"init model {args.init} not found (a .zip, or a folder with model.zip)")
     if args.algo in IMITATION_ALGOS:
-        return _run_imitation(args, overrides, hyperparameters, train)
+        return _run_imitation(args, target, overrides, hyperparameters, train)
     result = train(
         args.algo,
-        args.scenario if args.scenario is not None else f"suite:{args.suite}",
+        target,
         args.timesteps,
         args.seed,
         args.out,
@@ -265,11 +289,13 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_imitation(args: argparse.Namespace, overrides: dict, hyperparameters: dict, train) -> int:
+def _run_imitation(
+    args: argparse.Namespace, target, overrides: dict, hyperparameters: dict, train
+) -> int:
     """bc / dagger; prints the model, the labelled transitions and each round's losses."""
     result = train(
         args.algo,
-        args.scenario if args.scenario is not None else f"suite:{args.suite}",
+        target,
         args.timesteps,
         args.seed,
         args.out,
@@ -299,7 +325,7 @@ def _run_imitation(args: argparse.Namespace, overrides: dict, hyperparameters: d
     return 0
 
 
-def _run_rllib(args: argparse.Namespace, overrides: dict, hyperparameters: dict) -> int:
+def _run_rllib(args: argparse.Namespace, target, overrides: dict, hyperparameters: dict) -> int:
     # Ray and RLlib load only for an RLlib training (the rllib extra); every argument is
     # checked by train_rllib before Ray starts.
     try:
@@ -311,7 +337,7 @@ def _run_rllib(args: argparse.Namespace, overrides: dict, hyperparameters: dict)
 
     result = train_rllib(
         args.algo,
-        args.scenario if args.scenario is not None else f"suite:{args.suite}",
+        target,
         args.timesteps,
         args.seed,
         args.out,

@@ -391,3 +391,19 @@ def test_overwrite_replaces_the_whole_training_at_the_end(tmp_path, fake_algorit
     with pytest.raises(FileExistsError, match=re.escape("already exists (pass --overwrite)")):
         _rllib(proj)
     assert _tree(tmp_path) == before
+
+
+def test_cli_trains_on_a_map(tmp_path, capsys):
+    """--map with --backend rllib: the planned scenario travels to the env runners as built."""
+    occupied = np.zeros((30, 60), dtype=bool)
+    occupied[12:18, 28:32] = True
+    np.save(tmp_path / "hall.npy", occupied)
+    out = tmp_path / "run"
+    argv = ["train", "--backend", "rllib", "--algo", "ppo", "--map", str(tmp_path / "hall.npy")]
+    argv += ["--start", "5,15", "--goal", "55,15", "--timesteps", "100", "--max-steps", "20"]
+    argv += ["--out", str(out), "--quiet", *(f"--hp={k}={v}" for k, v in TINY["ppo"].items())]
+    assert main(argv) == 0
+    capsys.readouterr()
+    summary = json.loads((out / "train.json").read_text())
+    assert summary["source"] == "map" and summary["scenario"] == "hall"
+    assert summary["tasks"][0]["map"]["start"] == [5.0, 15.0]

@@ -201,8 +201,9 @@ def test_train_command_parses_and_trains(tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "argv",
+    # (No --scenario, --suite or --map: refused by the command, before any work, as --map
+    # needs its own checks: tests/test_cli_maps.py.)
     [
-        ["--algo", "ppo", "--timesteps", "10", "--out", "x"],
         ["--algo", "ppo", "--scenario", "open", "--suite", "smoke", "--timesteps", "1"],
         ["--algo", "a2c", "--scenario", "open", "--timesteps", "10", "--out", "x"],
         ["--algo", "ppo", "--scenario", "open", "--timesteps", "1.5", "--out", "x"],
