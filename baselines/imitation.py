@@ -43,7 +43,7 @@ from __future__ import annotations
 import platform
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -205,7 +205,7 @@ def _say(progress: bool, text: str) -> None:
 
 def train_imitation(
     algo: str,
-    scenario_or_suite: str | Sequence,
+    scenario_or_suite: str | Sequence | Callable,
     timesteps: int,
     seed: int,
     out_dir: str | Path,
@@ -223,8 +223,8 @@ def train_imitation(
     Args:
         algo: ``"bc"`` or ``"dagger"``.
         scenario_or_suite: A scenario name (built with ``seed``), a suite name,
-            ``suite:NAME``, or entries with their scenario built (a user's map:
-            :func:`baselines.training_envs.resolve_tasks`).
+            ``suite:NAME``, or entries with their scenario built, or a function returning
+            them (a user's map: :func:`baselines.training_envs.resolve_tasks`).
         timesteps: The budget of labelled robot transitions, over all rounds.
         seed: Seed of the student, the minibatches, the mixture, a single scenario's build;
             episode ``e`` is reset with ``seed + e``.

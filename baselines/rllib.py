@@ -42,7 +42,7 @@ import logging
 import os
 import platform
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -191,7 +191,7 @@ def _shared(agent_id, episode, **kwargs) -> str:
 
 def _check_and_resolve(
     algo: str,
-    scenario_or_suite: str | Sequence,
+    scenario_or_suite: str | Sequence | Callable,
     timesteps: int,
     seed: int,
     out_dir: str | Path,
@@ -253,7 +253,7 @@ def _check_and_resolve(
 
 def train_rllib(
     algo: str,
-    scenario_or_suite: str | Sequence,
+    scenario_or_suite: str | Sequence | Callable,
     timesteps: int,
     seed: int,
     out_dir: str | Path,
@@ -277,8 +277,8 @@ def train_rllib(
     Args:
         algo: ``"ppo"``, ``"appo"`` or ``"sac"``.
         scenario_or_suite: A scenario name (built with ``seed``), a suite name,
-            ``suite:NAME``, or entries with their scenario built (a user's map:
-            :func:`baselines.training_envs.resolve_tasks`).
+            ``suite:NAME``, or entries with their scenario built, or a function returning
+            them (a user's map: :func:`baselines.training_envs.resolve_tasks`).
         timesteps: Agent transitions to reach (whole iterations: it may overshoot).
         seed: RLlib's seed (``debugging(seed=...)``: module weights and env resets) and a
             single scenario's build.

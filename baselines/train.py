@@ -47,7 +47,7 @@ import importlib.util
 import platform
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -163,7 +163,7 @@ def _load_checkpoint(cls, resume: Path, env, algo: str, tb: str, verbose: int):
 
 def train(
     algo: str,
-    scenario_or_suite: str | Sequence,
+    scenario_or_suite: str | Sequence | Callable,
     timesteps: int,
     seed: int,
     out_dir: str | Path,
@@ -193,8 +193,8 @@ def train(
     Args:
         algo: ``"ppo"`` or ``"sac"`` (or ``"bc"`` / ``"dagger"``, above).
         scenario_or_suite: A scenario name (built with ``seed``), a suite name,
-            ``suite:NAME``, or entries with their scenario built (a user's map:
-            :func:`baselines.training_envs.resolve_tasks`).
+            ``suite:NAME``, or entries with their scenario built, or a function returning
+            them (a user's map: :func:`baselines.training_envs.resolve_tasks`).
         timesteps: Total agent transitions to reach; when resuming, training continues from
             the checkpoint's count up to this total.
         seed: Seed of the model, the sub-envs' first resets (sub-env ``k``: ``seed + k``)
@@ -329,7 +329,7 @@ class _Plan:
 
 def _check_and_resolve(
     algo: str,
-    scenario_or_suite: str | Sequence,
+    scenario_or_suite: str | Sequence | Callable,
     timesteps: int,
     seed: int,
     out_dir: str | Path,

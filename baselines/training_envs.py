@@ -15,7 +15,7 @@ evaluation env against).
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -138,12 +138,15 @@ def _scenario(task) -> vform_env.Scenario:
 
 
 def resolve_tasks(
-    scenario_or_suite: str | Sequence, seed: int
+    scenario_or_suite: str | Sequence | Callable[[], Sequence], seed: int
 ) -> tuple[str, str, tuple[SuiteEntry, ...]]:
     """``("scenario" | "suite" | "map", name, entries)`` for a scenario name, a suite name or
     ``suite:NAME``, or entries with their scenario built (``built``: one per seed of a user's
-    map, :class:`vform_eval.map_task.MapEntry`), which train as they are. A single scenario
-    is built with ``seed`` (like ``vform run``)."""
+    map, :class:`vform_eval.map_task.MapEntry`), which train as they are, or a function
+    returning those (called here, after a training's checks: planning a map is work). A
+    single scenario is built with ``seed`` (like ``vform run``)."""
+    if callable(scenario_or_suite):
+        scenario_or_suite = scenario_or_suite()
     if not isinstance(scenario_or_suite, str):
         entries = tuple(scenario_or_suite)
         if not entries or any(getattr(entry, "built", None) is None for entry in entries):

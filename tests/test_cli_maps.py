@@ -198,14 +198,31 @@ def test_train_on_a_map_then_run_the_model_there(tmp_path, depot, capsys):
     assert summary["source"] == "map" and summary["tasks"][0]["map"]["file"] == str(depot)
 
 
-def test_train_needs_a_source_and_checks_its_output_before_planning(tmp_path, depot, capsys):
+def test_train_refuses_bad_input_before_planning_the_map(tmp_path, depot, capsys, monkeypatch):
+    """No source at all, an unwritable --out, a bad --hp or --set, a missing --init or
+    --resume: one line each, and the map is never planned (planning is the first work; the
+    training checks its output folder before it too)."""
+
+    def planned(*args, **kwargs):
+        raise AssertionError("the map was planned before the input was checked")
+
+    monkeypatch.setattr(MapTask, "build", planned)
     argv = ["train", "--algo", "ppo", "--timesteps", "64", "--out", str(tmp_path / "m")]
     _one_line(capsys, _status(argv), "give --scenario NAME, --suite NAME or --map FILE")
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    argv = ["train", "--algo", "ppo", *_depot_args(depot), *SCALE, "--timesteps", "64"]
-    _one_line(capsys, _status([*argv, "--out", str(blocker / "m")]), str(blocker))
+    base = ["train", "--algo", "ppo", *_depot_args(depot), *SCALE, "--timesteps", "64"]
+    out = ["--out", str(tmp_path / "m")]
+    for extra, message in [
+        (["--out", str(blocker / "m")], str(blocker)),
+        ([*out, "--hp", "bogus=1"], "bogus"),
+        ([*out, "--set", "bogus=1"], "bogus"),
+        ([*out, "--init", str(tmp_path / "none")], "not found"),
+        ([*out, "--resume", str(tmp_path / "none.zip")], "not found"),
+    ]:
+        _one_line(capsys, _status([*base, *extra]), message)
     assert blocker.read_text() == "not a folder"
+    assert not (tmp_path / "m").exists()
 
 
 def test_sweep_on_a_map_resumes_and_refuses_a_changed_map(tmp_path, depot, capsys):

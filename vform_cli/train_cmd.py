@@ -19,6 +19,7 @@ vform train --backend rllib --algo ppo --suite standard --timesteps 1e6 --env-ru
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shlex
 import sys
@@ -35,7 +36,6 @@ from vform_cli.scenario_args import (
 )
 from vform_eval.map_task import MapEntry
 from vform_eval.policies import TRAINED_KINDS
-from vform_io.paths import check_writable_folder
 
 VEC_CHOICES = ("auto", "subproc", "inproc")
 BACKENDS = ("sb3", "rllib")
@@ -219,13 +219,18 @@ def _check_backend_flags(args: argparse.Namespace) -> None:
         raise UsageError("--init starts a new training: it does not go with --resume")
 
 
-def _target(args: argparse.Namespace, overrides: dict) -> str | tuple[MapEntry]:
-    """What to train on: ``--scenario``'s or ``--suite``'s name, or the ``--map`` entry
-    (planned here, for ``--seed``, the V and the length scale of the env options)."""
-    task = map_task(args)  # a bad file fails here, before the plan
+def _target(args: argparse.Namespace, overrides: dict):
+    """What to train on: ``--scenario``'s or ``--suite``'s name, or for ``--map`` (the file
+    read here: a bad one fails now) a function returning its entry, planned for ``--seed``,
+    the V and the length scale of the env options; the training calls it after every check
+    of its own (:func:`baselines.training_envs.resolve_tasks`)."""
+    task = map_task(args)
     if task is None:
         return args.scenario if args.scenario is not None else f"suite:{args.suite}"
-    check_writable_folder(args.out)  # before the plan, the first work of a --map training
+    return functools.partial(_map_entries, args, overrides, task)
+
+
+def _map_entries(args: argparse.Namespace, overrides: dict, task) -> tuple[MapEntry]:
     return (MapEntry(task, args.seed, build_scenario(args, args.seed, overrides, task)),)
 
 

@@ -15,6 +15,7 @@ touch pymunk.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import weakref
 
 import numba
@@ -74,8 +75,12 @@ def track(world) -> None:
 
 @atexit.register
 def _empty_live_worlds() -> None:
+    # Best effort, World by World: one that cannot be emptied must not leave the others
+    # full (each would crash the exit). A handler registered before this module was imported
+    # runs after this one and finds the spaces empty.
     for world in list(_LIVE):
-        world._empty()
+        with contextlib.suppress(Exception):
+            world._empty()
 
 
 def batch_data(fields: pymunk.batch.BodyFields, buffer: pymunk.batch.Buffer):

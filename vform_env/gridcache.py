@@ -221,6 +221,8 @@ class NearbyCells:
             centres: ``(P, k, 2)`` float64 output, nearest first; the rest left as it was.
             counts: ``(P,)`` int64 output.
         """
+        if len(points) != len(self._state):  # the kernel indexes its lists by row, unchecked
+            raise ValueError(f"NearbyCells: {len(self._state)} points, got {len(points)}")
         if centres.shape[1] >= self._order.shape[1]:
             self.grid.nearest_cells_into(points, self.radius, centres, counts)
             return

@@ -85,11 +85,14 @@ def test_a_crowded_walk_matches_brute_force():
     assert full == 120
 
 
-def test_the_radius_must_be_finite_and_positive():
+def test_the_radius_must_be_finite_and_positive_and_the_points_as_many_as_built_for():
     grid = GridMap(np.zeros((4, 4), bool))
     for radius in (0.0, -1.0, np.inf, np.nan):
         with pytest.raises(ValueError, match="radius"):
             NearbyCells(grid, 3, radius)
+    nearby = NearbyCells(grid, 2, 1.0)
+    with pytest.raises(ValueError, match="2 points, got 6"):
+        nearby.query(np.zeros((6, 2)), np.zeros((6, 4, 2)), np.zeros(6, dtype=np.int64))
 
 
 def test_env_infos_are_those_of_a_fresh_scan_every_step():
