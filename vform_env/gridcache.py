@@ -2,7 +2,7 @@
 
 The env asks every step, for every robot, for the ``k`` nearest occupied cells within the
 obstacle filter radius ``R`` (:func:`vform_env.gridindex.nearest_kernel`). On a big scanned map
-that ring scan costs ~4-5 us per robot: it walks the rings of blocks out to ``R`` when few
+that ring scan costs ~3-5 us per robot: it walks the rings of blocks out to ``R`` when few
 cells are near, and sorts ~100-200 candidates when a rack's face is near, while the robot
 moved about a sixtieth of ``R`` since the last step.
 
