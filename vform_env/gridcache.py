@@ -37,12 +37,14 @@ import numpy as np
 from vform_env.gridindex import nearest_one, nearest_scratch
 from vform_env.gridmap import GridMap
 
-__all__ = ["MARGIN", "NearbyCells"]
+__all__ = ["MARGIN", "MAX_BYTES", "NearbyCells"]
 
 MARGIN = 0.1
 """The anchor margin ``m`` as a fraction of the radius: a robot at ``v_max`` re-anchors about
 every sixth step on the paper's scale, and a complete list covers 21 % more area than the
 disc it answers for."""
+MAX_BYTES = 64 * 2**20
+"""The most memory one :class:`NearbyCells` gives its lists [bytes]."""
 _STALE = -1  # ``state[p, 2]`` when the point has no list: scan at the next query
 _EPS = 1e-9
 
@@ -191,7 +193,13 @@ class NearbyCells:
         grid: The map (the lists describe it only).
         num_points: ``P``, the points asked about at each query (one per robot).
         radius: Search radius [map units], finite and > 0.
-        capacity: Most cells listed per point (more than the ``k`` asked for).
+        capacity: Most cells listed per point (more than the ``k`` asked for), cut so that the
+            lists take at most :data:`MAX_BYTES` (32 bytes per listed cell): a vector env of
+            thousands of envs of many robots gets shorter lists, or none that can answer
+            (``k >= capacity``: every query then scans the rings, as without lists).
+
+    Attributes:
+        capacity: The cells listed per point.
     """
 
     def __init__(self, grid: GridMap, num_points: int, radius: float, capacity: int = 256):
@@ -199,9 +207,10 @@ class NearbyCells:
             raise ValueError(f"NearbyCells: radius must be finite and > 0, got {radius!r}")
         self.grid, self.radius = grid, float(radius)
         self.margin = MARGIN * self.radius
+        self.capacity = max(1, min(int(capacity), MAX_BYTES // (32 * max(1, num_points))))
         self._state = np.empty((num_points, 4))
-        self._order = np.zeros((num_points, capacity), dtype=np.int64)
-        self._table = np.zeros((num_points, capacity, 3))
+        self._order = np.zeros((num_points, self.capacity), dtype=np.int64)
+        self._table = np.zeros((num_points, self.capacity, 3))
         self.reset()
 
     def __len__(self) -> int:
@@ -223,7 +232,7 @@ class NearbyCells:
         """
         if len(points) != len(self._state):  # the kernel indexes its lists by row, unchecked
             raise ValueError(f"NearbyCells: {len(self._state)} points, got {len(points)}")
-        if centres.shape[1] >= self._order.shape[1]:
+        if centres.shape[1] >= self.capacity:
             self.grid.nearest_cells_into(points, self.radius, centres, counts)
             return
         _list_kernel(

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import vform_env
-from vform_env.gridcache import NearbyCells
+from vform_env.gridcache import MAX_BYTES, NearbyCells
 from vform_env.gridmap import GridMap
 
 
@@ -91,8 +91,25 @@ def test_the_radius_must_be_finite_and_positive_and_the_points_as_many_as_built_
         with pytest.raises(ValueError, match="radius"):
             NearbyCells(grid, 3, radius)
     nearby = NearbyCells(grid, 2, 1.0)
+    assert nearby.capacity == 256
     with pytest.raises(ValueError, match="2 points, got 6"):
         nearby.query(np.zeros((6, 2)), np.zeros((6, 4, 2)), np.zeros(6, dtype=np.int64))
+
+
+def test_many_points_get_shorter_lists_and_the_same_answers():
+    """300,000 points: the lists stay within MAX_BYTES, too short to answer k = 8, so every
+    query scans the rings (the same answers, as ever)."""
+    rng = np.random.default_rng(5)
+    grid = GridMap(rng.random((40, 40)) < 0.2, 0.5)
+    nearby = NearbyCells(grid, 300_000, 3.0)
+    assert nearby.capacity * 32 * 300_000 <= MAX_BYTES and nearby.capacity < 8
+    points = rng.uniform(0.0, 20.0, (300_000, 2))
+    got, got_n = np.zeros((300_000, 8, 2)), np.zeros(300_000, dtype=np.int64)
+    nearby.query(points, got, got_n)
+    want, want_n = np.zeros_like(got), np.zeros_like(got_n)
+    grid.nearest_cells_into(points, 3.0, want, want_n)
+    np.testing.assert_array_equal(got_n, want_n)
+    np.testing.assert_array_equal(got, want)
 
 
 def test_env_infos_are_those_of_a_fresh_scan_every_step():
