@@ -205,8 +205,10 @@ class BatchSensing:
             key: getattr(env._full_info_builder, name) for key, name in _CONSTANT_INFOS
         }
         self.cell_slots = env._cells_buffer.shape[1]
-        # Robot j of row b is point b N + j of the caches (used when the whole batch senses).
-        self.nearby = NearbyCells(env.grid, batch * n, cfg.obstacle_filter_radius)
+        # Robot j of row b is point b N + j of the cell lists, made when the whole batch first
+        # senses together (a batch of a cycling vector env may never).
+        self.points = batch * n
+        self.nearby: NearbyCells | None = None
         self.obstacle_slots = np.arange(cfg.max_obstacles)
         p = cfg.max_moving
         self.moving = (np.zeros((n, p, 2)), np.zeros((n, p, 2)), np.zeros((n, p)))
@@ -283,7 +285,9 @@ class BatchSensing:
         cells = np.zeros((s, n, self.cell_slots, 2))
         counts = np.zeros((s, n), dtype=np.int64)
         points = measured[:, :, :2].reshape(s * n, 2)
-        if s * n == len(self.nearby):
+        if s * n == self.points:
+            if self.nearby is None:
+                self.nearby = NearbyCells(envs[0].grid, self.points, cfg.obstacle_filter_radius)
             self.nearby.query(points, cells.reshape(s * n, -1, 2), counts.reshape(-1))
         else:
             envs[0].grid.nearest_cells_into(
