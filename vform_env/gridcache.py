@@ -96,9 +96,7 @@ def _rescan(bits, counts, empty, cols, res, ox, oy, px, py, reach, state, order,
     with the ring scan's arithmetic: the same bits)."""
     capacity = order.shape[0]
     scratch = nearest_scratch(capacity, counts)
-    held = nearest_one(
-        bits, counts, empty, cols, res, ox, oy, px, py, reach, capacity, scratch, np.inf
-    )
+    held = nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, reach, capacity, scratch)
     for j in range(held):
         flat = scratch[1][j]
         order[j] = flat
@@ -175,9 +173,7 @@ def _list_kernel(
                 break
         if n < 0:  # a full list scanned from here still cannot vouch (ties at its end)
             scratch = nearest_scratch(k, counts)
-            n = nearest_one(
-                bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch, np.inf
-            )
+            n = nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch)
             best[:n], index[:n] = scratch[0][:n], scratch[1][:n]
         for s in range(n):
             row, col = index[s] // cols, index[s] % cols

@@ -52,9 +52,8 @@ _SLACK = 1e-6
 _LOW_BIT = np.array([(b & -b).bit_length() - 1 for b in range(256)], dtype=np.int64)
 _LOW_BIT.setflags(write=False)
 _POPCOUNT = np.array([bin(b).count("1") for b in range(256)], dtype=np.uint8)
-# Up to this many candidates an insertion sort alone is faster than the bucket pass of
-# :func:`sort_candidates` (they arrive nearly in order: ~90 of them sort in ~0.9 us by
-# insertion, ~1.3 us by buckets).
+# Up to this many candidates an insertion sort alone is faster than :func:`_sort`'s bucket pass
+# (they arrive nearly in order: ~90 of them sort in ~0.9 us by insertion, ~1.3 us by buckets).
 _INSERTION_MAX = 96
 
 
@@ -132,7 +131,7 @@ def _insertion_sort(dist, index, size) -> None:
 
 
 @numba.njit(cache=True)
-def sort_candidates(dist, index, size, spare_dist, spare_index, bins) -> None:
+def _sort(dist, index, size, spare_dist, spare_index, bins) -> None:
     """Sorts ``dist[:size], index[:size]`` best first: a bucket pass, then an insertion pass.
 
     The buckets split ``[min, max]`` of ``dist`` evenly, two per entry, so after the
@@ -214,11 +213,8 @@ def _queue_line(line, counts, empty, window, geometry, limit, queue_lb, queue_bl
 
 
 @numba.njit(cache=True)
-def nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch, bound):
+def nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch) -> int:
     """The up to ``k`` nearest occupied cells within ``radius`` of ``(px, py)``.
-
-    ``bound`` is a ``d2`` that the ``k``-th nearest occupied cell of the whole map is known not
-    to exceed (``inf`` if none is known): cells beyond it are never candidates.
 
     Leaves their ``d2`` and row-major indices in ``scratch[0]`` and ``scratch[1]``, nearest
     first (ties: lower index first), and returns how many it found. Candidates are appended
@@ -243,7 +239,7 @@ def nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scrat
     found = 0
     # The k-th best of the candidates at the last cut: cells ranking after it cannot be in the
     # answer. (Cutting before each ring as well tightens it sooner but costs more than it saves.)
-    limit, limit_index = min(r2, bound), rows * cols
+    limit, limit_index = r2, rows * cols
     for ring in range(first, last + 1):
         if ring > 0:
             # Cells in ring j are at least (j - 1) BLOCK + 1/2 cells away along one axis.
@@ -292,10 +288,10 @@ def nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scrat
                     best[found], index[found] = d2, flat
                     found += 1
                     if found == capacity:
-                        sort_candidates(best, index, found, spare_dist, spare_index, bins)
+                        _sort(best, index, found, spare_dist, spare_index, bins)
                         found = k
                         limit, limit_index = best[k - 1], index[k - 1]
-    sort_candidates(best, index, found, spare_dist, spare_index, bins)
+    _sort(best, index, found, spare_dist, spare_index, bins)
     return min(found, k)
 
 
@@ -330,7 +326,7 @@ def nearest_kernel(bits, counts, empty, cols, res, ox, oy, points, radius, centr
     index = scratch[1]
     for p in range(points.shape[0]):
         px, py = points[p, 0], points[p, 1]
-        n = nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch, np.inf)
+        n = nearest_one(bits, counts, empty, cols, res, ox, oy, px, py, radius, k, scratch)
         for s in range(n):
             row, col = index[s] // cols, index[s] % cols
             centres[p, s, 0] = ox + (col + 0.5) * res
