@@ -1,9 +1,11 @@
 """Env steps per second, each vform env beside its peer, in interleaved rounds.
 
 1. Parallel env: vform (5 robots, the paper map) beside mpe2's ``simple_spread`` (N = 5,
-   continuous); goal 15x. Beside them, the rate of a step that only builds the parallel
-   API's outputs (fresh info arrays of every key, the per-agent dicts): the ceiling of any
-   step that keeps those outputs.
+   continuous); goal 15x. Beside them, two parts of vform's step alone: building the
+   parallel API's outputs (fresh arrays of the per-step info keys, the per-agent dicts) and
+   the physics (one control step of the world under the same actions). A step that did
+   both and nothing else would run at the "floor" rate: the ceiling of any step that keeps
+   them.
 2. Vector env: :class:`vform_env.VectorVFormationEnv` (64 envs of the paper map, 5 robots)
    beside VMAS ``navigation`` (5 agents, 64 envs, CPU, one torch thread); env-steps/s (one
    env-step = one step of one env), goal 2x.
@@ -28,6 +30,7 @@ import torch
 import vmas
 
 import vform_env
+from vform_env.infos import STEP_KEYS
 from vform_env.vector import VectorVFormationEnv
 
 from _common import emit, parse_args, require_at_least
@@ -60,17 +63,33 @@ def _rate(env, actions: list[dict], steps: int) -> float:
 
 def _output_rate(env, steps: int) -> float:
     """Steps/s of a step that did nothing but build ``env``'s outputs as ``step`` returns
-    them: fresh ``(N, ...)`` arrays of every info key handed out as per-agent dicts, and the
-    observation, reward, termination and truncation dicts (its InfoBuilder, read here)."""
+    them: fresh ``(N, ...)`` arrays of every per-step info key, handed out with the constant
+    ones as per-agent dicts, and the observation, reward, termination and truncation dicts
+    (its InfoBuilder, read here)."""
     builder, names = env._info_builder, env.possible_agents
     observations = np.zeros((len(names), env.obs_size), dtype=np.float32)
     reward = np.zeros(len(names))
+    reference = env._reference_rows()
     start = time.perf_counter()
     for _ in range(steps):
-        builder.dicts(names, builder.allocate())
+        builder.dicts(names, builder.allocate_step(), *reference, 0.0)
         dict(zip(names, observations.copy(), strict=True))
         dict(zip(names, reward.tolist(), strict=True))
         dict.fromkeys(names, False), dict.fromkeys(names, False)
+    return steps / (time.perf_counter() - start)
+
+
+def _physics_rate(env, actions: list[dict], steps: int) -> float:
+    """Steps/s of the physics alone: the env's world advanced one control step (its
+    substeps, contacts counted) under the same actions, clipped, and its poses read back."""
+    world, names = env.world, env.possible_agents
+    low, high = env._spaces.action_low, env._spaces.action_high
+    commands = [np.clip(np.array([a[n] for n in names], dtype=float), low, high) for a in actions]
+    poses = world.poses
+    start = time.perf_counter()
+    for k in range(steps):
+        world.advance(commands[k % len(commands)], poses[:, 2])
+        poses = world.poses
     return steps / (time.perf_counter() - start)
 
 
@@ -152,16 +171,25 @@ def main(argv: list[str] | None = None) -> dict:
         {a: rng.uniform(0, 1, mpe.action_space(a).shape).astype(np.float32) for a in mpe.agents}
         for _ in range(500)
     ]
+    # The physics alone runs on an env of its own: advancing ``ours``'s world outside its
+    # steps would leave the env out of step with it.
+    physics = vform_env.parallel_env("paper", num_robots=5, max_steps=horizon)
+    physics.reset(seed=0)
     _rate(ours, our_actions, args.warmup)  # compile the numba kernels, warm caches
     _rate(mpe, mpe_actions, args.warmup)
     _output_rate(ours, args.warmup)
-    vform_rates, mpe_rates, output_rates = [], [], []
+    _physics_rate(physics, our_actions, args.warmup)
+    vform_rates, mpe_rates, output_rates, physics_rates = [], [], [], []
     for _ in range(args.rounds):
         vform_rates.append(_rate(ours, our_actions, args.steps))
         mpe_rates.append(_rate(mpe, mpe_actions, args.steps))
         output_rates.append(_output_rate(ours, args.steps))
+        physics_rates.append(_physics_rate(physics, our_actions, args.steps))
     vform_rate, mpe_rate = statistics.median(vform_rates), statistics.median(mpe_rates)
     output_rate = statistics.median(output_rates)
+    physics_rate = statistics.median(physics_rates)
+    # A step that did only these two things: the ceiling of any step that keeps both.
+    floor_rate = 1.0 / (1.0 / output_rate + 1.0 / physics_rate)
     shapes = ours.world.num_obstacle_shapes
     print(
         f"vform  paper map, 5 robots, {ours.grid.occupancy.sum()} occupied cells as {shapes} "
@@ -170,9 +198,21 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"mpe2   {MPE_ENV} ({version('mpe2')}), N=5, continuous: {mpe_rate:8.0f} steps/s")
     print(f"ratio  {vform_rate / mpe_rate:.2f}x (goal {PARALLEL_GOAL:g}x)")
     print(
-        f"floor  the outputs alone (fresh infos of {len(ours._info_builder.layout)} keys, "
-        f"per-agent dicts): {output_rate:8.0f} steps/s = {output_rate / mpe_rate:.1f}x mpe2, "
-        "the ceiling of a step that keeps them"
+        f"parts  the outputs alone (fresh infos of {len(STEP_KEYS)} of "
+        f"{len(ours._info_builder.layout)} keys, per-agent dicts): {output_rate:8.0f} steps/s; "
+        f"the physics alone: {physics_rate:8.0f} steps/s"
+    )
+    print(
+        f"floor  both, nothing else: {floor_rate:8.0f} steps/s = {floor_rate / mpe_rate:.1f}x "
+        "mpe2, the ceiling of a step that keeps them"
+    )
+    # Per step [us]: what the goal allows, what the two parts take, what the rest takes.
+    budget_us = 1e6 / (PARALLEL_GOAL * mpe_rate)
+    parts_us, rest_us = 1e6 / floor_rate, 1e6 / vform_rate - 1e6 / floor_rate
+    print(
+        f"budget {budget_us:.0f} us per step at {PARALLEL_GOAL:g}x: outputs and physics take "
+        f"{parts_us:.0f} us, the rest of the step (checks, sensing, rewards, termination) "
+        f"{rest_us:.0f} us"
     )
     vector = vector_rates(args)
     return emit(
@@ -184,6 +224,12 @@ def main(argv: list[str] | None = None) -> dict:
             "goal_met": vform_rate / mpe_rate >= PARALLEL_GOAL,
             "output_only_steps_per_s": round(output_rate, 1),
             "output_only_ratio": round(output_rate / mpe_rate, 3),
+            "physics_only_steps_per_s": round(physics_rate, 1),
+            "outputs_and_physics_steps_per_s": round(floor_rate, 1),
+            "outputs_and_physics_ratio": round(floor_rate / mpe_rate, 3),
+            "goal_step_budget_us": round(budget_us, 2),
+            "outputs_and_physics_us": round(parts_us, 2),
+            "rest_of_step_us": round(rest_us, 2),
             **vector,
             "robots": 5,
             "physics_substeps": ours.config.physics_substeps,

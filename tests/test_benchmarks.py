@@ -29,6 +29,11 @@ EXPECTED = {
             "ratio",
             "output_only_steps_per_s",
             "output_only_ratio",
+            "physics_only_steps_per_s",
+            "outputs_and_physics_steps_per_s",
+            "outputs_and_physics_ratio",
+            "goal_step_budget_us",
+            "outputs_and_physics_us",
             "rounds",
             "steps_per_round",
             "vector_env_steps_per_s",
@@ -36,7 +41,7 @@ EXPECTED = {
             "vector_ratio",
             "vector_batch",
         ),
-        (),
+        ("rest_of_step_us",),
         ("goal_met", "vector_goal_met"),
     ),
     "planning": (
@@ -169,6 +174,14 @@ def test_quick_mode_figures_agree_with_each_other(quick_run):
         assert report["goal_met"] == (report["ratio"] >= report["goal_ratio"])
         ratio = report["output_only_steps_per_s"] / report["mpe2_steps_per_s"]
         assert report["output_only_ratio"] == pytest.approx(ratio, rel=1e-2)
+        # The floor is a step of both parts and nothing else: slower than either alone.
+        parts = 1 / report["output_only_steps_per_s"] + 1 / report["physics_only_steps_per_s"]
+        assert report["outputs_and_physics_steps_per_s"] == pytest.approx(1 / parts, rel=1e-2)
+        assert report["outputs_and_physics_us"] == pytest.approx(1e6 * parts, rel=1e-2)
+        budget = 1e6 / (report["goal_ratio"] * report["mpe2_steps_per_s"])
+        assert report["goal_step_budget_us"] == pytest.approx(budget, rel=1e-2)
+        rest = 1e6 / report["vform_steps_per_s"] - 1e6 * parts
+        assert report["rest_of_step_us"] == pytest.approx(rest, rel=1e-2, abs=0.05)
         ratio = report["vector_env_steps_per_s"] / report["vmas_env_steps_per_s"]
         assert report["vector_ratio"] == pytest.approx(ratio, rel=1e-2)
         assert report["vector_goal_met"] == (report["vector_ratio"] >= report["vector_goal_ratio"])

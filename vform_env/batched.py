@@ -39,16 +39,6 @@ if TYPE_CHECKING:
 
 __all__ = ["BatchSensing"]
 
-# Infos that are the V's constants while no robot has failed: (key, info builder attribute).
-_CONSTANT_INFOS = (
-    ("agent_index", "_agent_index"),
-    ("parent", "_parent"),
-    ("layer", "_layer"),
-    ("offset", "_offset"),
-    ("formation_offset", "_formation_offset"),
-    ("neighbour_index", "_neighbour_index"),
-    ("neighbour_mask", "_neighbour_mask"),
-)
 _ZERO_INFOS = (
     "measurement_age",
     "neighbour_age",
@@ -201,9 +191,7 @@ class BatchSensing:
         self.low = env._spaces.observation_low
         self.high = env._spaces.observation_high
         self.layout = env._full_info_builder.layout
-        self.constants = {
-            key: getattr(env._full_info_builder, name) for key, name in _CONSTANT_INFOS
-        }
+        self.constants = env._full_info_builder.constants
         self.cell_slots = env._cells_buffer.shape[1]
         # Robot j of row b is point b N + j of the cell lists, made when the whole batch first
         # senses together (a batch of a cycling vector env may never).

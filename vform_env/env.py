@@ -126,9 +126,14 @@ Infos
 ``infos[agent]`` carries structured data so that no controller slices observations. Every
 agent's infos have the same keys, shapes and dtypes, fixed for the env's lifetime, so any
 client can stack them over agents, envs or steps; other robots are named by their index
-(``env.possible_agents[j]``), lists are padded and masked. Every array is new at each step
-and writable (keep it, stack it, modify it: the env is not affected); scalars are numpy
-scalars. ``env.info_layout`` gives ``{key: (shape, dtype)}``. M = ``env.max_neighbours``,
+(``env.possible_agents[j]``), lists are padded and masked. A client may keep and stack
+what it got, and nothing it does to it reaches the env or another step's infos. The arrays
+of what changes from step to step are new at each step and writable. Those of what does
+not are built once, shared by every step and agent, and read-only (writing raises
+``ValueError``; ``.copy()`` one to modify it): the lineup's ``offset``, ``formation_offset``,
+``neighbour_index`` and ``neighbour_mask`` (a failure builds new ones), and ``reference`` /
+``reference_velocity`` (views of the env's tables). Scalars are numpy scalars, immutable.
+``env.info_layout`` gives ``{key: (shape, dtype)}``. M = ``env.max_neighbours``,
 K = ``env.max_nearby`` = ``min(max_nearby, N - 1)``, O = ``max_obstacles``,
 H = ``reference_horizon``:
 
@@ -267,7 +272,9 @@ Version history
   unchanged while ``obs_moving`` is 0): moving obstacles (new infos keys ``moving_*``, the
   options ``max_moving`` and ``obs_moving``), the channel (``comm_delay``, ``comm_loss``,
   ``comm_burst``, the new infos key ``neighbour_age``, the option ``obs_ages``), robot
-  failures (``failures``).
+  failures (``failures``). Then, still v1 as every value is the same: the infos' constant
+  arrays (the lineup's keys, the reference) are read-only and shared, not copied afresh at
+  every step.
 """
 
 from __future__ import annotations
@@ -411,7 +418,7 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         table_times = config.dt * np.arange(rows)
         self._reference_table = self.reference.sample(table_times)
         self._reference_velocity_table = self.reference.velocity(table_times)
-        # Nobody may write through the rows of these that infos are copied from.
+        # Infos hand out views of these rows (read-only: nobody may write through them).
         self._reference_table.setflags(write=False)
         self._reference_velocity_table.setflags(write=False)
         self._spaces = built = build_spaces(
@@ -513,10 +520,10 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
                 actions, self.agents, frozenset(self.agents), self.agents
             )
         agents = self.agents
-        out = self._info_builder.allocate()
+        out = self._info_builder.allocate_step()
         reward, done, truncated, gone = self._advance(commands, out, self._obs_buffer)
         observations = dict(zip(self.possible_agents, self._obs_buffer.copy(), strict=True))
-        infos = self._info_builder.dicts(self.possible_agents, out)
+        infos = self._info_dicts(out)
         if len(agents) == len(self.possible_agents):
             rewards = dict(zip(agents, reward.tolist(), strict=True))
         else:  # this step's agents only: those alive when it began

@@ -7,10 +7,20 @@ their index in ``env.possible_agents``, and the reward's terms are flat ``reward
 scalars. The layout is the table in :mod:`vform_env.env` (:data:`INFO_KEYS` here, per env:
 :attr:`InfoBuilder.layout`).
 
-Every array handed out is new at every step and writable: a client may keep, stack or
-modify what it got without touching the env or another step's infos (rows of one fresh
-``(N, ...)`` array per key: one allocation per key and step, not per agent). Scalars are
-numpy scalars (``np.int64`` / ``np.float64``), immutable.
+A client may keep, stack or modify what it got without touching the env or another step's
+infos. Every array handed out is one of two kinds:
+
+* **per step** (:data:`STEP_KEYS`): new at every step and writable, rows of one fresh
+  ``(N, ...)`` array per key (one allocation per key and step, not per agent);
+* **constant** (:data:`CONSTANT_KEYS`, ``reference``, ``reference_velocity``): read-only,
+  built once and never written again, so the same array may be handed out at every step
+  and to every agent. The V's own keys are the rows of tables built for the lineup (a
+  failure builds new ones and leaves the old as they were); the reference keys are
+  read-only views of the env's reference tables. Writing into one raises ``ValueError``
+  (``assignment destination is read-only``); ``.copy()`` gives a writable one.
+
+Scalars are numpy scalars (``np.int64`` / ``np.float64``), immutable: ``time`` is one
+scalar for every agent.
 """
 
 from __future__ import annotations
@@ -21,7 +31,15 @@ import numpy as np
 from vform_env.agents import AgentTopology, Lineup
 from vform_env.rewards import TERM_NAMES
 
-__all__ = ["INFO_KEYS", "REWARD_KEYS", "InfoBuilder", "fill_nearby", "sense_moving"]
+__all__ = [
+    "CONSTANT_KEYS",
+    "INFO_KEYS",
+    "REWARD_KEYS",
+    "STEP_KEYS",
+    "InfoBuilder",
+    "fill_nearby",
+    "sense_moving",
+]
 
 # The info key of each reward term, in TERM_NAMES order.
 REWARD_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
@@ -58,6 +76,24 @@ INFO_KEYS = (
     "collisions_total",
     "action_clipped",
     "clipped_actions",
+)
+
+# The keys fixed by the lineup (who follows whom): built once per lineup, read-only.
+CONSTANT_KEYS = (
+    "agent_index",
+    "parent",
+    "layer",
+    "offset",
+    "formation_offset",
+    "neighbour_index",
+    "neighbour_mask",
+)
+# The keys the parallel env allocates afresh at every step (the others are constant tables,
+# views of the reference, or the one ``time`` scalar).
+STEP_KEYS = tuple(
+    key
+    for key in INFO_KEYS
+    if key not in CONSTANT_KEYS and key not in ("reference", "reference_velocity", "time")
 )
 
 
@@ -176,9 +212,10 @@ def _read_only(array: np.ndarray, dtype: type) -> np.ndarray:
 class InfoBuilder:
     """Builds every agent's infos each step, in the fixed layout of :data:`INFO_KEYS`.
 
-    Built once per env; holds only read-only tables (so copies of an env share it) and
-    fills arrays its caller owns (:meth:`allocate` makes fresh ones: the parallel env's
-    every step; the vector env's once, as views of its batch arrays).
+    Built once per lineup; holds only read-only tables (so copies of an env share it) and
+    fills arrays its caller owns: :meth:`allocate_step` makes the parallel env's fresh
+    per-step arrays at every step, :meth:`allocate` the vector env's batch arrays of every
+    key once.
 
     Args:
         topology: The agents' topology tables.
@@ -200,15 +237,28 @@ class InfoBuilder:
     ) -> None:
         n, m = topology.slot_owner.shape
         self.max_nearby, self.max_obstacles, self.max_moving = max_nearby, max_obstacles, max_moving
-        self._offset = _read_only(lineup.relative, np.float64)
-        self._formation_offset = _read_only(lineup.offsets, np.float64)
-        self._neighbour_index = topology.slot_owner
-        self._neighbour_mask = _read_only(topology.slot_owner >= 0, np.bool_)
         self._slots = _read_only(np.arange(max_obstacles), np.int64)
-        # numpy scalars are immutable: the same ones can be handed out every step.
-        self._agent_index = _read_only(np.arange(n), np.int64)
-        self._parent = _read_only(lineup.parent, np.int64)
-        self._layer = _read_only(lineup.layer, np.int64)
+        #: ``{key: (N, ...) read-only array}`` of :data:`CONSTANT_KEYS`, this lineup's.
+        self.constants = {
+            "agent_index": _read_only(np.arange(n), np.int64),
+            "parent": _read_only(lineup.parent, np.int64),
+            "layer": _read_only(lineup.layer, np.int64),
+            "offset": _read_only(lineup.relative, np.float64),
+            "formation_offset": _read_only(lineup.offsets, np.float64),
+            "neighbour_index": _read_only(topology.slot_owner, np.int64),
+            "neighbour_mask": _read_only(topology.slot_owner >= 0, np.bool_),
+        }
+        # What each agent is handed of them, made once: numpy scalars (immutable) and
+        # read-only rows, so a step builds no object for them.
+        # Every key's column in INFO_KEYS order: the constants' filled here, the others at
+        # each step (:meth:`dicts`), at these positions.
+        self._columns = [
+            tuple(self.constants[key]) if key in CONSTANT_KEYS else () for key in INFO_KEYS
+        ]
+        self._step_positions = tuple((INFO_KEYS.index(key), key) for key in STEP_KEYS)
+        self._shared_positions = tuple(
+            INFO_KEYS.index(key) for key in ("reference", "reference_velocity", "time")
+        )
         h = horizon + 1
         f8, i8, b1 = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
         shapes = {
@@ -243,15 +293,21 @@ class InfoBuilder:
         }
         #: ``{key: (shape, dtype)}`` of every agent's infos, in :data:`INFO_KEYS` order.
         self.layout = {key: shapes[key] for key in INFO_KEYS}
+        self._n = n
 
     def allocate(self, batch: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
         """Fresh ``batch + (N,) + shape`` arrays for every key of :attr:`layout`, uninitialised
-        (:meth:`fill` writes every element of them)."""
-        n = self._neighbour_index.shape[0]
+        (:meth:`fill` and the sensing step write every element of them)."""
         return {
-            key: np.empty((*batch, n, *shape), dtype=dtype)
+            key: np.empty((*batch, self._n, *shape), dtype=dtype)
             for key, (shape, dtype) in self.layout.items()
         }
+
+    def allocate_step(self) -> dict[str, np.ndarray]:
+        """Fresh ``(N,) + shape`` arrays of the :data:`STEP_KEYS` only, uninitialised: what
+        the parallel env hands out afresh at a step (:meth:`dicts` adds the others)."""
+        layout, n = self.layout, self._n
+        return {key: np.empty((n, *layout[key][0]), dtype=layout[key][1]) for key in STEP_KEYS}
 
     def fill(
         self,
@@ -269,14 +325,15 @@ class InfoBuilder:
         was_clipped: np.ndarray,
         clipped_total: np.ndarray,
     ) -> None:
-        """Writes the keys of ``out`` (``(N, ...)`` arrays, as :meth:`allocate` makes them)
-        that are not sensed: the sensing step (:meth:`vform_env.perception.Perception._sense`)
-        writes ``pose``, ``neighbour_poses``, ``neighbour_age``, ``obstacles``,
-        ``obstacle_mask`` (:meth:`obstacle_mask`) and the four ``moving_*`` keys, from which
-        it also builds the observations; this writes every other key.
+        """Writes the keys of ``out`` (``(N, ...)`` arrays: :meth:`allocate`'s, every key, or
+        :meth:`allocate_step`'s, the per-step ones) that are not sensed: the sensing step
+        (:meth:`vform_env.perception.Perception._sense`) writes ``pose``,
+        ``neighbour_poses``, ``neighbour_age``, ``obstacles``, ``obstacle_mask``
+        (:meth:`obstacle_mask`) and the four ``moving_*`` keys, from which it also builds the
+        observations; this writes every other key ``out`` has.
 
         Args:
-            out: Every key's ``(N, ...)`` array.
+            out: Every key's ``(N, ...)`` array, or the per-step keys' only.
             measured: ``(N, 3)`` measured poses.
             visible: ``(N,)`` bool, the robots the range sensor can see.
             sensing_radius: Range of the nearby-robot sensor [map units].
@@ -290,14 +347,14 @@ class InfoBuilder:
             was_clipped: ``(N,)`` bool, whether the action was clipped this step.
             clipped_total: ``(N,)`` clipped actions so far.
         """
-        out["agent_index"][:] = self._agent_index
+        if "agent_index" in out:  # every key (the vector env's): the constant ones too
+            for key, value in self.constants.items():
+                out[key][:] = value
+            # Every agent gets the leader's reference: one broadcasting assignment per key.
+            out["reference"][:] = reference
+            out["reference_velocity"][:] = reference_velocity
+            out["time"][:] = time
         out["measurement_age"][:] = measurement_age
-        out["parent"][:] = self._parent
-        out["layer"][:] = self._layer
-        out["offset"][:] = self._offset
-        out["formation_offset"][:] = self._formation_offset
-        out["neighbour_index"][:] = self._neighbour_index
-        out["neighbour_mask"][:] = self._neighbour_mask
         fill_nearby(
             measured,
             visible,
@@ -306,10 +363,6 @@ class InfoBuilder:
             out["nearby_mask"],
             out["nearby_poses"],
         )
-        # Every agent gets the leader's reference: one broadcasting assignment per key.
-        out["reference"][:] = reference
-        out["reference_velocity"][:] = reference_velocity
-        out["time"][:] = time
         for t, key in enumerate(REWARD_KEYS):
             out[key][:] = terms[:, t]
         out["collisions"][:] = new_collisions
@@ -322,11 +375,26 @@ class InfoBuilder:
         leaves every slot filled)."""
         np.less(self._slots, cell_counts[:, None], out=out)
 
-    @staticmethod
-    def dicts(names: list[str], out: dict[str, np.ndarray]) -> dict[str, dict]:
+    def dicts(
+        self,
+        names: list[str],
+        out: dict[str, np.ndarray],
+        reference: np.ndarray,
+        reference_velocity: np.ndarray,
+        time: float,
+    ) -> dict[str, dict]:
         """``{name: info}`` for every robot, ``names[i]`` being robot ``i``: row ``i`` of every
-        key's array (a view of it, or a numpy scalar)."""
-        columns = [out[key] for key in INFO_KEYS]
+        per-step key's array in ``out`` (:meth:`allocate_step`'s; a view of it, or a numpy
+        scalar), this lineup's constants, and ``reference`` / ``reference_velocity``
+        (read-only ``(H + 1, 3)``, the same arrays for every agent) and ``time``."""
+        n = self._n
+        columns = self._columns.copy()
+        for position, key in self._step_positions:
+            columns[position] = out[key]
+        reference_at, velocity_at, time_at = self._shared_positions
+        columns[reference_at] = (reference,) * n
+        columns[velocity_at] = (reference_velocity,) * n
+        columns[time_at] = (np.float64(time),) * n
         # Not strict: every column has N rows by construction, and strict zips cost half
         # the time of this loop.
         return {

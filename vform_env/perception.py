@@ -29,10 +29,23 @@ class Perception:
     ) -> tuple[dict, dict, np.ndarray]:
         """Senses the state just reached (by a reset or a step) into fresh arrays, handed out
         as the parallel API's dicts; returns them and the reward terms."""
-        out = self._info_builder.allocate()
+        out = self._info_builder.allocate_step()
         terms = self._sense(new_collisions, was_clipped, out, self._obs_buffer)
         observations = dict(zip(self.possible_agents, self._obs_buffer.copy(), strict=True))
-        return observations, self._info_builder.dicts(self.possible_agents, out), terms
+        return observations, self._info_dicts(out), terms
+
+    def _info_dicts(self, out: dict[str, np.ndarray]) -> dict[str, dict]:
+        """The parallel API's infos of the state just sensed, from its per-step arrays."""
+        return self._info_builder.dicts(
+            self.possible_agents, out, *self._reference_rows(), self.time
+        )
+
+    def _reference_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """The leader's reference and its velocity from now on, ``(H + 1, 3)`` read-only
+        views of the tables."""
+        h = self.config.reference_horizon
+        k = min(self.steps, len(self._reference_table) - h - 1)
+        return self._reference_table[k : k + h + 1], self._reference_velocity_table[k : k + h + 1]
 
     def _sense(
         self,
@@ -43,13 +56,12 @@ class Perception:
     ) -> np.ndarray:
         """Senses the state just reached: the targets, then from them the observations
         (into ``observations``, ``(N, obs_dim)``), the reward terms (returned) and every key
-        of the infos (into ``out``'s ``(N, ...)`` arrays: :meth:`InfoBuilder.allocate`)."""
+        of the infos that ``out`` has (into its ``(N, ...)`` arrays: every key's, or the
+        per-step keys' of :meth:`InfoBuilder.allocate_step`)."""
         cfg, lineup = self.config, self.lineup
         last = None if self.steps == 0 else self._measured
         measured = self._measured = self._sensors.measure(self._true_poses, last, self._rng)
-        k = min(self.steps, len(self._reference_table) - cfg.reference_horizon - 1)
-        reference = self._reference_table[k : k + cfg.reference_horizon + 1]
-        reference_velocity = self._reference_velocity_table[k : k + cfg.reference_horizon + 1]
+        reference, reference_velocity = self._reference_rows()
         # A failed robot's target is where it is: no error, no pull.
         self._targets = self._true_poses.copy()
         targets_from_parents(

@@ -8,7 +8,7 @@ import pytest
 
 import vform_env
 from baselines.classic import PotentialFieldPolicy
-from vform_env.infos import INFO_KEYS, REWARD_KEYS
+from vform_env.infos import CONSTANT_KEYS, INFO_KEYS, REWARD_KEYS, STEP_KEYS
 from vform_env.rewards import TERM_NAMES
 
 STEPS = 300
@@ -135,13 +135,15 @@ def test_counters_and_reward_terms(rollout):
 
 
 def test_infos_are_fresh_writable_arrays_a_client_may_keep():
+    # The per-step keys: new at every step, writable, no memory shared with another
+    # agent's or another step's.
     env = vform_env.parallel_env("paper", noise=True)
     _, first = env.reset(seed=0)
     kept = {key: value.copy() for key, value in first["robot_3"].items()}
     _, _, _, _, second = env.step(dict.fromkeys(env.possible_agents, np.full(3, 0.3)))
     for key, value in first["robot_3"].items():
         np.testing.assert_array_equal(value, kept[key])  # the step changed nothing kept
-        if isinstance(value, np.ndarray):
+        if key in STEP_KEYS and isinstance(value, np.ndarray):
             assert value.flags.writeable, key
             assert not np.shares_memory(value, second["robot_3"][key]), key
             for other in second.values():
@@ -149,11 +151,39 @@ def test_infos_are_fresh_writable_arrays_a_client_may_keep():
     # Writing into one agent's infos touches neither another agent's nor the env.
     measured = env.measured_poses
     second["robot_3"]["pose"][:] = 99.0
-    second["robot_3"]["reference"][:] = 99.0
+    second["robot_3"]["obstacles"][:] = 99.0
     np.testing.assert_array_equal(env.measured_poses, measured)
-    assert not (second["robot_2"]["reference"] == 99.0).any()
+    assert not (second["robot_2"]["pose"] == 99.0).any()
     _, _, _, _, third = env.step(dict.fromkeys(env.possible_agents, np.zeros(3)))
-    assert not (third["robot_3"]["reference"] == 99.0).any()
+    assert not (third["robot_3"]["obstacles"] == 99.0).any()
+
+
+def test_constant_infos_are_read_only_and_never_change():
+    # The lineup's keys and the reference: handed out read-only, so nobody can write into
+    # the env through them, and what a client keeps stays as it was, across a failure too.
+    assert set(STEP_KEYS) | set(CONSTANT_KEYS) | {"reference", "reference_velocity", "time"} == set(
+        INFO_KEYS
+    )
+    env = vform_env.parallel_env("open", noise=False, failures="robot_1@0.3:remove")
+    _, first = env.reset(seed=0)
+    reference = env.reference.sample(np.array([0.0]))[0]
+    np.testing.assert_array_equal(first["robot_0"]["reference"][0], reference)
+    kept = {a: {k: np.copy(v) for k, v in info.items()} for a, info in first.items()}
+    for key in (*CONSTANT_KEYS, "reference", "reference_velocity"):
+        value = first["robot_0"][key]
+        if isinstance(value, np.ndarray):
+            assert not value.flags.writeable, key
+            with pytest.raises(ValueError, match="read-only"):
+                value[...] = 0
+    assert isinstance(first["robot_0"]["time"], np.float64)
+    parents = []
+    for _ in range(10):
+        _, _, _, _, infos = env.step({a: np.array([0.2, 0.0, 0.0]) for a in env.agents})
+        parents.append(infos["robot_0"]["parent"])
+    assert len(set(parents)) == 2  # robot_0 followed robot_1, which then left the V
+    for agent, info in first.items():
+        for key, value in info.items():
+            np.testing.assert_array_equal(value, kept[agent][key])
 
 
 def test_names_come_once_from_the_env():
