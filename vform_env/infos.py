@@ -294,6 +294,9 @@ class InfoBuilder:
         #: ``{key: (shape, dtype)}`` of every agent's infos, in :data:`INFO_KEYS` order.
         self.layout = {key: shapes[key] for key in INFO_KEYS}
         self._n = n
+        # (key, (N, ...), dtype) of every per-step array, made up once: building the shapes
+        # and reading the layout at each step doubled the cost of allocating them.
+        self._step_arrays = tuple((key, (n, *shapes[key][0]), shapes[key][1]) for key in STEP_KEYS)
 
     def allocate(self, batch: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
         """Fresh ``batch + (N,) + shape`` arrays for every key of :attr:`layout`, uninitialised
@@ -306,8 +309,7 @@ class InfoBuilder:
     def allocate_step(self) -> dict[str, np.ndarray]:
         """Fresh ``(N,) + shape`` arrays of the :data:`STEP_KEYS` only, uninitialised: what
         the parallel env hands out afresh at a step (:meth:`dicts` adds the others)."""
-        layout, n = self.layout, self._n
-        return {key: np.empty((n, *layout[key][0]), dtype=layout[key][1]) for key in STEP_KEYS}
+        return {key: np.empty(shape, dtype) for key, shape, dtype in self._step_arrays}
 
     def fill(
         self,
