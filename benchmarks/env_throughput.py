@@ -69,10 +69,9 @@ def _output_rate(env, steps: int) -> float:
     builder, names = env._info_builder, env.possible_agents
     observations = np.zeros((len(names), env.obs_size), dtype=np.float32)
     reward = np.zeros(len(names))
-    reference = env._reference_rows()
     start = time.perf_counter()
     for _ in range(steps):
-        builder.dicts(names, builder.allocate_step(), *reference, 0.0)
+        builder.dicts(names, builder.allocate_step(), *env._reference_rows(), 0.0)
         dict(zip(names, observations.copy(), strict=True))
         dict(zip(names, reward.tolist(), strict=True))
         dict.fromkeys(names, False), dict.fromkeys(names, False)
@@ -81,7 +80,9 @@ def _output_rate(env, steps: int) -> float:
 
 def _physics_rate(env, actions: list[dict], steps: int) -> float:
     """Steps/s of the physics alone: the env's world advanced one control step (its
-    substeps, contacts counted) under the same actions, clipped, and its poses read back."""
+    substeps, contacts counted) under the same actions, clipped, and its poses read back,
+    from the same start as :func:`_rate`'s (``env`` reset with seed 0)."""
+    env.reset(seed=0)
     world, names = env.world, env.possible_agents
     low, high = env._spaces.action_low, env._spaces.action_high
     commands = [np.clip(np.array([a[n] for n in names], dtype=float), low, high) for a in actions]

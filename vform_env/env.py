@@ -273,8 +273,10 @@ Version history
   options ``max_moving`` and ``obs_moving``), the channel (``comm_delay``, ``comm_loss``,
   ``comm_burst``, the new infos key ``neighbour_age``, the option ``obs_ages``), robot
   failures (``failures``). Then, still v1 as every value is the same: the infos' constant
-  arrays (the lineup's keys, the reference) are read-only and shared, not copied afresh at
-  every step.
+  arrays (the lineup's ``offset``, ``formation_offset``, ``neighbour_index``,
+  ``neighbour_mask``, and ``reference`` / ``reference_velocity``) are read-only and shared,
+  not copied afresh at every step; a client that wrote into one in place now gets
+  ``ValueError`` and must ``.copy()`` it first.
 """
 
 from __future__ import annotations
@@ -328,9 +330,9 @@ def _formation(config: EnvConfig, base: FormationSpec, scale: float | None) -> F
 # The channel's generator is seeded with [seed, this]: a stream of its own.
 _CHANNEL_STREAM = 1
 
-# Built at construction and never written after (frozen dataclasses, read-only arrays, and
-# the info builder's read-only tables): a deep copy shares them. (Not the spaces: each has
-# its own sampling RNG.)
+# Built at construction and never written after (frozen dataclasses, read-only arrays, the
+# full lineup's info builder): a deep copy shares them. (Not the spaces: each has its own
+# sampling RNG.) Any other info builder, a failure's, shares itself too (its __deepcopy__).
 _SHARED_ATTRIBUTES = (
     "config",
     "formation_spec",
@@ -544,7 +546,8 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
     ) -> tuple[np.ndarray, bool, bool, list[str]]:
         """One control step on ``(N, 3)`` checked commands (a failed robot's ignored): the
         observations into ``observations`` ``(N, obs_dim)``, the infos into ``out``
-        (:meth:`InfoBuilder.allocate`'s arrays). The array-native half of :meth:`step`:
+        (:meth:`InfoBuilder.allocate_step`'s arrays, or :meth:`InfoBuilder.allocate`'s of
+        every key, the vector env's). The array-native half of :meth:`step`:
         :meth:`_move`, :meth:`_sense`, :meth:`_conclude`, which the vector env
         (:mod:`vform_env.vector`) drives directly (sensing its common case in one batch).
 

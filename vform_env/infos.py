@@ -7,8 +7,8 @@ their index in ``env.possible_agents``, and the reward's terms are flat ``reward
 scalars. The layout is the table in :mod:`vform_env.env` (:data:`INFO_KEYS` here, per env:
 :attr:`InfoBuilder.layout`).
 
-A client may keep, stack or modify what it got without touching the env or another step's
-infos. Every array handed out is one of two kinds:
+A client may keep and stack what it got, and nothing it does to it reaches the env or
+another step's infos. Every array handed out is one of two kinds:
 
 * **per step** (:data:`STEP_KEYS`): new at every step and writable, rows of one fresh
   ``(N, ...)`` array per key (one allocation per key and step, not per agent);
@@ -17,7 +17,9 @@ infos. Every array handed out is one of two kinds:
   and to every agent. The V's own keys are the rows of tables built for the lineup (a
   failure builds new ones and leaves the old as they were); the reference keys are
   read-only views of the env's reference tables. Writing into one raises ``ValueError``
-  (``assignment destination is read-only``); ``.copy()`` gives a writable one.
+  (``assignment destination is read-only``); ``.copy()`` gives a writable one. An info
+  builder is never copied (a deep copy of an env shares its builders, whose arrays stay
+  read-only).
 
 Scalars are numpy scalars (``np.int64`` / ``np.float64``), immutable: ``time`` is one
 scalar for every agent.
@@ -212,7 +214,8 @@ def _read_only(array: np.ndarray, dtype: type) -> np.ndarray:
 class InfoBuilder:
     """Builds every agent's infos each step, in the fixed layout of :data:`INFO_KEYS`.
 
-    Built once per lineup; holds only read-only tables (so copies of an env share it) and
+    Built once per lineup; holds only read-only tables, so a deep copy is the builder
+    itself (:meth:`__deepcopy__`: copies of an env share it), and
     fills arrays its caller owns: :meth:`allocate_step` makes the parallel env's fresh
     per-step arrays at every step, :meth:`allocate` the vector env's batch arrays of every
     key once.
@@ -252,9 +255,9 @@ class InfoBuilder:
         # read-only rows, so a step builds no object for them.
         # Every key's column in INFO_KEYS order: the constants' filled here, the others at
         # each step (:meth:`dicts`), at these positions.
-        self._columns = [
+        self._columns = tuple(
             tuple(self.constants[key]) if key in CONSTANT_KEYS else () for key in INFO_KEYS
-        ]
+        )
         self._step_positions = tuple((INFO_KEYS.index(key), key) for key in STEP_KEYS)
         self._shared_positions = tuple(
             INFO_KEYS.index(key) for key in ("reference", "reference_velocity", "time")
@@ -297,6 +300,11 @@ class InfoBuilder:
         # (key, (N, ...), dtype) of every per-step array, made up once: building the shapes
         # and reading the layout at each step doubled the cost of allocating them.
         self._step_arrays = tuple((key, (n, *shapes[key][0]), shapes[key][1]) for key in STEP_KEYS)
+
+    def __deepcopy__(self, memo: dict) -> InfoBuilder:
+        # Immutable: a copy would only turn the read-only arrays it hands out into writable
+        # ones (numpy's deepcopy), which every later step would share.
+        return self
 
     def allocate(self, batch: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
         """Fresh ``batch + (N,) + shape`` arrays for every key of :attr:`layout`, uninitialised
@@ -349,7 +357,7 @@ class InfoBuilder:
             was_clipped: ``(N,)`` bool, whether the action was clipped this step.
             clipped_total: ``(N,)`` clipped actions so far.
         """
-        if "agent_index" in out:  # every key (the vector env's): the constant ones too
+        if len(out) == len(self.layout):  # every key (the vector env's): the constants too
             for key, value in self.constants.items():
                 out[key][:] = value
             # Every agent gets the leader's reference: one broadcasting assignment per key.
@@ -390,7 +398,7 @@ class InfoBuilder:
         scalar), this lineup's constants, and ``reference`` / ``reference_velocity``
         (read-only ``(H + 1, 3)``, the same arrays for every agent) and ``time``."""
         n = self._n
-        columns = self._columns.copy()
+        columns = list(self._columns)
         for position, key in self._step_positions:
             columns[position] = out[key]
         reference_at, velocity_at, time_at = self._shared_positions

@@ -3,6 +3,8 @@ every step, masks that agree with their indices, and arrays a client may keep.""
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -196,3 +198,24 @@ def test_names_come_once_from_the_env():
         near = info["nearby_index"][info["nearby_mask"]]
         assert all(names[j] in infos for j in near)
     assert names[infos["robot_0"]["parent"]] == "robot_1"
+
+
+def test_constant_infos_stay_read_only_in_a_copy_after_a_failure():
+    # A failure's lineup has an info builder of its own; a deep copy of the env must not turn
+    # its shared arrays writable (numpy's deepcopy would), or a write would reach every
+    # later step's infos.
+    env = vform_env.parallel_env("open", noise=False, failures="robot_1@0.3:remove")
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step({a: np.array([0.2, 0.0, 0.0]) for a in env.agents})
+    clone = copy.deepcopy(env)
+    for stepped in (env, clone):
+        _, _, _, _, a = stepped.step({agent: np.zeros(3) for agent in stepped.agents})
+        _, _, _, _, b = stepped.step({agent: np.zeros(3) for agent in stepped.agents})
+        for key in ("offset", "formation_offset", "neighbour_index", "neighbour_mask"):
+            assert not a["robot_2"][key].flags.writeable, key
+            assert a["robot_2"][key] is b["robot_2"][key], key  # built once, shared
+        # One reference view for every agent of a step, read-only.
+        assert a["robot_0"]["reference"] is a["robot_2"]["reference"]
+        assert not a["robot_0"]["reference"].flags.writeable
+        np.testing.assert_array_equal(b["robot_0"]["reference"][1], a["robot_0"]["reference"][2])
