@@ -37,6 +37,7 @@ __all__ = [
     "CONSTANT_KEYS",
     "INFO_KEYS",
     "REWARD_KEYS",
+    "SHARED_KEYS",
     "STEP_KEYS",
     "InfoBuilder",
     "fill_nearby",
@@ -90,13 +91,11 @@ CONSTANT_KEYS = (
     "neighbour_index",
     "neighbour_mask",
 )
-# The keys the parallel env allocates afresh at every step (the others are constant tables,
-# views of the reference, or the one ``time`` scalar).
-STEP_KEYS = tuple(
-    key
-    for key in INFO_KEYS
-    if key not in CONSTANT_KEYS and key not in ("reference", "reference_velocity", "time")
-)
+# The keys every agent of a step gets the same object of: read-only views of the reference
+# tables and the one ``time`` scalar.
+SHARED_KEYS = ("reference", "reference_velocity", "time")
+# The keys the parallel env allocates afresh at every step: all the others.
+STEP_KEYS = tuple(key for key in INFO_KEYS if key not in CONSTANT_KEYS + SHARED_KEYS)
 
 
 @numba.njit(cache=True)
@@ -251,17 +250,14 @@ class InfoBuilder:
             "neighbour_index": _read_only(topology.slot_owner, np.int64),
             "neighbour_mask": _read_only(topology.slot_owner >= 0, np.bool_),
         }
-        # What each agent is handed of them, made once: numpy scalars (immutable) and
-        # read-only rows, so a step builds no object for them.
-        # Every key's column in INFO_KEYS order: the constants' filled here, the others at
-        # each step (:meth:`dicts`), at these positions.
+        # Every key's column in INFO_KEYS order. The constants' are made here, once (numpy
+        # scalars, immutable, and read-only rows: a step builds no object for them); the
+        # others are put in at each step (:meth:`dicts`), at these positions.
         self._columns = tuple(
             tuple(self.constants[key]) if key in CONSTANT_KEYS else () for key in INFO_KEYS
         )
         self._step_positions = tuple((INFO_KEYS.index(key), key) for key in STEP_KEYS)
-        self._shared_positions = tuple(
-            INFO_KEYS.index(key) for key in ("reference", "reference_velocity", "time")
-        )
+        self._shared_positions = tuple(INFO_KEYS.index(key) for key in SHARED_KEYS)
         h = horizon + 1
         f8, i8, b1 = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
         shapes = {
