@@ -29,24 +29,28 @@ __all__ = [
     "check_resume_hyperparameters",
     "check_rollout",
     "default_hyperparameters",
+    "fit_batch",
 ]
 
 
 def default_hyperparameters(algo: str) -> dict[str, Any]:
-    """The defaults of :func:`baselines.train.train` (small nets: CPU training, 44-float
+    """The defaults of :func:`baselines.train.train` (small nets: CPU training, 45-float
     observations).
 
-    PPO starts with a narrow exploration noise (``log_std_init=-1``, std 0.37) because a
-    unit-std Gaussian over a box of half-width 1 mostly saturates the commands, and learns
-    at ``1e-3``: on ``open`` (2 sub-envs, 500-step episodes) its mean episode return after
-    300k transitions was -160, against -2050 with SB3's ``3e-4``.
+    PPO: large rollouts of short per-slot length (64 steps of every robot of every sub-env),
+    minibatches of 4096 and 4 epochs, so that the update keeps pace with the vector env on
+    two cores (:func:`baselines.train.train`'s 64 sub-envs: over 20,000 robot transitions a
+    second); ``[64, 64]`` nets (``[128, 128]`` learnt no better and cost 2.4x per update);
+    a narrow initial exploration (``log_std_init=-1``, std 0.37 of the normalised action
+    box) since a unit-std Gaussian mostly saturates the commands. ``batch_size`` is capped
+    at one rollout when fewer sub-envs are given (:func:`check_rollout`).
     """
     if algo == "ppo":
         return {
-            "n_steps": 256,
-            "batch_size": 256,
-            "n_epochs": 10,
-            "learning_rate": 1e-3,
+            "n_steps": 64,
+            "batch_size": 4096,
+            "n_epochs": 4,
+            "learning_rate": 3e-4,
             "gamma": 0.99,
             "gae_lambda": 0.95,
             "clip_range": 0.2,
@@ -279,6 +283,14 @@ def check_hyperparameters(algo: str, hyperparameters: dict) -> dict:
             value = (_plain(value[0], True), value[1])
         checked[key] = value
     return checked
+
+
+def fit_batch(algo: str, params: dict, given: dict, slots: int) -> dict:
+    """``params`` with PPO's default ``batch_size`` cut to one rollout of ``slots`` slots
+    when it is larger (a ``batch_size`` given is kept: :func:`check_rollout` judges it)."""
+    if algo != "ppo" or "batch_size" in given:
+        return params
+    return {**params, "batch_size": min(params["batch_size"], params["n_steps"] * slots)}
 
 
 def check_rollout(algo: str, params: dict, slots: int, n_envs: int) -> None:

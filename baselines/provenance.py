@@ -16,13 +16,13 @@ overrides given then — what is known is still compared and a :class:`Provenanc
 
 from __future__ import annotations
 
-import json
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from baselines.sb3 import SB3Policy
+from baselines.train_record import action_convention, model_file, training_summary
 from vform_env.config import EnvConfig
 
 __all__ = [
@@ -39,8 +39,9 @@ __all__ = [
     "warn_provenance",
 ]
 
-# EnvConfig fields a feed-forward policy is indifferent to: they shape episode length,
-# termination, the reward, or only infos (which SB3Policy never reads). obstacle_filter_radius is
+# EnvConfig fields a feed-forward policy is indifferent to: they shape episode length, where
+# an episode starts, termination, the reward (which one and its weights), or only infos
+# (which SB3Policy never reads). obstacle_filter_radius is
 # compared: the obstacle cells of an observation are drawn from that search.
 UNCOMPARED_OPTIONS = frozenset(
     {
@@ -53,6 +54,16 @@ UNCOMPARED_OPTIONS = frozenset(
         "obstacle",
         "effort",
         "collision",
+        "reward",
+        "tracking",
+        "heading",
+        "clearance",
+        "separation",
+        "contact",
+        "control",
+        "tracking_scale",
+        "clearance_margin",
+        "random_start",
         "obstacle_radius",
         "safety_radius",
         "max_obstacles",
@@ -102,35 +113,6 @@ def env_options(env) -> dict[str, Any] | None:
         failures=",".join(config.failures),
     )
     return options
-
-
-def model_file(path: str | Path) -> Path:
-    """The model file ``path`` names: itself, or ``model.zip`` in a training folder."""
-    path = Path(path)
-    return path / "model.zip" if path.is_dir() else path
-
-
-def training_summary(model: str | Path) -> tuple[Path | None, dict | None]:
-    """``(path, content)`` of the ``train.json`` of the model file ``model``: beside it, or
-    one folder up for a checkpoint in ``checkpoints/``; ``(None, None)`` when there is none.
-
-    Raises:
-        ValueError: The ``train.json`` is not a JSON object.
-    """
-    model = Path(model)
-    candidates = [model.parent / "train.json"]
-    if model.parent.name == "checkpoints":
-        candidates.append(model.parent.parent / "train.json")
-    for path in candidates:
-        if path.is_file():
-            try:
-                summary = json.loads(path.read_text(encoding="utf-8"))
-            except (OSError, UnicodeDecodeError, ValueError) as exc:
-                raise ValueError(f"{path}: not a readable train.json ({exc})") from None
-            if not isinstance(summary, dict):
-                raise ValueError(f"{path}: not a train.json (a JSON object expected)")
-            return path, summary
-    return None, None
 
 
 def _matches(trained: Any, now: Any) -> bool:
@@ -275,8 +257,8 @@ def load_trained(
         for message in check_env_options(name, model, env, allow_mismatch):
             if message not in messages:
                 messages.append(message)
-    policy = SB3Policy.load(kind, model, envs[0])
+    policy = SB3Policy.load(kind, model, envs[0], actions=action_convention(model))
     for env in envs[1:]:
-        SB3Policy.bind(policy.model, env, kind, name)
+        policy.for_env(env, name)
     warn_provenance(messages)
     return policy

@@ -97,6 +97,10 @@ class RLlibPolicy:
         agent = base.possible_agents[0]
         return cls(module, base.possible_agents, base.action_space(agent))
 
+    def for_env(self, env, name: str = "the model") -> RLlibPolicy:
+        """The same module as a fresh policy for ``env`` (checked like :meth:`bind`)."""
+        return type(self).bind(self.model, env, "rllib", name)
+
     def reset(self) -> None:
         """Feed-forward policies keep no state between steps."""
 

@@ -34,13 +34,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper
 
+from baselines.train_record import action_convention
 from vform_env.infos import REWARD_KEYS
+from vform_env.rewards import LEARNING_TERMS
 
 __all__ = [
+    "ACTION_CONVENTIONS",
     "ALGORITHMS",
     "DEFAULT_INFO_KEYS",
     "IMITATION_ALGOS",
@@ -50,12 +54,25 @@ __all__ = [
     "SubprocAgentVecEnv",
     "check_model_spaces",
     "make_vec_env",
+    "unit_box",
 ]
 
 # Only these env info entries cross to SB3 (the reward's terms, flat ``reward_<term>``
 # scalars, and the step's new contacts): the full infos (obstacle cells, reference segments)
 # would be pickled through the pipes on every step for nothing.
-DEFAULT_INFO_KEYS = (*REWARD_KEYS, "collisions")
+DEFAULT_INFO_KEYS = (*REWARD_KEYS, *(f"reward_{t}" for t in LEARNING_TERMS), "collisions")
+
+ACTION_CONVENTIONS = ("absolute", "normalised")
+"""What a model's actions are (``train.json``'s ``actions``): ``"absolute"``, commands in the
+env's units; ``"normalised"``, fractions of the env's action box (``[-1, 1]^3``, multiplied by
+``[v_max, v_max, w_max]`` before they are sent), so one policy means the same on a map at
+another length scale. A model without the record is ``"absolute"`` (those written before)."""
+
+
+def unit_box(box: spaces.Box) -> spaces.Box:
+    """``[-1, 1]`` of ``box``'s shape: a normalised action space."""
+    return spaces.Box(-1.0, 1.0, box.shape, dtype=np.float32)
+
 
 IMITATION_ALGOS = ("bc", "dagger")
 """Trained by imitation of the DMPC (:mod:`baselines.imitation`); saved as PPO models."""
@@ -74,10 +91,11 @@ class _SlotWorker:
         info_keys: Env info entries copied into each slot's info dict.
     """
 
-    def __init__(self, env, info_keys: Sequence[str]) -> None:
+    def __init__(self, env, info_keys: Sequence[str], normalise_actions: bool = False) -> None:
         self.env = env
         self.agents = list(env.possible_agents)
         self.info_keys = tuple(info_keys)
+        self.normalise_actions = normalise_actions
 
     def handle(self, command: str, data: Any) -> Any:
         if command == "step":
@@ -86,10 +104,11 @@ class _SlotWorker:
             return self.reset(*data)
         if command == "spec":
             first = self.agents[0]
+            action_space = self.env.action_space(first)
             return (
                 self.agents,
                 self.env.observation_space(first),
-                self.env.action_space(first),
+                unit_box(action_space) if self.normalise_actions else action_space,
                 getattr(self.env, "render_mode", None),
             )
         if command == "get_attr":
@@ -118,6 +137,8 @@ class _SlotWorker:
         return self._stack(observations), self._infos(infos)
 
     def step(self, actions: np.ndarray) -> tuple:
+        if self.normalise_actions:  # the env's own box: a task cycle's may change it
+            actions = actions * self.env.action_space(self.agents[0]).high.astype(np.float64)
         commands = dict(zip(self.agents, actions, strict=True))
         observations, rewards, terminations, truncations, infos = self.env.step(commands)
         ended = {bool(terminations[a]) for a in self.agents}
@@ -144,11 +165,13 @@ class _SlotWorker:
         return obs, reward, np.full(len(self.agents), done), slot_infos, reset_infos
 
 
-def _worker_loop(remote, parent_remote, env_fn: CloudpickleWrapper, info_keys) -> None:
+def _worker_loop(
+    remote, parent_remote, env_fn: CloudpickleWrapper, info_keys, normalise_actions
+) -> None:
     parent_remote.close()
     # The first message is the env's spec, or why it could not be built.
     try:
-        worker = _SlotWorker(env_fn.var(), info_keys)
+        worker = _SlotWorker(env_fn.var(), info_keys, normalise_actions)
         remote.send(("ok", worker.handle("spec", None)))
     except Exception:
         remote.send(("error", traceback.format_exc()))
@@ -173,8 +196,8 @@ def _worker_loop(remote, parent_remote, env_fn: CloudpickleWrapper, info_keys) -
 class _LocalPipe:
     """A pipe end whose far side is a worker in this process (the in-process variant)."""
 
-    def __init__(self, env_fn: EnvFn, info_keys: Sequence[str]) -> None:
-        self.worker = _SlotWorker(env_fn(), info_keys)
+    def __init__(self, env_fn: EnvFn, info_keys: Sequence[str], normalise: bool = False) -> None:
+        self.worker = _SlotWorker(env_fn(), info_keys, normalise)
         self._reply: Any = None
 
     def send(self, message: tuple[str, Any]) -> None:
@@ -214,10 +237,17 @@ class AgentVecEnv(AgentSlots, VecEnv):
         env_fns: One callable per sub-env, each returning a PettingZoo ``ParallelEnv``; all
             must have the same number of agents and the same spaces.
         info_keys: Env info entries copied into each slot's info dict.
+        normalise_actions: SB3 acts in ``[-1, 1]^3``, each sub-env's fraction of its own
+            action box (:data:`ACTION_CONVENTIONS`), instead of in its units.
     """
 
-    def __init__(self, env_fns: Sequence[EnvFn], info_keys: Sequence[str] = DEFAULT_INFO_KEYS):
-        self._pipes = [_LocalPipe(fn, info_keys) for fn in env_fns]
+    def __init__(
+        self,
+        env_fns: Sequence[EnvFn],
+        info_keys: Sequence[str] = DEFAULT_INFO_KEYS,
+        normalise_actions: bool = False,
+    ):
+        self._pipes = [_LocalPipe(fn, info_keys, normalise_actions) for fn in env_fns]
         self._setup([pipe.worker.handle("spec", None) for pipe in self._pipes])
 
     def _setup(self, specs: list[tuple]) -> None:
@@ -345,6 +375,7 @@ class SubprocAgentVecEnv(AgentVecEnv):
         info_keys: Env info entries copied into each slot's info dict.
         start_method: ``multiprocessing`` start method; default ``forkserver`` where it exists
             (fork is unsafe once torch has started threads), else ``spawn``.
+        normalise_actions: As :class:`AgentVecEnv`'s.
     """
 
     def __init__(
@@ -352,6 +383,7 @@ class SubprocAgentVecEnv(AgentVecEnv):
         env_fns: Sequence[EnvFn],
         info_keys: Sequence[str] = DEFAULT_INFO_KEYS,
         start_method: str | None = None,
+        normalise_actions: bool = False,
     ) -> None:
         if start_method is None:
             start_method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
@@ -364,7 +396,13 @@ class SubprocAgentVecEnv(AgentVecEnv):
         self._pipes, self.processes = [], []
         for fn in env_fns:
             remote, work_remote = ctx.Pipe()
-            args = (work_remote, remote, CloudpickleWrapper(fn), tuple(info_keys))
+            args = (
+                work_remote,
+                remote,
+                CloudpickleWrapper(fn),
+                tuple(info_keys),
+                normalise_actions,
+            )
             # daemon: a crashed trainer must not leave workers behind.
             process = ctx.Process(target=_worker_loop, args=args, daemon=True)
             process.start()
@@ -399,6 +437,7 @@ def make_vec_env(
     env_fns: Sequence[EnvFn],
     processes: bool | None = None,
     info_keys: Sequence[str] = DEFAULT_INFO_KEYS,
+    normalise_actions: bool = False,
 ) -> AgentVecEnv:
     """Worker processes when there are spare cores for them (or as told), else in-process.
 
@@ -408,8 +447,8 @@ def make_vec_env(
     if processes is None:
         processes = len(env_fns) > 1 and (os.cpu_count() or 1) > len(env_fns)
     if processes:
-        return SubprocAgentVecEnv(env_fns, info_keys)
-    return AgentVecEnv(env_fns, info_keys)
+        return SubprocAgentVecEnv(env_fns, info_keys, normalise_actions=normalise_actions)
+    return AgentVecEnv(env_fns, info_keys, normalise_actions)
 
 
 def check_model_spaces(env, observation_space, action_space, name: str) -> None:
@@ -439,16 +478,28 @@ class SB3Policy:
         model: A loaded SB3 model.
         agents: The env's agent names, in order.
         kind: ``"ppo"``, ``"sac"``, ``"bc"`` or ``"dagger"`` (for display).
+        scale: ``(3,)`` what the model's actions are multiplied by before they are sent:
+            the env's action bounds for a model of normalised actions
+            (:data:`ACTION_CONVENTIONS`), ``None`` for absolute ones.
     """
 
-    def __init__(self, model, agents: Sequence[str], kind: str = "") -> None:
+    def __init__(
+        self, model, agents: Sequence[str], kind: str = "", scale: np.ndarray | None = None
+    ) -> None:
         self.model = model
         self.agents = list(agents)
         self.kind = kind
+        self.scale = None if scale is None else np.asarray(scale, dtype=np.float32)
+        #: The model's action convention (:data:`ACTION_CONVENTIONS`).
+        self.actions = "absolute" if scale is None else "normalised"
 
     @classmethod
-    def load(cls, kind: str, path: str | Path, env, device: str = "cpu") -> SB3Policy:
-        """Loads ``path`` (a ``.zip``, or a training folder holding ``model.zip``) for ``env``.
+    def load(
+        cls, kind: str, path: str | Path, env, device: str = "cpu", actions: str | None = None
+    ) -> SB3Policy:
+        """Loads ``path`` (a ``.zip``, or a training folder holding ``model.zip``) for ``env``,
+        its actions of the convention ``actions`` (:data:`ACTION_CONVENTIONS`; ``None``: the
+        one its ``train.json`` records, :func:`baselines.train_record.action_convention`).
 
         Raises:
             ValueError: Unknown ``kind``, a file that is not such a model, or an observation
@@ -466,18 +517,35 @@ class SB3Policy:
             model = ALGORITHMS[kind].load(path, device=device)
         except Exception as exc:
             raise ValueError(f"{path} is not a loadable {kind.upper()} model ({exc})") from exc
-        return cls.bind(model, env, kind, str(path))
+        if actions is None:
+            actions = action_convention(path)
+        return cls.bind(model, env, kind, str(path), actions)
 
     @classmethod
-    def bind(cls, model, env, kind: str = "", name: str = "the model") -> SB3Policy:
-        """The policy of an already loaded ``model`` for ``env``, after checking the spaces.
+    def bind(
+        cls, model, env, kind: str = "", name: str = "the model", actions: str = "absolute"
+    ) -> SB3Policy:
+        """The policy of an already loaded ``model`` for ``env``, after checking the spaces;
+        ``actions`` is the model's convention (:data:`ACTION_CONVENTIONS`).
 
         Raises:
-            ValueError: The model's observation or action shape differs from the env's.
+            ValueError: The model's observation or action shape differs from the env's, or
+                an unknown convention.
         """
+        if actions not in ACTION_CONVENTIONS:
+            raise ValueError(
+                f"{name}: unknown action convention {actions!r} (one of "
+                f"{', '.join(ACTION_CONVENTIONS)})"
+            )
         base = getattr(env, "unwrapped", env)
         check_model_spaces(base, model.observation_space, model.action_space, name)
-        return cls(model, base.possible_agents, kind)
+        bound = base.action_space(base.possible_agents[0]).high
+        return cls(model, base.possible_agents, kind, bound if actions == "normalised" else None)
+
+    def for_env(self, env, name: str = "the model") -> SB3Policy:
+        """The same model as a fresh policy for ``env``, with its action convention (checked
+        like :meth:`bind`)."""
+        return type(self).bind(self.model, env, self.kind, name, self.actions)
 
     def reset(self) -> None:
         """Feed-forward policies keep no state between steps."""
@@ -488,4 +556,6 @@ class SB3Policy:
             return {}
         matrix = np.stack([np.asarray(observations[a], dtype=np.float32) for a in present])
         actions, _ = self.model.predict(matrix, deterministic=True)
+        if self.scale is not None:
+            actions = np.clip(actions, -1.0, 1.0) * self.scale
         return {a: np.asarray(actions[i], dtype=np.float32) for i, a in enumerate(present)}

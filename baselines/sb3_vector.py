@@ -20,7 +20,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env import VecEnv
 
-from baselines.sb3 import DEFAULT_INFO_KEYS, AgentSlots
+from baselines.sb3 import DEFAULT_INFO_KEYS, AgentSlots, unit_box
 from vform_env.vector import VectorVFormationEnv
 
 __all__ = ["VectorAgentVecEnv"]
@@ -34,13 +34,18 @@ class VectorAgentVecEnv(AgentSlots, VecEnv):
         vector: The vector env; its autoreset mode must be ``SAME_STEP`` (SB3 resets an
             ended env within the step and reads the last observation from the infos).
         info_keys: Env info entries copied into each slot's info dict.
+        normalise_actions: SB3 acts in ``[-1, 1]^3``, each env's fraction of its own
+            action box (:data:`baselines.sb3.ACTION_CONVENTIONS`), instead of in its units.
 
     Raises:
         ValueError: Another autoreset mode.
     """
 
     def __init__(
-        self, vector: VectorVFormationEnv, info_keys: Sequence[str] = DEFAULT_INFO_KEYS
+        self,
+        vector: VectorVFormationEnv,
+        info_keys: Sequence[str] = DEFAULT_INFO_KEYS,
+        normalise_actions: bool = False,
     ) -> None:
         if vector.autoreset_mode is not AutoresetMode.SAME_STEP:
             raise ValueError(
@@ -53,10 +58,14 @@ class VectorAgentVecEnv(AgentSlots, VecEnv):
         self.num_sub_envs = vector.num_envs
         first = vector.envs[0]
         self._actions: np.ndarray | None = None
+        self.normalise_actions = bool(normalise_actions)
+        action_space = first.action_space(self.agents[0])
+        if self.normalise_actions:
+            action_space = unit_box(action_space)
         super().__init__(
             self.num_sub_envs * self.num_agents,
             first.observation_space(self.agents[0]),
-            first.action_space(self.agents[0]),
+            action_space,
         )
 
     def _slot_infos(self, infos: dict[str, np.ndarray], k: int) -> list[dict]:
@@ -76,7 +85,12 @@ class VectorAgentVecEnv(AgentSlots, VecEnv):
         return obs.reshape(self.num_envs, -1)
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions).reshape(self.num_sub_envs, self.num_agents, -1)
+        actions = np.asarray(actions).reshape(self.num_sub_envs, self.num_agents, -1)
+        if self.normalise_actions:  # each env's own box: a cycling slot's task may change it
+            agent = self.agents[0]
+            bounds = np.stack([env.action_space(agent).high for env in self.vector.envs])
+            actions = actions * bounds[:, None, :].astype(np.float64)
+        self._actions = actions
 
     def step_wait(self):
         obs, rewards, _, truncations, infos = self.vector.step(self._actions)

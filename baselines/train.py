@@ -18,15 +18,21 @@ control step; an env step of N robots is N of them), and leaves in ``out_dir``:
 * ``checkpoints/`` — periodic checkpoints (:class:`~stable_baselines3.common.callbacks.
   CheckpointCallback`; SAC's also keep the replay buffer) to resume from.
 
-Episodes are capped at :data:`DEFAULT_MAX_STEPS` control steps (50 s) by default: a whole
-scenario runs 1900-3100 steps, and shorter episodes give many more starts per budget, while
-truncation is passed to SB3 as a time limit so values are bootstrapped, not cut to zero.
-Rewards are the env's own (:class:`vform_env.EnvConfig` weights), so the RL baselines
-optimise the stage cost the DMPC minimises; for learning they are divided by a running
-estimate of the return's standard deviation (``VecNormalize``, rewards only), since a
-leader that lags behind its reference costs the squared lag every step and the raw values
-span five orders of magnitude. With a suite, each sub-env cycles through the
-suite's scenarios, one episode each, sub-env ``k`` starting at entry ``k``.
+The training envs are the current env version's (``vform_env.parallel_env``: VFormation-v2,
+the learning reward and v2 observations) under the options given. Episodes are capped at
+:data:`DEFAULT_MAX_STEPS` control steps (50 s) by default and
+:data:`~baselines.training_envs.DEFAULT_RANDOM_START` of them start at a random point of
+their path (the env option ``random_start``, unless given): a whole scenario runs 1900-3100
+steps, and short episodes from anywhere on it give many more starts per budget and see all
+of it, while truncation is passed to SB3 as a time limit so values are bootstrapped, not cut
+to zero. Rewards are the env's own (:class:`vform_env.EnvConfig` weights). The learning
+reward's are bounded and of order one, and reach SB3 as they are; the paper's (``--set
+reward=paper``) are divided by a running estimate of the return's standard deviation
+(``VecNormalize``, rewards only), since they span five orders of magnitude. PPO and SAC act
+in normalised actions (fractions of each env's action box, ``train.json``'s ``actions``:
+:data:`baselines.sb3.ACTION_CONVENTIONS`), so one policy means the same on maps at other
+length scales. With a suite, each sub-env cycles through the suite's scenarios, one episode
+each, sub-env ``k`` starting at entry ``k``.
 
 Everything is checked before the first worker starts or ``out_dir`` is created: the
 hyperparameters (:mod:`baselines.hyperparameters`), the env options against every
@@ -65,12 +71,16 @@ from baselines.hyperparameters import (
     check_resume_hyperparameters,
     check_rollout,
     default_hyperparameters,
+    fit_batch,
 )
 from baselines.imitation import load_init, start_from, train_imitation
 from baselines.sb3 import ALGORITHMS, IMITATION_ALGOS
 from baselines.train_output import MODEL, TrainingOutput, TrainingWrite, check_training_output
+from baselines.train_record import action_convention
+from baselines.train_stats import TrainingStats
 from baselines.training_envs import (
     DEFAULT_MAX_STEPS,
+    DEFAULT_RANDOM_START,
     TaskCycle,
     make_training_env,
     resolve_tasks,
@@ -81,6 +91,7 @@ from vform_io.paths import check_writable_folder
 
 __all__ = [
     "DEFAULT_MAX_STEPS",
+    "DEFAULT_N_ENVS",
     "DEFAULT_TORCH_THREADS",
     "TaskCycle",
     "TrainResult",
@@ -96,6 +107,10 @@ __all__ = [
 # at a load average of 4-5, 10k transitions: 1,360-3,570/s with 1 thread, 180-340/s with 2.
 # The other cores are the env workers'.
 DEFAULT_TORCH_THREADS = 1
+# Sub-envs of one in-process vector env: 4 per task of the 16-entry standard suite, so that
+# those on one task are sensed in one batch (vform_env.batched), and rollouts of 64 steps
+# fill PPO's minibatches of 4096 five times over.
+DEFAULT_N_ENVS = 64
 _CHECKPOINT = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip$")
 
 
@@ -149,7 +164,7 @@ def _versions() -> dict[str, str]:
 
 def _load_checkpoint(cls, resume: Path, env, algo: str, tb: str, verbose: int):
     statistics = _beside(resume, "vecnormalize")
-    if statistics is not None:
+    if statistics is not None and isinstance(env, VecNormalize):
         env = VecNormalize.load(str(statistics), env.venv)
     try:
         model = cls.load(resume, env=env, device="cpu", tensorboard_log=tb, verbose=verbose)
@@ -167,7 +182,7 @@ def train(
     timesteps: int,
     seed: int,
     out_dir: str | Path,
-    n_envs: int = 2,
+    n_envs: int = DEFAULT_N_ENVS,
     resume: str | Path | None = None,
     *,
     max_steps: int | None = DEFAULT_MAX_STEPS,
@@ -206,7 +221,9 @@ def train(
             hyperparameters (a ``hyperparameters`` entry that differs from them is an
             error), its reward statistics, and a SAC checkpoint's replay buffer.
         max_steps: Training episode cap in control steps (``None``: whole scenarios).
-        overrides: Other :class:`vform_env.EnvConfig` overrides (e.g. reward weights).
+        overrides: Other :class:`vform_env.EnvConfig` overrides (e.g. reward weights);
+            ``random_start`` is :data:`~baselines.training_envs.DEFAULT_RANDOM_START` unless
+            given.
         hyperparameters: Updates to :func:`default_hyperparameters`, checked by
             :func:`~baselines.hyperparameters.check_hyperparameters`.
         checkpoint_every: Agent transitions between checkpoints.
@@ -280,19 +297,27 @@ def train(
     write = TrainingWrite(plan.output)
     try:
         env = make_training_env(
-            plan.tasks, n_envs, plan.overrides, plan.max_steps, processes, plan.params["gamma"]
+            plan.tasks,
+            n_envs,
+            plan.overrides,
+            plan.max_steps,
+            processes,
+            plan.params["gamma"],
+            scale_rewards=plan.scale_rewards,
+            normalise_actions=plan.actions == "normalised",
         )
         try:
             model, env = _build_or_load_model(plan, env, verbose)
             resumed_from = model.num_timesteps
             # Only now, every check passed: a refused run leaves no folder behind.
             write.start()
-            _learn(model, plan, env.num_envs, progress)
+            stats = _learn(model, plan, env.num_envs, progress)
             write.install_model(model.save)
         finally:
             env.close()
         wall = time.perf_counter() - start
         summary = _summary(plan, model, resumed_from, env.num_envs // n_envs, wall, command)
+        summary["training_envs"] = stats.summary()
         write.write_summary(summary)
     except BaseException:
         write.abort()  # an earlier training set aside (--overwrite) is put back
@@ -313,7 +338,7 @@ class _Plan:
     n_envs: int
     resume: str | Path | None  # as given: train.json records it so
     max_steps: int | None
-    overrides: dict
+    overrides: dict  # the env options in force: the given ones over the training defaults
     given: dict  # the hyperparameters given
     params: dict  # the defaults updated with them
     checkpoint_every: int
@@ -325,6 +350,9 @@ class _Plan:
     output: TrainingOutput  # what in out_dir is replaced or continued
     init: Any = None  # the loaded --init model (its policy starts the new one)
     init_path: Path | None = None  # its file
+    given_overrides: dict | None = None  # the env options given (train.json's env_overrides)
+    actions: str = "normalised"  # the model's action convention (baselines.sb3)
+    scale_rewards: bool = False  # VecNormalize of rewards (the paper reward's)
 
 
 def _check_and_resolve(
@@ -364,6 +392,8 @@ def _check_and_resolve(
     if "max_steps" in overrides:
         raise ValueError("give the episode cap as max_steps=..., not as an env override")
     vform_env.EnvConfig.from_overrides(overrides)  # fail on a typo before any scenario build
+    given_overrides = overrides
+    overrides = {"random_start": DEFAULT_RANDOM_START, **overrides}
     given = check_hyperparameters(algo, dict(hyperparameters or {}))
     params = default_hyperparameters(algo) | given
     out_dir = Path(out_dir)
@@ -374,9 +404,14 @@ def _check_and_resolve(
     source, name, tasks = resolve_tasks(scenario_or_suite, seed)
     options = training_options(tasks, overrides, max_steps)
     init_model, init_path = None, None
+    actions = "normalised"
     if init is not None:
         init_model, init_path, params = load_init(init, options, given, params)
+        actions = action_convention(init_path)
+    elif resume is not None:
+        actions = action_convention(resume)
     if resume is None:
+        params = fit_batch(algo, params, given, n_envs * options["num_robots"])
         check_rollout(algo, params, n_envs * options["num_robots"], n_envs)
     return _Plan(
         algo=algo,
@@ -399,7 +434,16 @@ def _check_and_resolve(
         output=output,
         init=init_model,
         init_path=init_path,
+        given_overrides=given_overrides,
+        actions=actions,
+        scale_rewards=_reward_of(options) == "paper",
     )
+
+
+def _reward_of(options: dict) -> str:
+    """The reward of the training envs (a suite's are all one: the option is not a task's)."""
+    reward = options["reward"]
+    return reward[0] if isinstance(reward, list) else reward
 
 
 def _build_or_load_model(plan: _Plan, env: VecNormalize, verbose: int) -> tuple[Any, VecNormalize]:
@@ -433,9 +477,12 @@ def _build_or_load_model(plan: _Plan, env: VecNormalize, verbose: int) -> tuple[
     return model, env
 
 
-def _learn(model, plan: _Plan, num_slots: int, progress: bool) -> None:
-    """Learns up to ``plan.timesteps`` with the checkpoint and progress callbacks."""
+def _learn(model, plan: _Plan, num_slots: int, progress: bool) -> TrainingStats:
+    """Learns up to ``plan.timesteps`` with the checkpoint, statistics and progress
+    callbacks; returns the statistics."""
+    stats = TrainingStats(plan.options["num_robots"])
     callbacks = [
+        stats,
         CheckpointCallback(
             save_freq=max(plan.checkpoint_every // num_slots, 1),
             save_path=str(plan.out_dir / "checkpoints"),
@@ -456,6 +503,7 @@ def _learn(model, plan: _Plan, num_slots: int, progress: bool) -> None:
             tb_log_name=plan.algo,
             progress_bar=use_rich,
         )
+    return stats
 
 
 def _summary(
@@ -484,10 +532,12 @@ def _summary(
         "n_envs": int(plan.n_envs),
         "num_agents": int(num_agents),
         "max_steps": plan.max_steps,
-        "env_overrides": plan.overrides,
+        "env_overrides": plan.given_overrides,
         "env_options": plan.options,
         "hyperparameters": plan.params if resume is None else None,
         "torch_threads": plan.threads,
+        "actions": plan.actions,
+        "reward_scaling": "running return std" if plan.scale_rewards else None,
         "init": None if plan.init_path is None else str(plan.init_path),
         "wall_time_s": round(wall, 3),
         "versions": _versions(),

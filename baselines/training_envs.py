@@ -7,9 +7,10 @@ entries whose scenario is built already: a user's map, ``vform train --map``);
 :func:`make_training_env` puts ``n_envs`` of them behind an SB3 adapter — in-process, one
 :class:`vform_env.VectorVFormationEnv` (:func:`training_vector_env`,
 :mod:`baselines.sb3_vector`); with worker processes, :mod:`baselines.sb3`'s —
-monitored and with rewards scaled; :func:`training_options` resolves the env options the
-training records in ``train.json`` (what :func:`baselines.provenance.load_trained` checks an
-evaluation env against).
+monitored, with rewards scaled where the reward is the paper's (the learning reward's terms
+are bounded already) and with actions in each env's own box or normalised;
+:func:`training_options` resolves the env options the training records in ``train.json``
+(what :func:`baselines.provenance.load_trained` checks an evaluation env against).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from vform_env.vector import VectorVFormationEnv, copy_env
 
 __all__ = [
     "DEFAULT_MAX_STEPS",
+    "DEFAULT_RANDOM_START",
     "EnvFactory",
     "TaskCycle",
     "make_training_env",
@@ -42,8 +44,12 @@ __all__ = [
     "training_vector_env",
 ]
 
-# 50 s: a whole scenario runs 1900-3100 steps, shorter episodes give more starts per budget.
+# 50 s: a whole scenario runs 1900-3100 steps, shorter episodes give more starts per budget
+# (and, with random starts, starts all along each path).
 DEFAULT_MAX_STEPS = 500
+# The share of training episodes that start at a random point of their path (the env option
+# random_start): with 50 s episodes, the rest of a 230 s path is otherwise never seen.
+DEFAULT_RANDOM_START = 0.8
 
 
 class TaskCycle(ParallelEnv):
@@ -178,12 +184,17 @@ def make_training_env(
     max_steps: int | None = DEFAULT_MAX_STEPS,
     processes: bool | None = None,
     gamma: float = 0.99,
-) -> VecNormalize:
+    scale_rewards: bool = True,
+    normalise_actions: bool = False,
+):
     """The agent-slot ``VecEnv`` of ``n_envs`` sub-envs over ``tasks``, monitored (episode
-    returns in the raw reward) and with rewards scaled by their running return deviation.
+    returns in the raw reward), with rewards scaled by their running return deviation when
+    ``scale_rewards`` (a ``VecNormalize`` of rewards only: the paper reward spans five orders
+    of magnitude), and SB3's actions normalised to each env's box when
+    ``normalise_actions`` (:data:`baselines.sb3.ACTION_CONVENTIONS`).
 
-    Only rewards are normalised, never observations, so a trained model needs no saved
-    statistics to act: ``SB3Policy`` feeds it raw observations.
+    Observations are never normalised here, so a trained model needs no saved statistics to
+    act: ``SB3Policy`` feeds it the env's observations (v2's are normalised by the env).
     """
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
@@ -194,10 +205,15 @@ def make_training_env(
             EnvFactory(tuple(tasks), dict(overrides or {}), max_steps, start=k)
             for k in range(n_envs)
         ]
-        slots = make_vec_env(fns, processes=True)
+        slots = make_vec_env(fns, processes=True, normalise_actions=normalise_actions)
     else:
-        slots = VectorAgentVecEnv(training_vector_env(tasks, n_envs, overrides, max_steps))
+        vector = training_vector_env(tasks, n_envs, overrides, max_steps)
+        # Only the contacts, for the training's statistics (baselines.train_stats): a dict
+        # per slot and step costs, and SB3 reads none of the rest.
+        slots = VectorAgentVecEnv(vector, ("collisions",), normalise_actions=normalise_actions)
     monitored = VecMonitor(slots)
+    if not scale_rewards:
+        return monitored
     return VecNormalize(monitored, norm_obs=False, norm_reward=True, gamma=gamma)
 
 
@@ -211,7 +227,15 @@ def training_vector_env(
     autoreset), env ``k`` cycling over ``tasks`` from entry ``k`` on, exactly as
     ``EnvFactory(tasks, ..., start=k)`` does. Each task's scenario is built (planned) once
     and copied for every env."""
-    built = [EnvFactory((task,), dict(overrides or {}), max_steps)() for task in tasks]
+    # Entries of one scenario under the same options (a suite's seeds of a fixed map) share
+    # one built env: their copies are then sensed in one batch (vform_env.batched).
+    cache: dict[tuple, ParallelEnv] = {}
+    built = []
+    for task in tasks:
+        key = (getattr(task, "content_hash", None), task.max_steps, task.options)
+        if key[0] is None or key not in cache:
+            cache[key] = EnvFactory((task,), dict(overrides or {}), max_steps)()
+        built.append(cache[key])
     t = len(built)
     slots = [[copy_env(built[(k + e) % t]) for e in range(t)] for k in range(n_envs)]
     return VectorVFormationEnv.cycling(slots, autoreset_mode=AutoresetMode.SAME_STEP)

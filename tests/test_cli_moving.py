@@ -97,7 +97,8 @@ def test_a_run_without_moving_or_failures_records_neither(tmp_path):
     assert main([*args, "--out", str(out)]) == 0
     meta = json.loads((out / "meta.json").read_text())
     assert "moving_file" not in meta and "moving_obstacles" not in meta
-    assert meta["env_options"] == {"max_steps": 3}
+    # Every option that is not EnvConfig's default: the current version's two among them.
+    assert meta["env_options"] == {"max_steps": 3, "reward": "learning", "observation": "v2"}
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["failures"] == [] and metrics["min_moving_clearance"] is None
 

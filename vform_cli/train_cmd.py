@@ -99,7 +99,8 @@ def add_parser(commands) -> None:
         "--envs",
         type=count,
         default=None,
-        help="sub-envs (sb3, default 2) or envs per env runner (rllib, default 1)",
+        help="sub-envs (sb3, default 64: one vector env in this process) or envs per env "
+        "runner (rllib, default 1)",
     )
     parser.add_argument(
         "--resume",
@@ -268,7 +269,7 @@ def run(args: argparse.Namespace) -> int:
         args.timesteps,
         args.seed,
         args.out,
-        n_envs=2 if args.envs is None else args.envs,
+        **({} if args.envs is None else {"n_envs": args.envs}),
         resume=args.resume,
         max_steps=args.max_steps,
         overrides=overrides,

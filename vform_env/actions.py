@@ -1,4 +1,5 @@
-"""Checking the actions handed to :meth:`vform_env.env.VFormationEnv.step`.
+"""Checking the actions handed to :meth:`vform_env.env.VFormationEnv.step`, and the seed and
+options handed to ``reset``.
 
 What is accepted and refused is documented in :mod:`vform_env.env` (section *Actions*). This
 runs every step, so the common cases, plain numeric numpy arrays or lists of Python floats,
@@ -16,7 +17,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["action_matrix"]
+__all__ = ["MAX_SEED", "RESET_OPTIONS", "action_matrix", "check_reset_arguments", "check_seed"]
+
+MAX_SEED = 2**63 - 1
+"""The largest seed ``reset`` takes (seeds are ints in ``[0, MAX_SEED]``: an int64)."""
+RESET_OPTIONS = ("start_time",)
+"""The keys ``reset(options=...)`` knows."""
+# PettingZoo's api_test and parallel_api_test reset with options={"options": 1} to see that
+# options pass through: that key alone is accepted, and means nothing.
+_PROBE_OPTION = "options"
 
 # Array dtypes taken without a per-agent look: floats up to float64 and every integer type
 # (a float128 could overflow the cast to float64; bool, complex, object and strings are
@@ -144,3 +153,55 @@ def _action_row(agent: str, value: Any) -> np.ndarray:
     if array.shape != (3,):
         raise ValueError(f"{agent}: action must have shape (3,), got {array.shape}")
     return _finite_row(agent, array)
+
+
+def check_seed(seed: Any, what: str = "reset(seed=...)") -> int | None:
+    """``seed`` as an int, or ``None``: an int in ``[0, MAX_SEED]`` (numpy's integers
+    included), never a bool, a float, a string or a sequence.
+
+    Raises:
+        ValueError: Naming ``what`` and the seed.
+    """
+    if seed is None:
+        return None
+    if isinstance(seed, bool | np.bool_) or not isinstance(seed, numbers.Integral):
+        raise ValueError(
+            f"{what}: a seed is an int in [0, 2**63 - 1] or None, got {_describe(seed)}"
+        )
+    if not 0 <= int(seed) <= MAX_SEED:
+        raise ValueError(f"{what}: seed {int(seed)} is out of range [0, 2**63 - 1]")
+    return int(seed)
+
+
+def check_reset_arguments(seed: Any, options: Any, duration: float) -> float | None:
+    """Checks ``reset``'s ``seed`` (:func:`check_seed`) and ``options`` (``None`` or a dict of
+    :data:`RESET_OPTIONS`); returns the ``start_time`` asked for, or ``None``.
+
+    Raises:
+        ValueError: A bad seed, options that are not a dict, an unknown key (named), or a
+            ``start_time`` that is not a finite number in ``[0, duration)``.
+    """
+    check_seed(seed)
+    if options is None:
+        return None
+    if not isinstance(options, dict):
+        raise ValueError(f"reset options must be a dict or None, got {_describe(options)}")
+    known = (*RESET_OPTIONS, _PROBE_OPTION)
+    unknown = sorted((repr(k) for k in options if k not in known), key=str)
+    if unknown:
+        raise ValueError(
+            f"reset options: unknown key {unknown[0]} (known: {', '.join(RESET_OPTIONS)})"
+        )
+    start = options.get("start_time")
+    if start is None:
+        return None
+    if (
+        isinstance(start, bool | np.bool_)
+        or not isinstance(start, numbers.Real)
+        or not (np.isfinite(start) and 0 <= start < duration)
+    ):
+        raise ValueError(
+            f"reset options start_time must be a number in [0, {duration:g}) s (the "
+            f"reference's duration), got {_describe(start)}"
+        )
+    return float(start)

@@ -15,9 +15,10 @@ Every other env, and every reset, is sensed by :meth:`Perception._sense` as befo
 results are the same bits: each env still draws its noise from its own generator, in the
 same order (one ``(N, 3)`` standard normal draw per step), the arithmetic is the same
 element-wise numpy and the same compiled functions (:func:`targets_from_parents`,
-:func:`fill_observations`, :func:`stage_terms`, :func:`fill_nearby`, the map's nearest-cell
-search), and the env's state (measured poses, targets, message ages, the channel's held
-messages) is left as :meth:`Perception._sense` leaves it
+:func:`fill_observations` or :func:`fill_observations_v2`, :func:`stage_terms` or
+:func:`learning_terms`, :func:`fill_nearby`, the map's nearest-cell search), and the env's
+state (measured poses, targets, message ages, the channel's held messages) is left as
+:meth:`Perception._sense` leaves it
 (``tests/vform_env/test_vector_env.py`` checks the outputs bit for bit).
 """
 
@@ -30,9 +31,9 @@ import numpy as np
 
 from vform_env.channel import deliver_at_once
 from vform_env.gridcache import NearbyCells
-from vform_env.infos import REWARD_KEYS, fill_nearby
-from vform_env.observation import fill_observations, targets_from_parents
-from vform_env.rewards import stage_terms
+from vform_env.infos import fill_nearby
+from vform_env.observation import fill_observations, fill_observations_v2, targets_from_parents
+from vform_env.rewards import learning_terms, stage_terms
 
 if TYPE_CHECKING:
     from vform_env.env import VFormationEnv
@@ -91,9 +92,20 @@ def _sense_kernel(
     nearby_index,
     nearby_mask,
     nearby_poses,
+    layout_v2,
+    learning,
+    cell_half,
+    sectors,
+    obs_robots,
+    robot_radius,
+    spacing,
+    bound,
+    tracking_scale,
+    clearance_margin,
+    rays,
 ):
     """:meth:`Perception._sense`'s compiled calls for every env ``b`` of the batch (the
-    leading axis of every array but the V's and the reference's tables)."""
+    leading axis of every array but the V's and the reference's tables), in its order."""
     n = true.shape[1]
     parent_poses = np.empty((n, 3))
     for b in range(true.shape[0]):
@@ -114,46 +126,6 @@ def _sense_kernel(
         targets_from_parents(
             held_pose[b, :, 0], parent, relative, leader, ref_table[k], obs_targets[b]
         )
-        fill_observations(
-            measured[b],
-            obs_targets[b],
-            commands[b],
-            held_pose[b, :, 0],
-            held_command[b, :, 0],
-            parent,
-            ref_table[k],
-            vel_table[k],
-            owner,
-            held_pose[b],
-            cells[b],
-            counts[b],
-            obs_obstacles,
-            obs_radius,
-            moving_position,
-            moving_velocity,
-            moving_radius,
-            moving_mask,
-            obs_moving,
-            ages[b],
-            obs_ages,
-            role,
-            low,
-            high,
-            obs[b],
-        )
-        stage_terms(
-            true[b],
-            targets[b],
-            edges,
-            edge_distance,
-            cells[b],
-            counts[b],
-            commands[b],
-            new[b],
-            obstacle_radius,
-            safety_radius,
-            terms[b],
-        )
         fill_nearby(
             measured[b],
             visible,
@@ -162,6 +134,104 @@ def _sense_kernel(
             nearby_mask[b],
             nearby_poses[b],
         )
+        if layout_v2:
+            fill_observations_v2(
+                measured[b],
+                obs_targets[b],
+                commands[b],
+                held_pose[b, :, 0],
+                held_command[b, :, 0],
+                parent,
+                ref_table[k],
+                vel_table[k],
+                owner,
+                held_pose[b],
+                cells[b],
+                counts[b],
+                cell_half,
+                sectors,
+                obs_radius,
+                nearby_index[b],
+                nearby_poses[b],
+                obs_robots,
+                sensing_radius,
+                moving_position,
+                moving_velocity,
+                moving_radius,
+                moving_mask,
+                obs_moving,
+                ages[b],
+                obs_ages,
+                role,
+                robot_radius,
+                spacing,
+                bound,
+                low,
+                high,
+                obs[b],
+                rays,
+            )
+        else:
+            fill_observations(
+                measured[b],
+                obs_targets[b],
+                commands[b],
+                held_pose[b, :, 0],
+                held_command[b, :, 0],
+                parent,
+                ref_table[k],
+                vel_table[k],
+                owner,
+                held_pose[b],
+                cells[b],
+                counts[b],
+                obs_obstacles,
+                obs_radius,
+                moving_position,
+                moving_velocity,
+                moving_radius,
+                moving_mask,
+                obs_moving,
+                ages[b],
+                obs_ages,
+                role,
+                low,
+                high,
+                obs[b],
+            )
+        if learning:
+            learning_terms(
+                true[b],
+                targets[b],
+                cells[b],
+                counts[b],
+                cell_half,
+                moving_position,
+                moving_radius,
+                moving_mask,
+                nearby_index[b],
+                commands[b],
+                bound,
+                new[b],
+                robot_radius,
+                tracking_scale,
+                clearance_margin,
+                terms[b],
+            )
+        else:
+            stage_terms(
+                true[b],
+                targets[b],
+                edges,
+                edge_distance,
+                cells[b],
+                counts[b],
+                commands[b],
+                new[b],
+                obstacle_radius,
+                safety_radius,
+                terms[b],
+            )
 
 
 class BatchSensing:
@@ -192,6 +262,9 @@ class BatchSensing:
         self.high = env._spaces.observation_high
         self.layout = env._full_info_builder.layout
         self.constants = env._full_info_builder.constants
+        self.reward_keys = env._full_info_builder.reward_keys
+        self.cell_half = env._cell_half
+        self.spacing = env.formation_spec.spacing
         self.cell_slots = env._cells_buffer.shape[1]
         # Robot j of row b is point b N + j of the cell lists, made when the whole batch first
         # senses together (a batch of a cycling vector env may never).
@@ -282,14 +355,19 @@ class BatchSensing:
                 points, cfg.obstacle_filter_radius, cells.reshape(s * n, -1, 2), counts.reshape(-1)
             )
         steps = np.array([env.steps for env in envs], dtype=np.int64)
+        rows_now = steps + np.array([env._start_row for env in envs], dtype=np.int64)
         last = len(envs[0]._reference_table) - cfg.reference_horizon - 1
-        ref_index = np.minimum(steps, last)
+        ref_index = np.minimum(rows_now, last)
         m = self.owner.shape[1]
         ages = np.zeros((s, n, m), dtype=np.int64)
         targets = np.empty((s, n, 3))
         obs_targets = np.empty((s, n, 3))
-        terms = np.empty((s, n, len(REWARD_KEYS)))
-        obs = observations if isinstance(rows, slice) else np.empty((s, *observations.shape[1:]))
+        terms = np.empty((s, n, len(self.reward_keys)))
+        obs = (
+            observations
+            if isinstance(rows, slice)
+            else np.empty((s, *observations.shape[1:]), observations.dtype)
+        )
         held_pose, held_command = self.held_pose[rows], self.held_command[rows]
         nearby = [np.empty((s, *infos[key].shape[1:]), infos[key].dtype) for key in _NEARBY]
         _sense_kernel(
@@ -328,6 +406,17 @@ class BatchSensing:
             terms,
             obs,
             *nearby,
+            cfg.observation == "v2",
+            cfg.reward == "learning",
+            self.cell_half,
+            cfg.obs_sectors,
+            cfg.obs_robots,
+            cfg.robot_radius,
+            self.spacing,
+            self.action_high,
+            cfg.tracking_scale,
+            cfg.clearance_margin,
+            cfg.obs_ranges == "ray",
         )
         if not isinstance(rows, slice):
             observations[rows] = obs
@@ -348,7 +437,7 @@ class BatchSensing:
         infos["reference"][rows] = envs[0]._reference_table[window][:, None]
         infos["reference_velocity"][rows] = envs[0]._reference_velocity_table[window][:, None]
         infos["time"][rows] = np.array([env.time for env in envs])[:, None]
-        for t, key in enumerate(REWARD_KEYS):
+        for t, key in enumerate(self.reward_keys):
             infos[key][rows] = terms[:, :, t]
         infos["collisions"][rows] = new
         infos["collisions_total"][rows] = np.stack([env.collisions_total for env in envs])

@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from vform_env.observation import OBS_LAYOUTS
+from vform_env.rewards import REWARDS
 from vform_model.formation import MAX_ROBOTS
 from vform_model.validation import check_keys, is_int, is_real, require, shown
 
@@ -49,6 +51,7 @@ __all__ = [
     "MAX_PHYSICS_SUBSTEPS",
     "MAX_REFERENCE_HORIZON",
     "MAX_ROBOTS",
+    "MAX_SECTORS",
     "MAX_STEPS",
     "MIN_DT",
     "PAPER_SPACING",
@@ -79,6 +82,8 @@ MAX_NEARBY = MAX_ROBOTS - 1
 # Scaled by length_scale when left at their defaults (module docstring, *Length scale*).
 SCALED_LENGTHS = (
     "robot_radius",
+    "tracking_scale",
+    "clearance_margin",
     "obs_radius",
     "obs_reach",
     "obstacle_filter_radius",
@@ -91,6 +96,8 @@ SCALED_LENGTHS = (
     "sensor_bias_pos",
 )
 SCALED_SPEEDS = ("v_max",)
+# v2 observations' free-range sectors: one float each, a degree apiece at most.
+MAX_SECTORS = 360
 # Moving-obstacle slots are (robots, slots, 5) per step.
 MAX_MOVING_SLOTS = 1000
 # The channel keeps every message in flight: (delay + 1, robots, 3) per robot's sends.
@@ -257,6 +264,26 @@ class EnvConfig:
             (``stop``: frozen where it is, an obstacle the others must avoid) or leaves the
             world (``remove``); it terminates and the others re-form the V
             (:func:`vform_model.formation.reform`). Checked against the V at construction.
+        reward: Which reward (:mod:`vform_env.rewards`): ``"paper"``, the DMPC's stage cost
+            (the weights ``formation`` .. ``collision``; VFormation-v1's), or
+            ``"learning"``, bounded terms made for learning (the weights ``tracking`` ..
+            ``control``; v2's). What an evaluation scores never depends on it.
+        observation: The observation layout (:mod:`vform_env.env`): ``"v1"``, in map units
+            with a list of obstacle cells (VFormation-v1's), or ``"v2"``, normalised, with
+            the free range in ``obs_sectors`` sectors and ``obs_robots`` nearby robots
+            (v2's).
+        obs_sectors: v2 observations: body-frame sectors of the free range around the
+            robot (``1 .. MAX_SECTORS`` = 360).
+        obs_ranges: v2 observations: what a sector holds, ``"gap"`` (the gap to the nearest
+            obstacle bearing within it) or ``"ray"`` (how far the disc can travel along its
+            centre bearing).
+        obs_robots: v2 observations: slots for the nearest robots the range sensor lists
+            (``0 .. MAX_NEARBY``).
+        random_start: Probability, in ``[0, 1]``, that a reset starts the V at a random
+            point of its reference instead of its start (uniform over the reference's
+            control steps at which every slot is free; its own generator, seeded by
+            ``reset(seed=...)``): training sees every part of a long path in short
+            episodes. 0 (the default): every episode starts at the start, nothing drawn.
         length_scale: Multiplies every length and speed default (module docstring, *Length
             scale*), in ``[1e-6, 1e6]``; ``None``: the scenario's (``Scenario.length_scale``,
             1 for the paper's units).
@@ -268,6 +295,20 @@ class EnvConfig:
         obstacle: Reward weight of the obstacle term (capped log barrier).
         effort: Reward weight of the control-effort term (``|v|^2``).
         collision: Reward weight of the collision term (new contacts this step).
+        tracking: Learning-reward weight of the tracking term (distance to the target).
+        heading: Learning-reward weight of the heading term (heading error).
+        clearance: Learning-reward weight of the clearance term (an obstacle within
+            ``clearance_margin``).
+        separation: Learning-reward weight of the separation term (a robot within
+            ``clearance_margin``).
+        contact: Learning-reward weight of the contact term (a contact began this step).
+        control: Learning-reward weight of the control term (the command's size against
+            the action box).
+        tracking_scale: Where the learning reward's tracking term bends: half its near part
+            is spent at ``0.55`` of it [map units].
+        clearance_margin: Gap between a robot's disc and an obstacle or another robot's
+            disc below which the learning reward's clearance and separation terms grow
+            from 0 (1 at contact) [map units].
         obstacle_radius: Distance to an obstacle cell centre where the reward's barrier caps
             (``r_obs``) [map units].
         safety_radius: Distance beyond which the reward's barrier is zero (``r_safe``); at
@@ -307,6 +348,12 @@ class EnvConfig:
     comm_loss: float = 0.0
     comm_burst: float = 1.0
     failures: tuple[str, ...] = ()
+    reward: str = "paper"
+    observation: str = "v1"
+    obs_sectors: int = 16
+    obs_ranges: str = "gap"
+    obs_robots: int = 3
+    random_start: float = 0.0
     length_scale: float | None = None
     goal_tolerance: float = 0.5
     slot_tolerance: float = 0.5
@@ -315,6 +362,14 @@ class EnvConfig:
     obstacle: float = 0.1
     effort: float = 0.01
     collision: float = 10.0
+    tracking: float = 1.0
+    heading: float = 0.5
+    clearance: float = 1.0
+    separation: float = 1.0
+    contact: float = 2.0
+    control: float = 0.05
+    tracking_scale: float = 1.0
+    clearance_margin: float = 0.5
     obstacle_radius: float = 2.5
     safety_radius: float = 4.0
 
@@ -368,6 +423,8 @@ class EnvConfig:
             "goal_tolerance",
             "slot_tolerance",
             "obstacle_radius",
+            "tracking_scale",
+            "clearance_margin",
         )
         for name in positive:
             value = getattr(self, name)
@@ -386,10 +443,29 @@ class EnvConfig:
             "obstacle",
             "effort",
             "collision",
+            "tracking",
+            "heading",
+            "clearance",
+            "separation",
+            "contact",
+            "control",
         )
         for name in non_negative:
             value = getattr(self, name)
             require(name, is_real(value) and value >= 0, "finite and >= 0", value)
+        for name, choices in (
+            ("reward", REWARDS),
+            ("observation", OBS_LAYOUTS),
+            ("obs_ranges", ("gap", "ray")),
+        ):
+            value = getattr(self, name)
+            require(name, value in choices, " or ".join(repr(c) for c in choices), value)
+        require(
+            "random_start",
+            is_real(self.random_start) and 0 <= self.random_start <= 1,
+            "a probability in [0, 1]",
+            self.random_start,
+        )
         dropout = self.measurement_dropout
         require(
             "measurement_dropout",
@@ -406,6 +482,8 @@ class EnvConfig:
             "max_moving": (0, MAX_MOVING_SLOTS),
             "obs_moving": (0, MAX_MOVING_SLOTS),
             "comm_delay": (0, MAX_COMM_DELAY),
+            "obs_sectors": (1, MAX_SECTORS),
+            "obs_robots": (0, MAX_NEARBY),
         }
         for name, (low, high) in bounded_int.items():
             value = getattr(self, name)

@@ -291,7 +291,7 @@ from gymnasium import spaces
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
-from vform_env.actions import action_matrix
+from vform_env.actions import action_matrix, check_reset_arguments
 from vform_env.agents import AgentTopology, Lineup, check_start_poses
 from vform_env.channel import Channel
 from vform_env.config import EnvConfig, scaled_spacing, with_max_cycles
@@ -301,7 +301,7 @@ from vform_env.infos import InfoBuilder
 from vform_env.moving import MovingSet
 from vform_env.perception import Perception
 from vform_env.render import Renderer
-from vform_env.rewards import TERM_NAMES
+from vform_env.rewards import REWARD_TERMS
 from vform_env.scenario import Scenario
 from vform_env.scenarios import get_scenario
 from vform_env.sensors import Sensors
@@ -327,8 +327,10 @@ def _formation(config: EnvConfig, base: FormationSpec, scale: float | None) -> F
     )
 
 
-# The channel's generator is seeded with [seed, this]: a stream of its own.
+# The channel's generator is seeded with [seed, this]: a stream of its own; the random
+# start's with [seed, _START_STREAM].
 _CHANNEL_STREAM = 1
+_START_STREAM = 2
 
 # Built at construction and never written after (frozen dataclasses, read-only arrays, the
 # full lineup's info builder): a deep copy shares them. (Not the spaces: each has its own
@@ -346,6 +348,7 @@ _SHARED_ATTRIBUTES = (
     "_full_info_builder",
     "_reference_table",
     "_reference_velocity_table",
+    "_free_rows",
 )
 
 
@@ -374,6 +377,10 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
             )
         self.render_mode = render_mode
         self.config = config = EnvConfig.from_overrides(with_max_cycles(overrides, max_cycles))
+        # The version these options are (vform_env.vform_v2's DEFAULTS, else v1's layout).
+        version = "vform_v2" if (config.reward, config.observation) == ("learning", "v2") else None
+        if version is not None:
+            self.metadata = {**type(self).metadata, "name": version}
         if not isinstance(scenario, str | Scenario):
             raise ValueError(f"scenario must be a name or a Scenario, got {type(scenario)!r}")
         if isinstance(scenario, str):
@@ -432,9 +439,11 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         self.observation_spaces = {a: self._observation_space for a in self.possible_agents}
         self.action_spaces = {a: self._action_space for a in self.possible_agents}
         self._sensors = Sensors(config, n, self.noise)
-        self._weights = np.array([getattr(config, name) for name in TERM_NAMES])
+        terms = REWARD_TERMS[config.reward]
+        self._weights = np.array([getattr(config, name) for name in terms])
         self._obs_buffer = np.zeros((n, self.obs_size), dtype=np.float32)
-        self._terms_buffer = np.zeros((n, len(TERM_NAMES)))
+        self._terms_buffer = np.zeros((n, len(terms)))
+        self._cell_half = 0.5 * self.grid.resolution
         self._cells_buffer = np.zeros((n, max(config.max_obstacles, config.obs_obstacles), 2))
         self._cells_count = np.zeros(n, dtype=np.int64)
         # The robots' obstacle cells, from caches of the cells around each (same answers).
@@ -446,6 +455,7 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
             config.max_obstacles,
             config.max_moving,
             config.reference_horizon,
+            terms,
         )
         self._set_lineup(self._full_lineup)
         self._channel = Channel(
@@ -453,6 +463,10 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         )
         self._rng = np.random.default_rng()
         self._channel_rng = np.random.default_rng()
+        self._start_rng = np.random.default_rng()
+        # Now if random starts need them, so that copies (a vector env's) share them.
+        self._free_rows = self._find_free_rows() if config.random_start > 0 else None
+        self._start_row = 0
         self.agents: list[str] = []
         self.world: World | None = None
         self._renderer = None
@@ -467,43 +481,59 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
     def reset(
         self, seed: int | None = None, options: dict | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
-        """Starts an episode with the robots in their slots at the reference's start.
+        """Starts an episode with the robots in their slots on the reference: at its start,
+        at ``options["start_time"]``, or at a random point (the ``random_start`` option).
 
         Args:
-            seed: Seeds the measurement noise and the sensor faults (bias, dropout); the
-                same seed replays the same episode.
-            options: Accepted for API compatibility and ignored: the scenario fixes the start.
+            seed: Seeds the measurement noise, the sensor faults (bias, dropout), the channel
+                and the random start, each its own stream; the same seed replays the same
+                episode. An int in ``[0, 2**63 - 1]``, or ``None`` to go on with the streams.
+            options: ``None``, or a dict with ``"start_time"``: where on the reference the
+                episode starts [s], a number in ``[0, duration)`` rounded to a control step,
+                whose slots must all be free (*Starting state* in the module docstring).
+
+        Raises:
+            ValueError: A seed that is not such an int, options that are not a dict of known
+                keys, or a start time out of range or with a slot in an obstacle.
         """
-        self._restart(seed)
+        start = check_reset_arguments(seed, options, self.reference.duration)
+        self._restart(seed, start)
         n = self.formation.num_robots
         observations, infos, _ = self._observe(np.zeros(n, dtype=np.int64), np.zeros(n, bool))
         return observations, infos
 
-    def _restart(self, seed: int | None) -> None:
+    def _restart(self, seed: int | None, start_time: float | None = None) -> None:
         """Everything :meth:`reset` does but sensing: a new world and episode bookkeeping."""
         if seed is not None:
             self._rng = np.random.default_rng(seed)
             # Its own stream (module docstring, *Communication*): losses do not shift the noise.
             self._channel_rng = np.random.default_rng([seed, _CHANNEL_STREAM])
+            self._start_rng = np.random.default_rng([seed, _START_STREAM])
         n = self.formation.num_robots
+        row = self._start_row_for(start_time)
+        poses = (
+            self.start_poses if row == 0 else self.formation.slot_poses(self._reference_table[row])
+        )
         self._sensors.reset(self._rng)
         self._nearby.reset()
         self.agents = list(self.possible_agents)
         self.world = World(
             self.grid,
-            self.start_poses,
+            poses,
             self.config.robot_radius,
             self.config.dt,
             self.config.physics_substeps,
             moving=self.moving,
+            start_step=row,
         )
         self._set_lineup(self._full_lineup)
         self._failures.reset()
         self.failed_at = np.full(n, -1, dtype=np.int64)
         self._failed_names: frozenset[str] = frozenset()
         self.steps = 0
-        self.time = 0.0
-        self._true_poses = self.start_poses.copy()
+        self._start_row = row
+        self.time = row * self.config.dt
+        self._true_poses = poses.copy()
         self._commands = np.zeros((n, 3))
         self.collisions_total = np.zeros(n, dtype=np.int64)
         self.clipped_total = np.zeros(n, dtype=np.int64)
@@ -580,7 +610,7 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         self._true_poses = self.world.poses
         self._commands = clipped
         self.steps += 1
-        self.time = self.steps * self.config.dt
+        self.time = (self._start_row + self.steps) * self.config.dt
         self.collisions_total += new
         # A robot failing now moved under this step's command; from the next on it is sent 0.
         return new, was_clipped, self._fail_due() if self._failures else []
@@ -600,6 +630,49 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
             self.agents = []
         return reward, done, truncated, gone
 
+    # -- starting state -------------------------------------------------------------------
+    def _start_row_for(self, start_time: float | None) -> int:
+        """The reference row an episode starts at: ``start_time``'s (checked), else a random
+        free one with probability ``random_start`` (drawn from its own stream), else 0."""
+        if start_time is not None:
+            row = round(start_time / self.config.dt)
+            if row and row not in self._free_rows_set():
+                raise ValueError(
+                    f"reset options start_time={start_time!r}: a slot of the V is outside the "
+                    "map or in an obstacle there; choose another time"
+                )
+            return row
+        chance = self.config.random_start
+        if chance == 0 or self._start_rng.random() >= chance:
+            return 0
+        rows = self.free_start_rows
+        return int(rows[self._start_rng.integers(len(rows))])
+
+    @property
+    def free_start_rows(self) -> np.ndarray:
+        """``(R,)`` the control steps ``k`` before the reference's end at which every slot of
+        the V (laid out on the reference's pose at ``k dt``) is inside the map and clear of
+        obstacles: where an episode may start (worked out once, read-only)."""
+        if self._free_rows is None:
+            self._free_rows = self._find_free_rows()
+        return self._free_rows
+
+    def _find_free_rows(self) -> np.ndarray:
+        rows = np.arange(max(math.ceil(self.reference.duration / self.config.dt), 1))
+        slots = self.formation.slot_poses_along(self._reference_table[rows])
+        points = slots[:, :, :2].reshape(-1, 2)
+        free = self.grid.contains(points) & (
+            self.grid.clearance(points, self.config.robot_radius) > 0
+        )
+        ok = free.reshape(len(rows), -1).all(axis=1)
+        ok[0] = True  # the start itself was checked at construction
+        found = rows[ok]
+        found.setflags(write=False)
+        return found
+
+    def _free_rows_set(self) -> frozenset[int]:
+        return frozenset(self.free_start_rows.tolist())
+
     # -- failures -------------------------------------------------------------------------
     def _set_lineup(self, lineup: Lineup) -> None:
         """Flies ``lineup`` from now on: its topology, and infos in its terms."""
@@ -616,6 +689,7 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
             cfg.max_obstacles,
             cfg.max_moving,
             cfg.reference_horizon,
+            REWARD_TERMS[cfg.reward],
         )
 
     def _fail_due(self) -> list[int]:

@@ -31,7 +31,7 @@ import numba
 import numpy as np
 
 from vform_env.agents import AgentTopology, Lineup
-from vform_env.rewards import TERM_NAMES
+from vform_env.rewards import REWARD_TERMS, TERM_NAMES
 
 __all__ = [
     "CONSTANT_KEYS",
@@ -41,16 +41,15 @@ __all__ = [
     "STEP_KEYS",
     "InfoBuilder",
     "fill_nearby",
+    "info_keys",
     "sense_moving",
 ]
 
-# The info key of each reward term, in TERM_NAMES order.
+# The info key of each reward term, in TERM_NAMES order (the paper reward's; an env's own are
+# InfoBuilder.reward_keys, those of its reward).
 REWARD_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
-
-# Every key, in the order an agent's info dict lists them. Shapes use N (robots), M
-# (neighbour slots), K (nearby slots), O (max_obstacles), P (max_moving) and H
-# (reference_horizon).
-INFO_KEYS = (
+# The keys that come before and after the reward's.
+_BEFORE_REWARD = (
     "agent_index",
     "pose",
     "measurement_age",
@@ -74,12 +73,20 @@ INFO_KEYS = (
     "reference",
     "reference_velocity",
     "time",
-    *REWARD_KEYS,
-    "collisions",
-    "collisions_total",
-    "action_clipped",
-    "clipped_actions",
 )
+_AFTER_REWARD = ("collisions", "collisions_total", "action_clipped", "clipped_actions")
+
+
+def info_keys(terms: tuple[str, ...] = TERM_NAMES) -> tuple[str, ...]:
+    """Every key, in the order an agent's info dict lists them, of an env whose reward has
+    the terms ``terms`` (one ``reward_<term>`` key each, in their order)."""
+    return (*_BEFORE_REWARD, *(f"reward_{name}" for name in terms), *_AFTER_REWARD)
+
+
+# Every key of an env with the paper reward (VFormation-v1's), in the order an agent's info
+# dict lists them. Shapes use N (robots), M (neighbour slots), K (nearby slots), O
+# (max_obstacles), P (max_moving) and H (reference_horizon).
+INFO_KEYS = info_keys(TERM_NAMES)
 
 # The keys fixed by the lineup (who follows whom): built once per lineup, read-only.
 CONSTANT_KEYS = (
@@ -211,7 +218,8 @@ def _read_only(array: np.ndarray, dtype: type) -> np.ndarray:
 
 
 class InfoBuilder:
-    """Builds every agent's infos each step, in the fixed layout of :data:`INFO_KEYS`.
+    """Builds every agent's infos each step, in the fixed layout of :attr:`keys`
+    (:func:`info_keys` of the reward's terms: :data:`INFO_KEYS` for the paper reward).
 
     Built once per lineup; holds only read-only tables, so a deep copy is the builder
     itself (:meth:`__deepcopy__`: copies of an env share it), and
@@ -226,6 +234,7 @@ class InfoBuilder:
         max_obstacles: Obstacle slots O.
         max_moving: Moving-obstacle slots P.
         horizon: Reference rows are ``H + 1``.
+        reward_terms: The reward's terms (:data:`vform_env.rewards.REWARD_TERMS`).
     """
 
     def __init__(
@@ -236,7 +245,16 @@ class InfoBuilder:
         max_obstacles: int,
         max_moving: int,
         horizon: int,
+        reward_terms: tuple[str, ...] = TERM_NAMES,
     ) -> None:
+        if tuple(reward_terms) not in REWARD_TERMS.values():
+            raise ValueError(f"unknown reward terms {reward_terms!r}")
+        #: Every key, in the order an agent's info dict lists them.
+        self.keys = keys = info_keys(tuple(reward_terms))
+        #: The reward's ``reward_<term>`` keys, in its terms' order.
+        self.reward_keys = tuple(f"reward_{name}" for name in reward_terms)
+        #: The keys allocated afresh at every step (:data:`STEP_KEYS` of this reward).
+        self.step_keys = tuple(k for k in keys if k not in CONSTANT_KEYS + SHARED_KEYS)
         n, m = topology.slot_owner.shape
         self.max_nearby, self.max_obstacles, self.max_moving = max_nearby, max_obstacles, max_moving
         self._slots = _read_only(np.arange(max_obstacles), np.int64)
@@ -250,14 +268,14 @@ class InfoBuilder:
             "neighbour_index": _read_only(topology.slot_owner, np.int64),
             "neighbour_mask": _read_only(topology.slot_owner >= 0, np.bool_),
         }
-        # Every key's column in INFO_KEYS order. The constants' are made here, once (numpy
+        # Every key's column in the keys' order. The constants' are made here, once (numpy
         # scalars, immutable, and read-only rows: a step builds no object for them); the
         # others are put in at each step (:meth:`dicts`), at these positions.
         self._columns = tuple(
-            tuple(self.constants[key]) if key in CONSTANT_KEYS else () for key in INFO_KEYS
+            tuple(self.constants[key]) if key in CONSTANT_KEYS else () for key in keys
         )
-        self._step_positions = tuple((INFO_KEYS.index(key), key) for key in STEP_KEYS)
-        self._shared_positions = tuple(INFO_KEYS.index(key) for key in SHARED_KEYS)
+        self._step_positions = tuple((keys.index(key), key) for key in self.step_keys)
+        self._shared_positions = tuple(keys.index(key) for key in SHARED_KEYS)
         h = horizon + 1
         f8, i8, b1 = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
         shapes = {
@@ -284,18 +302,20 @@ class InfoBuilder:
             "reference": ((h, 3), f8),
             "reference_velocity": ((h, 3), f8),
             "time": ((), f8),
-            **{key: ((), f8) for key in REWARD_KEYS},
+            **{key: ((), f8) for key in self.reward_keys},
             "collisions": ((), i8),
             "collisions_total": ((), i8),
             "action_clipped": ((), i8),
             "clipped_actions": ((), i8),
         }
-        #: ``{key: (shape, dtype)}`` of every agent's infos, in :data:`INFO_KEYS` order.
-        self.layout = {key: shapes[key] for key in INFO_KEYS}
+        #: ``{key: (shape, dtype)}`` of every agent's infos, in :attr:`keys` order.
+        self.layout = {key: shapes[key] for key in keys}
         self._n = n
         # (key, (N, ...), dtype) of every per-step array, made up once: building the shapes
         # and reading the layout at each step doubled the cost of allocating them.
-        self._step_arrays = tuple((key, (n, *shapes[key][0]), shapes[key][1]) for key in STEP_KEYS)
+        self._step_arrays = tuple(
+            (key, (n, *shapes[key][0]), shapes[key][1]) for key in self.step_keys
+        )
 
     def __deepcopy__(self, memo: dict) -> InfoBuilder:
         # Immutable: a copy would only turn the read-only arrays it hands out into writable
@@ -311,16 +331,13 @@ class InfoBuilder:
         }
 
     def allocate_step(self) -> dict[str, np.ndarray]:
-        """Fresh ``(N,) + shape`` arrays of the :data:`STEP_KEYS` only, uninitialised: what
+        """Fresh ``(N,) + shape`` arrays of the :attr:`step_keys` only, uninitialised: what
         the parallel env hands out afresh at a step (:meth:`dicts` adds the others)."""
         return {key: np.empty(shape, dtype) for key, shape, dtype in self._step_arrays}
 
     def fill(
         self,
         out: dict[str, np.ndarray],
-        measured: np.ndarray,
-        visible: np.ndarray,
-        sensing_radius: float,
         reference: np.ndarray,
         reference_velocity: np.ndarray,
         time: float,
@@ -334,20 +351,18 @@ class InfoBuilder:
         """Writes the keys of ``out`` (``(N, ...)`` arrays: :meth:`allocate`'s, every key, or
         :meth:`allocate_step`'s, the per-step ones) that are not sensed: the sensing step
         (:meth:`vform_env.perception.Perception._sense`) writes ``pose``,
-        ``neighbour_poses``, ``neighbour_age``, ``obstacles``, ``obstacle_mask``
-        (:meth:`obstacle_mask`) and the four ``moving_*`` keys, from which it also builds the
-        observations; this writes every other key ``out`` has.
+        ``neighbour_poses``, ``neighbour_age``, the three ``nearby_*`` keys
+        (:func:`fill_nearby`), ``obstacles``, ``obstacle_mask`` (:meth:`obstacle_mask`) and
+        the four ``moving_*`` keys, from which it also builds the observations and the
+        reward; this writes every other key ``out`` has.
 
         Args:
             out: Every key's ``(N, ...)`` array, or the per-step keys' only.
-            measured: ``(N, 3)`` measured poses.
-            visible: ``(N,)`` bool, the robots the range sensor can see.
-            sensing_radius: Range of the nearby-robot sensor [map units].
             reference: ``(H + 1, 3)`` the leader's reference from now on.
             reference_velocity: ``(H + 1, 3)`` its body-frame velocity.
             time: Env time [s].
             measurement_age: ``(N,)`` steps since each robot's last fresh pose measurement.
-            terms: ``(N, len(TERM_NAMES))`` reward terms.
+            terms: ``(N, len(reward_keys))`` the reward's terms.
             new_collisions: ``(N,)`` contacts begun this step.
             collisions_total: ``(N,)`` contacts so far.
             was_clipped: ``(N,)`` bool, whether the action was clipped this step.
@@ -361,15 +376,7 @@ class InfoBuilder:
             out["reference_velocity"][:] = reference_velocity
             out["time"][:] = time
         out["measurement_age"][:] = measurement_age
-        fill_nearby(
-            measured,
-            visible,
-            sensing_radius,
-            out["nearby_index"],
-            out["nearby_mask"],
-            out["nearby_poses"],
-        )
-        for t, key in enumerate(REWARD_KEYS):
+        for t, key in enumerate(self.reward_keys):
             out[key][:] = terms[:, t]
         out["collisions"][:] = new_collisions
         out["collisions_total"][:] = collisions_total
@@ -404,6 +411,6 @@ class InfoBuilder:
         # Not strict: every column has N rows by construction, and strict zips cost half
         # the time of this loop.
         return {
-            name: dict(zip(INFO_KEYS, values, strict=False))
+            name: dict(zip(self.keys, values, strict=False))
             for name, values in zip(names, zip(*columns, strict=False), strict=False)
         }

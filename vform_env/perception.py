@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from vform_env.infos import sense_moving
-from vform_env.observation import fill_observations, targets_from_parents
-from vform_env.rewards import stage_terms
+from vform_env.infos import fill_nearby, sense_moving
+from vform_env.observation import fill_observations, fill_observations_v2, targets_from_parents
+from vform_env.rewards import learning_terms, stage_terms
 from vform_model.rules import formation_at_goal
 
 __all__ = ["Perception"]
@@ -44,7 +44,7 @@ class Perception:
         """The leader's reference and its velocity from now on, ``(H + 1, 3)`` read-only
         views of the tables."""
         h = self.config.reference_horizon
-        k = min(self.steps, len(self._reference_table) - h - 1)
+        k = min(self._start_row + self.steps, len(self._reference_table) - h - 1)
         return self._reference_table[k : k + h + 1], self._reference_velocity_table[k : k + h + 1]
 
     def _sense(
@@ -80,6 +80,14 @@ class Perception:
         out["pose"][:] = measured
         out["neighbour_poses"][:] = received[0]
         out["neighbour_age"][:] = received[2]
+        fill_nearby(
+            measured,
+            self.world.visible,
+            cfg.sensing_radius,
+            out["nearby_index"],
+            out["nearby_mask"],
+            out["nearby_poses"],
+        )
         moving = self._sense_moving(measured, out)
         cells, counts = self._cells_buffer, self._cells_count
         cells[:] = 0.0  # the padding infos hand out after each robot's cells
@@ -87,14 +95,18 @@ class Perception:
         out["obstacles"][:] = cells[:, : cfg.max_obstacles]
         self._info_builder.obstacle_mask(counts, out["obstacle_mask"])
         self._fill_observations(
-            measured, received, reference[0], reference_velocity[0], cells, moving, observations
+            measured,
+            received,
+            reference[0],
+            reference_velocity[0],
+            cells,
+            moving,
+            out,
+            observations,
         )
-        terms = self._reward_terms(cells, new_collisions)
+        terms = self._reward_terms(cells, moving, out["nearby_index"], new_collisions)
         self._info_builder.fill(
             out,
-            measured,
-            self.world.visible,
-            cfg.sensing_radius,
             reference,
             reference_velocity,
             self.time,
@@ -115,10 +127,12 @@ class Perception:
         reference_velocity: np.ndarray,
         cells: np.ndarray,
         moving: tuple[np.ndarray, ...],
+        infos: dict[str, np.ndarray],
         out: np.ndarray,
     ) -> None:
         """Every agent's observation vector into ``out`` ``(N, obs_dim)``, from what it
-        measures and receives (its target from its parent's pose as last received)."""
+        measures and receives (its target from its parent's pose as last received) and
+        what ``infos`` holds of its range sensor (``nearby_*``), in the layout in force."""
         cfg, lineup, topology = self.config, self.lineup, self.topology
         poses, commands, _ = received
         # Slot 0 is the parent's wherever there is one (AgentTopology: parent first).
@@ -126,6 +140,41 @@ class Perception:
         targets_from_parents(
             poses[:, 0], lineup.parent, lineup.relative, lineup.leader, reference_pose, targets
         )
+        if cfg.observation == "v2":
+            fill_observations_v2(
+                measured,
+                targets,
+                self._commands,
+                poses[:, 0],
+                commands[:, 0],
+                lineup.parent,
+                reference_pose,
+                reference_velocity,
+                topology.slot_owner,
+                poses,
+                cells,
+                self._cells_count,
+                self._cell_half,
+                cfg.obs_sectors,
+                cfg.obs_radius,
+                infos["nearby_index"],
+                infos["nearby_poses"],
+                cfg.obs_robots,
+                cfg.sensing_radius,
+                *moving,
+                cfg.obs_moving,
+                received[2],
+                cfg.obs_ages,
+                topology.role,
+                cfg.robot_radius,
+                self.formation_spec.spacing,
+                self._spaces.action_high,
+                self._spaces.observation_low,
+                self._spaces.observation_high,
+                out,
+                cfg.obs_ranges == "ray",
+            )
+            return
         fill_observations(
             measured,
             targets,
@@ -151,13 +200,39 @@ class Perception:
             out,
         )
 
-    def _reward_terms(self, cells: np.ndarray, new_collisions: np.ndarray) -> np.ndarray:
-        """``(N, len(TERM_NAMES))`` the reward's terms, evaluated on the true state.
+    def _reward_terms(
+        self,
+        cells: np.ndarray,
+        moving: tuple[np.ndarray, ...],
+        nearby_index: np.ndarray,
+        new_collisions: np.ndarray,
+    ) -> np.ndarray:
+        """``(N, terms)`` the terms of the reward in force, evaluated on the true state.
 
-        The cells are the ones found around the measured position (what the robot knows),
-        but their distances are measured from the true one.
+        The cells, moving obstacles and robots are the ones found around the measured
+        position (what the robot knows), but their distances are measured from the true one.
         """
         cfg, topology = self.config, self.topology
+        if cfg.reward == "learning":
+            learning_terms(
+                self._true_poses,
+                self._targets,
+                cells,
+                self._cells_count,
+                self._cell_half,
+                moving[0],
+                moving[2],
+                moving[3],
+                nearby_index,
+                self._commands,
+                self._spaces.action_high,
+                new_collisions,
+                cfg.robot_radius,
+                cfg.tracking_scale,
+                cfg.clearance_margin,
+                self._terms_buffer,
+            )
+            return self._terms_buffer
         stage_terms(
             self._true_poses,
             self._targets,

@@ -1,10 +1,10 @@
 """The env in PettingZoo's registry (pettingzoo >= 1.28): done on ``import vform_env``.
 
-``pettingzoo.make("parallel", "vform/VFormation-v1", scenario="corridor", max_cycles=200)``
-builds :func:`vform_env.vform_v1.parallel_env`, ``pettingzoo.make("aec", ...)`` its AEC form
-:func:`vform_env.vform_v1.env`; the unversioned ``"vform/VFormation"`` resolves to the latest
-version. Entry points are ``"module:attribute"`` strings, so registering
-imports nothing more.
+``pettingzoo.make("parallel", "vform/VFormation-v2", scenario="corridor", max_cycles=200)``
+builds :func:`vform_env.vform_v2.parallel_env`, ``pettingzoo.make("aec", ...)`` its AEC form
+:func:`vform_env.vform_v2.env` (``"vform/VFormation-v1"`` the first version's); the
+unversioned ``"vform/VFormation"`` resolves to the latest version. Entry points are
+``"module:attribute"`` strings, so registering imports nothing more.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ __all__ = ["ENV_IDS", "register"]
 # id -> the module whose parallel_env / env the registry makes.
 ENV_IDS = {
     "vform/VFormation-v1": "vform_env.vform_v1",
+    "vform/VFormation-v2": "vform_env.vform_v2",
 }
 
 

@@ -14,9 +14,10 @@ from gymnasium import spaces
 
 from vform_env.config import MAX_COMM_DELAY, EnvConfig
 from vform_env.gridmap import GridMap
+from vform_env.observation import AGE_SCALE, OBS_SPAN
 from vform_model.formation import Formation
 
-__all__ = ["EnvSpaces", "build_spaces", "observation_bounds"]
+__all__ = ["EnvSpaces", "build_spaces", "observation_bounds", "observation_bounds_v2"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,20 +65,29 @@ def build_spaces(
     f, n = formation, formation.num_robots
     bound = np.array([config.v_max, config.v_max, config.w_max], dtype=np.float32)
     action = spaces.Box(-bound, bound, dtype=np.float32)
-    low, high = observation_bounds(
-        max_neighbours,
-        config.obs_obstacles,
-        config.v_max,
-        config.w_max,
-        # A follower's target moves at its parent's command, whose norm the box bounds by
-        # sqrt(2) v_max; the leader's at the reference's speed, timed to at most v_max.
-        math.sqrt(2) * config.v_max,
-        config.w_max,
-        config.obs_reach,
-        config.obs_radius,
-        config.obs_moving,
-        config.obs_ages,
-    )
+    if config.observation == "v2":
+        low, high = observation_bounds_v2(
+            max_neighbours,
+            config.obs_sectors,
+            config.obs_robots,
+            config.obs_moving,
+            config.obs_ages,
+        )
+    else:
+        low, high = observation_bounds(
+            max_neighbours,
+            config.obs_obstacles,
+            config.v_max,
+            config.w_max,
+            # A follower's target moves at its parent's command, whose norm the box bounds by
+            # sqrt(2) v_max; the leader's at the reference's speed, timed to at most v_max.
+            math.sqrt(2) * config.v_max,
+            config.w_max,
+            config.obs_reach,
+            config.obs_radius,
+            config.obs_moving,
+            config.obs_ages,
+        )
     xmin, xmax, ymin, ymax = grid.extent
     pad = float(np.hypot(*f.offsets.T).max()) + spacing
     x0, x1, y0, y1 = arena = (xmin - pad, xmax + pad, ymin - pad, ymax + pad)
@@ -147,4 +157,47 @@ def observation_bounds(
         low[q] = 0.0
     for q in range(ages, len(low) - 3):  # ages: -1 is "nothing received yet"
         low[q] = -1.0
+    return np.array(low, dtype=np.float32), np.array(high, dtype=np.float32)
+
+
+# v2's bound on a moving obstacle's entries, in sensing radii and v_max: a disc within the
+# sensing radius (its centre up to a radius beyond), moving at up to the bound given.
+_MOVING_SPAN = 4.0
+
+
+def observation_bounds_v2(
+    max_neighbours: int, sectors: int, robots: int, obs_moving: int = 0, obs_ages: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` float32 bounds of the v2 observation vector (normalised entries; table:
+    :mod:`vform_env.env`).
+
+    Args:
+        max_neighbours: Neighbour slots M.
+        sectors: Free-range sectors S, each in ``[0, 1]``.
+        robots: Range-sensor robot slots R, ``[dx, dy]`` in ``[-1, 1]`` and a mask.
+        obs_moving: Moving-obstacle slots ``[dx, dy, vx, vy, radius, mask]``.
+        obs_ages: Whether M neighbour message ages follow, in ``[-0.01, 1]``.
+    """
+    span, root2 = OBS_SPAN, math.sqrt(2)
+    high = [1.0, 1.0, 1.0, span, span, 1.0, root2, root2, 1.0]
+    high += [span, span, 1.0, 1.0] * max_neighbours
+    high += [1.0] * sectors
+    high += [1.0, 1.0, 1.0] * robots
+    for _ in range(obs_moving):
+        high += [_MOVING_SPAN] * 5 + [1.0]
+    ages = len(high)
+    high += [1.0] * (max_neighbours if obs_ages else 0)
+    high += [1.0, 1.0, 1.0]  # is_leader, branch, layer / max_layer
+    low = [-v for v in high]
+    m = max_neighbours
+    zero_low = [9 + 4 * k + 3 for k in range(m)]
+    zero_low += [9 + 4 * m + q for q in range(sectors)]
+    start = 9 + 4 * m + sectors
+    zero_low += [start + 3 * k + 2 for k in range(robots)]
+    start += 3 * robots
+    zero_low += [start + 6 * k + q for k in range(obs_moving) for q in (4, 5)]
+    for q in (*zero_low, len(low) - 3, len(low) - 1):  # masks, ranges, radii, is_leader, layer
+        low[q] = 0.0
+    for q in range(ages, len(low) - 3):  # ages: -1 step is "nothing received yet"
+        low[q] = -1.0 / AGE_SCALE
     return np.array(low, dtype=np.float32), np.array(high, dtype=np.float32)

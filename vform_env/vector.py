@@ -1,8 +1,9 @@
 """B copies of the V formation env as one array-native gymnasium vector env.
 
 ``VectorVFormationEnv(scenario, num_envs=B, **options)`` takes the parallel env's scenario
-and options (:mod:`vform_env.env`) and speaks gymnasium 1.x's ``VectorEnv`` API with the
-robots as a second batch axis:
+and options (:mod:`vform_env.env`; the current version's, :mod:`vform_env.vform_v2`, unless
+the options say otherwise: ``reward="paper", observation="v1"`` is VFormation-v1) and speaks
+gymnasium 1.x's ``VectorEnv`` API with the robots as a second batch axis:
 
 * ``reset(seed=..., options=None) -> (obs, infos)``, ``step(actions) -> (obs, rewards,
   terminations, truncations, infos)``;
@@ -61,6 +62,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from vform_env import vform_v2
 from vform_env.batched import BatchSensing
 from vform_env.env import VFormationEnv
 from vform_env.scenario import Scenario
@@ -102,7 +104,7 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.autoreset_mode = _mode(autoreset_mode)
-        first = VFormationEnv(scenario, **options)
+        first = vform_v2.parallel_env(scenario, **options)
         # Copies share the scenario, map and reference (planned once) and own their state;
         # each gets fresh generators, so unseeded resets do not replay one another.
         slots = [[first]] + [[copy_env(first)] for _ in range(int(num_envs) - 1)]
@@ -146,7 +148,11 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
                         "every env of a vector env must have the same robots, observation "
                         "size and info layout"
                     )
-        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
+        self.metadata = {
+            **self.metadata,
+            "name": f"{first.metadata['name']}_vector",
+            "autoreset_mode": self.autoreset_mode,
+        }
         self._slots = slots
         self._next = [0] * len(slots)
         self._streams: list[np.random.Generator | None] = [None] * len(slots)

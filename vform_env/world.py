@@ -132,6 +132,8 @@ class World:
             ``None``: 1024, or the number of obstacle boxes where that is larger.
         moving: The moving obstacles (``None``: none); step ``k`` of the World puts them
             where their paths are at time ``k dt``.
+        start_step: The World's first step ``k`` (an episode that starts part-way along its
+            reference starts its moving obstacles there too).
     """
 
     def __init__(
@@ -143,6 +145,7 @@ class World:
         substeps: int,
         rebase_after: int | None = None,
         moving: MovingSet | None = None,
+        start_step: int = 0,
     ) -> None:
         self.dt = float(dt)
         self.substeps = int(substeps)
@@ -166,7 +169,9 @@ class World:
         self._log_commands = np.zeros((capacity, self.num_robots, 3))
         self._log_headings = np.zeros((capacity, self.num_robots))
         self._log_failures: list[tuple[int, int, int]] = []  # (logged step, robot, state)
-        self.steps = 0
+        # The control step the world starts at: where the moving obstacles are on their
+        # paths (an episode may start part-way along its reference).
+        self.steps = int(start_step)
         self._state = np.zeros(self.num_robots, dtype=np.int64)
         self._build(poses, np.zeros_like(poses))
 

@@ -71,14 +71,11 @@ BASELINE_FACTORIES = MappingProxyType(
     {
         "pf": "baselines.classic:PotentialFieldPolicy",  # called as (env)
         "random": "baselines.classic:RandomPolicy",  # called as (env, seed)
-        # Saved models: (kind, path, envs, allow_mismatch, name) -> a policy for envs[0]
-        # with `.model`, checked against every env; then SB3Policy.bind(model, env, kind,
-        # name) per env.
+        # Saved models: (kind, path, envs, allow_mismatch, name) -> a policy for envs[0],
+        # checked against every env; then its for_env(env, name) per episode's env.
         "trained": "baselines.provenance:load_trained",
-        "bind": "baselines.sb3:SB3Policy",
-        # The same two for an RLlib run or checkpoint (rllib:PATH): needs the rllib extra.
+        # The same for an RLlib run or checkpoint (rllib:PATH): needs the rllib extra.
         "rllib_trained": "baselines.rllib_policy:load_rllib",
-        "rllib_bind": "baselines.rllib_policy:RLlibPolicy",
     }
 )
 _VARIANTS = tuple(a for a in ARCHITECTURES if a != "dmpc")  # the other MPC architectures
@@ -94,7 +91,7 @@ POLICY_NAMES = (
 
 
 # The optional extra each factory's module needs, for the error when it is not installed.
-_EXTRAS = {"rllib_trained": "rllib", "rllib_bind": "rllib"}
+_EXTRAS = {"rllib_trained": "rllib"}
 
 
 def _resolve(name: str) -> Any:
@@ -188,9 +185,9 @@ class PolicySpec:
         return dataclasses.replace(self, text=text, shield=False)
 
     @property
-    def factories(self) -> tuple[str, str]:
-        """A saved kind's loader and binder in :data:`BASELINE_FACTORIES`."""
-        return ("rllib_trained", "rllib_bind") if self.kind == "rllib" else ("trained", "bind")
+    def loader(self) -> str:
+        """A saved kind's loader in :data:`BASELINE_FACTORIES`."""
+        return "rllib_trained" if self.kind == "rllib" else "trained"
 
     @property
     def short_name(self) -> str:
@@ -256,9 +253,9 @@ class PolicyFactory:
         for spec in self.specs:
             inner = spec.inner
             if inner.trained and inner.text not in self._models:
-                self._models[inner.text] = _resolve(inner.factories[0])(
+                self._models[inner.text] = _resolve(inner.loader)(
                     inner.kind, inner.path, list(envs), allow_mismatch, inner.text
-                ).model
+                )
 
     def config_for(self, env) -> DMPCConfig:
         """The DMPC's config for ``env``: at the env's length scale unless the DMPC options
@@ -287,7 +284,7 @@ class PolicyFactory:
             return _resolve("pf")(env)
         if spec.kind == "random":
             return _resolve("random")(env, seed)
-        return _resolve(spec.factories[1]).bind(self._models[spec.text], env, spec.kind, spec.text)
+        return self._models[spec.text].for_env(env, spec.text)
 
 
 def make_policy(

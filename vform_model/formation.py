@@ -77,6 +77,13 @@ def _slot_poses(leader_pose: np.ndarray, offsets: np.ndarray, out: np.ndarray) -
         out[i, 2] = theta
 
 
+@numba.njit(cache=True)
+def _slot_poses_many(leader_poses: np.ndarray, offsets: np.ndarray, out: np.ndarray) -> None:
+    """:func:`_slot_poses` for each row of ``leader_poses`` ``(R, 3)`` into ``out[r]``."""
+    for r in range(leader_poses.shape[0]):
+        _slot_poses(leader_poses[r], offsets, out[r])
+
+
 @dataclass(frozen=True)
 class FormationSpec:
     """What V to fly. Invalid specs raise ``ValueError`` at construction.
@@ -214,6 +221,13 @@ class Formation:
         """``(N, 3)`` desired world poses of every robot for a given leader pose."""
         out = np.empty((self.num_robots, 3))
         _slot_poses(np.asarray(leader_pose, dtype=float), self.offsets, out)
+        return out
+
+    def slot_poses_along(self, leader_poses: np.ndarray) -> np.ndarray:
+        """``(R, N, 3)``: :meth:`slot_poses` for each of ``R`` leader poses ``(R, 3)``."""
+        leader_poses = np.ascontiguousarray(leader_poses, dtype=float)
+        out = np.empty((len(leader_poses), self.num_robots, 3))
+        _slot_poses_many(leader_poses, self.offsets, out)
         return out
 
     def virtual_leader_targets(self, poses: np.ndarray, leader_target: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ from baselines.provenance import EnvMismatchError, load_trained
 from baselines.sb3 import SB3Policy
 from baselines.train import train
 from baselines.train_output import read_summary
+from baselines.train_stats import TrainingStats
 from baselines.training_envs import EnvFactory, resolve_tasks
 from controllers.policy import DMPCPolicy
 from vform_cli.main import main
@@ -130,7 +131,8 @@ def test_a_mixture_applies_each_drivers_commands_in_proportion():
 
 def test_ppo_init_starts_from_the_imitated_policy(bc, tmp_path, monkeypatch):
     out, _ = bc
-    monkeypatch.setattr(train_module, "_learn", lambda *args, **kwargs: None)  # as built
+    # As built: no learning, and nothing seen in the training envs.
+    monkeypatch.setattr(train_module, "_learn", lambda *args, **kwargs: TrainingStats(5))
     result = train(
         "ppo", "open", 160, 0, tmp_path / "ppo", n_envs=1, max_steps=STEPS,
         hyperparameters=TINY_PPO, progress=False, init=out, processes=False,

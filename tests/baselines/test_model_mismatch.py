@@ -106,8 +106,8 @@ def test_other_env_options_are_refused_with_every_difference_unless_allowed(
 
 
 def test_a_different_observation_shape_stays_refused_even_when_allowed(trained):
-    env = _env(obs_radius=5.0, obs_obstacles=4)
-    with pytest.raises(EnvMismatchError, match="obs_obstacles: 8 trained vs 4 now"):
+    env = _env(obs_radius=5.0, obs_sectors=8)
+    with pytest.raises(EnvMismatchError, match="obs_sectors: 16 trained vs 8 now"):
         make_policy(f"ppo:{trained}", env)
     with pytest.raises(ValueError, match="observation shape"):
         make_policy(f"ppo:{trained}", env, allow_mismatch=True)

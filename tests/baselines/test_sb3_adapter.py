@@ -78,12 +78,12 @@ def test_slots_are_agents_of_sub_envs():
     venv = AgentVecEnv([_open_env(), _open_env()])
     try:
         assert venv.num_envs == 10 and venv.num_agents == 5 and venv.num_sub_envs == 2
-        assert venv.observation_space.shape == (44,)
+        assert venv.observation_space.shape == (45,)
         assert venv.seed(7) == [7] * 5 + [8] * 5
         obs = venv.reset()
-        assert obs.shape == (10, 44) and obs.dtype == np.float32
+        assert obs.shape == (10, 45) and obs.dtype == np.float32
         assert venv.get_attr("max_steps", indices=[0, 9]) == [10, 10]
-        assert venv.env_method("observation_space", "robot_0", indices=3)[0].shape == (44,)
+        assert venv.env_method("observation_space", "robot_0", indices=3)[0].shape == (45,)
         assert venv.env_is_wrapped(object) == [False] * 10
     finally:
         venv.close()
@@ -125,7 +125,9 @@ def test_truncation_is_a_time_limit_with_terminal_observation():
         for j, agent in enumerate(direct.possible_agents):
             assert infos[j]["TimeLimit.truncated"] is True
             np.testing.assert_array_equal(infos[j]["terminal_observation"], observations[agent])
-            assert set(infos[j]) >= set(DEFAULT_INFO_KEYS)
+            # The env's reward terms (v2's: the learning reward's) and its contacts.
+            expected = {k for k in DEFAULT_INFO_KEYS if k in direct.info_layout}
+            assert len(expected) == 7 and set(infos[j]) >= expected
         # The auto-reset continues the env's noise stream (seed=None), as a direct reset does.
         restarted, _ = direct.reset()
         np.testing.assert_array_equal(obs, np.stack([restarted[a] for a in direct.agents]))

@@ -52,7 +52,10 @@ def test_ppo_smoke_run_saves_a_model_that_reloads_to_identical_actions(tmp_path)
     policy = make_policy(f"ppo:{result.model_path}", env)
     assert isinstance(policy, SB3Policy)
     matrix = np.stack([observations[a] for a in env.possible_agents])
+    # Normalised actions: fractions of the env's box, scaled to it before they are sent.
+    assert summary["actions"] == "normalised" and policy.actions == "normalised"
     expected, _ = result.model.predict(matrix, deterministic=True)
+    expected = expected * env.action_space("robot_0").high
     actions = policy.act(observations, infos)
     assert list(actions) == env.possible_agents
     np.testing.assert_array_equal(np.stack(list(actions.values())), expected)
@@ -80,7 +83,9 @@ def test_resume_from_a_checkpoint_continues_the_timestep_count(tmp_path):
     )
     checkpoints = sorted((tmp_path / "checkpoints").glob("ppo_*_steps.zip"))
     assert [c.name for c in checkpoints] == ["ppo_160_steps.zip", "ppo_320_steps.zip"]
-    assert (tmp_path / "checkpoints" / "ppo_vecnormalize_160_steps.pkl").is_file()
+    # The learning reward reaches SB3 unscaled: there are no reward statistics to keep.
+    assert first.summary["reward_scaling"] is None
+    assert not list((tmp_path / "checkpoints").glob("*vecnormalize*"))
     assert first.summary["suite"] == "smoke" and len(first.summary["tasks"]) == 4
     with pytest.raises(FileExistsError):
         train("ppo", "open", 320, 0, tmp_path, n_envs=1, progress=False)

@@ -182,7 +182,7 @@ def test_resume_with_a_conflicting_hyperparameter_is_an_error(tmp_path):
     with pytest.raises(ValueError, match="--resume keeps") as error:
         _tiny(out, 320, resume=checkpoint, hyperparameters={"learning_rate": 5e-4, "n_steps": 32})
     message = str(error.value)
-    assert "learning_rate=0.0005 given, 0.001 in the checkpoint" in message, message
+    assert "learning_rate=0.0005 given, 0.0003 in the checkpoint" in message, message
     assert "n_steps" not in message  # the same value as the checkpoint's is no conflict
     assert not out.exists()
     # Re-stating the checkpoint's values resumes.

@@ -68,13 +68,16 @@ def test_total_loss_delivers_nothing_and_the_age_grows():
                 assert np.abs(env.measured_poses[j] - start[j]).max() > 0.5  # but it moved
 
 
-def test_observations_show_the_age_growing_when_asked_to():
-    env, _, obs, infos = _run({"comm_loss": 1.0, "obs_ages": True}, steps=12)
+@pytest.mark.parametrize(("layout", "size", "unit"), [("v1", 44, 1.0), ("v2", 45, 100.0)])
+def test_observations_show_the_age_growing_when_asked_to(layout, size, unit):
+    # v1 in steps, v2 in hundreds of steps (AGE_SCALE).
+    env, _, obs, infos = _run({"comm_loss": 1.0, "obs_ages": True, "observation": layout}, 12)
     m = env.max_neighbours
-    assert obs.shape[-1] == 44 + m
-    ages = obs[:, :, -3 - m : -3]  # before the three role entries
+    assert obs.shape[-1] == size + m
+    ages = obs[:, :, -3 - m : -3] * unit  # before the three role entries
     mask = np.array([infos[a]["neighbour_mask"] for a in env.possible_agents])
-    assert np.array_equal(ages[:, mask], np.tile(np.arange(1, 13)[:, None], (1, mask.sum())))
+    expected = np.tile(np.arange(1, 13)[:, None], (1, mask.sum())).astype(np.float32)
+    np.testing.assert_allclose(ages[:, mask], expected, rtol=1e-6)
     assert np.all(ages[:, ~mask] == 0)
     for agent in env.possible_agents:
         assert env.observation_space(agent).contains(obs[-1, env.agent_name_mapping[agent]])

@@ -7,7 +7,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 import vform_env
-from vform_env import VFormationEnv, vform_v1
+from vform_env import VFormationEnv, vform_v1, vform_v2
 from vform_env.scenario import Scenario
 from vform_model.geometry import world_to_body, wrap_to_pi
 from vform_model.rules import formation_at_goal
@@ -54,8 +54,9 @@ def test_aec_api():
 
 def test_versioned_module_is_what_the_package_exports():
     # The unversioned names are the current version's constructors, as in PettingZoo.
-    assert vform_env.parallel_env is vform_v1.parallel_env
-    assert vform_env.env is vform_v1.env and vform_env.raw_env is vform_v1.raw_env
+    assert vform_env.parallel_env is vform_v2.parallel_env
+    assert vform_env.env is vform_v2.env and vform_env.raw_env is vform_v2.raw_env
+    assert vform_env.parallel_env().metadata["name"] == "vform_v2"
     raw = vform_v1.raw_env("cluttered", noise=False)
     assert type(raw) is parallel_to_aec_wrapper  # the AEC form, no wrapper around it
     assert isinstance(raw.env, VFormationEnv) and raw.unwrapped is raw.env
@@ -114,7 +115,7 @@ def test_noise_changes_observations_but_not_true_state():
 
 
 def test_observation_fields():
-    env = vform_env.parallel_env("cluttered", noise=False)
+    env = vform_v1.parallel_env("cluttered", noise=False)
     env.reset(seed=0)
     command = np.array([0.5, -0.2, 0.1])
     observations, *_ = env.step(dict.fromkeys(env.possible_agents, command))
@@ -134,7 +135,7 @@ def test_obstacles_reach_observation_and_infos():
     occupancy = np.zeros((30, 40), dtype=bool)
     occupancy[15, 12] = True  # one cell 3 units ahead-left of the leader's path
     scenario = Scenario.from_waypoints(occupancy, np.array([[8.0, 12.0], [30.0, 12.0]]))
-    env = vform_env.parallel_env(scenario, noise=False)
+    env = vform_v1.parallel_env(scenario, noise=False)
     observations, infos = env.reset(seed=0)
     cells, mask = infos["robot_2"]["obstacles"], infos["robot_2"]["obstacle_mask"]
     assert cells.shape == (env.config.max_obstacles, 2) and mask.tolist() == [True] + [False] * (
@@ -148,7 +149,7 @@ def test_obstacles_reach_observation_and_infos():
 
 
 def test_reward_is_minus_weighted_terms():
-    env = vform_env.parallel_env("cluttered", formation=2.0, effort=0.5, collision=3.0)
+    env = vform_v1.parallel_env("cluttered", formation=2.0, effort=0.5, collision=3.0)
     env.reset(seed=0)
     _, rewards, _, _, infos = env.step(
         dict.fromkeys(env.possible_agents, np.array([0.9, 0.3, 0.2]))
@@ -171,7 +172,7 @@ def test_driving_into_a_wall_counts_a_collision_and_penalises_it():
     occupancy = np.zeros((30, 40), dtype=bool)
     occupancy[:, 20] = True
     scenario = Scenario.from_waypoints(occupancy, np.array([[8.0, 15.0], [14.0, 15.0]]))
-    env = vform_env.parallel_env(scenario, noise=False, max_steps=200)
+    env = vform_v1.parallel_env(scenario, noise=False, max_steps=200)
     env.reset(seed=0)
     totals, penalised = 0, False
     for _ in range(150):
@@ -366,7 +367,7 @@ def test_human_render_opens_a_pygame_window(monkeypatch):
 
 
 def test_zero_obstacle_slots_are_allowed():
-    env = vform_env.parallel_env("paper", obs_obstacles=0, max_obstacles=0)
+    env = vform_v1.parallel_env("paper", obs_obstacles=0, max_obstacles=0)
     observations, infos = env.reset(seed=0)
     assert observations["robot_0"].shape == (9 + 4 * env.max_neighbours + 3,)
     assert infos["robot_0"]["obstacles"].shape == (0, 2)

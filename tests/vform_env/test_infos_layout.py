@@ -10,18 +10,26 @@ import pytest
 
 import vform_env
 from baselines.classic import PotentialFieldPolicy
-from vform_env.infos import CONSTANT_KEYS, INFO_KEYS, REWARD_KEYS, STEP_KEYS
-from vform_env.rewards import TERM_NAMES
+from vform_env import vform_v1
+from vform_env.infos import CONSTANT_KEYS, INFO_KEYS, REWARD_KEYS, STEP_KEYS, info_keys
+from vform_env.rewards import REWARD_TERMS, TERM_NAMES
 
 STEPS = 300
-CASES = {"paper": {}, "open-9": {"num_robots": 9}}
+# Both versions: v1's layout (the paper reward's terms) and v2's (the learning reward's).
+CASES = {
+    "paper": {},
+    "open-9": {"num_robots": 9},
+    "paper-v2": {"version": 2},
+    "open-9-v2": {"num_robots": 9, "version": 2},
+}
 
 
 def noisy_rollout(scenario: str, **overrides):
     """300 steps of the potential-field tracker plus random kicks, measurement noise on: the
     V flies its path (meeting the paper map's obstacles), its robots jostle (so the nearby
     lists change), and large kicks get clipped."""
-    env = vform_env.parallel_env(scenario, noise=True, **overrides)
+    make = vform_env.parallel_env if overrides.pop("version", 1) == 2 else vform_v1.parallel_env
+    env = make(scenario, noise=True, **overrides)
     assert env.noise
     policy = PotentialFieldPolicy(env)
     rng = np.random.default_rng(3)
@@ -47,11 +55,13 @@ def rollout(request):
 def test_every_key_has_one_shape_and_dtype_for_every_agent_and_step(rollout):
     _, env, steps = rollout
     layout = env.info_layout
-    assert tuple(layout) == INFO_KEYS
+    assert tuple(layout) == info_keys(REWARD_TERMS[env.config.reward])
+    if env.config.reward == "paper":
+        assert tuple(layout) == INFO_KEYS
     for infos, _, _ in steps:
         assert list(infos) == env.possible_agents
         for agent, info in infos.items():
-            assert tuple(info) == INFO_KEYS, agent
+            assert tuple(info) == tuple(layout), agent
             for key, value in info.items():
                 shape, dtype = layout[key]
                 # Numbers only: numpy arrays or numpy scalars of a numeric or bool dtype.
@@ -116,12 +126,14 @@ def test_indices_masks_and_poses_agree(rollout):
     # The rollout exercised what it checks: robots in range, clipped kicks, and on the
     # paper map obstacle cells (the open map has none).
     assert seen["nearby"] > 0 and seen["clipped"] > 0
-    assert (seen["obstacles"] > 0) == (name == "paper")
+    assert (seen["obstacles"] > 0) == name.startswith("paper")
 
 
 def test_counters_and_reward_terms(rollout):
     _, env, steps = rollout
-    weights = np.array([getattr(env.config, term) for term in TERM_NAMES])
+    terms_of = REWARD_TERMS[env.config.reward]
+    weights = np.array([getattr(env.config, term) for term in terms_of])
+    keys = [f"reward_{term}" for term in terms_of]
     totals = np.zeros(len(env.possible_agents), dtype=np.int64)
     clipped = np.zeros_like(totals)
     for step, (infos, _, rewards) in enumerate(steps):
@@ -132,7 +144,7 @@ def test_counters_and_reward_terms(rollout):
             assert info["collisions_total"] == totals[i]
             assert info["clipped_actions"] == clipped[i]
             if rewards is not None:
-                terms = np.array([info[key] for key in REWARD_KEYS])
+                terms = np.array([info[key] for key in keys])
                 assert rewards[agent] == pytest.approx(-(weights @ terms))
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import vform_env
-from vform_env import scenarios
+from vform_env import scenarios, vform_v1
 from vform_env.moving import MovingObstacle, MovingSet, load_moving, parse_moving
 
 DISC = MovingObstacle(0.8, 0.5, [[20.0, 10.0], [20.0, 30.0]], "bounce")
@@ -114,12 +114,12 @@ def test_a_moving_disc_pushes_a_robot_and_the_collision_is_counted():
 
 def test_sensed_slots_are_fixed_shape_masked_nearest_first_and_in_observations():
     scenario = scenarios.get_scenario("open", 0)
-    env = vform_env.parallel_env(scenario, noise=False)
+    env = vform_v1.parallel_env(scenario, noise=False)
     x, y = env.start_poses[0, :2]
     discs = tuple(
         MovingObstacle(0.5, 0.0, [[x + d, y]]) for d in (2.5, 1.5, 30.0)
     )  # two in range, one far
-    env = vform_env.parallel_env(
+    env = vform_v1.parallel_env(
         scenario.with_moving(discs), noise=False, max_moving=3, obs_moving=2
     )
     assert env.observation_space("robot_0").shape == (44 + 12,)

@@ -120,7 +120,7 @@ def test_state_and_observations_stay_in_their_spaces_when_robots_leave_the_map()
 
 # -- observation bounds ---------------------------------------------------------------------
 def test_observation_bounds_are_finite_and_physical():
-    env = vform_env.parallel_env("paper")
+    env = vform_v1.parallel_env("paper")
     space = env.observation_space("robot_0")
     low, high = space.low, space.high
     assert np.isfinite(low).all() and np.isfinite(high).all() and (low < high).all()
@@ -147,14 +147,14 @@ def test_observation_bounds_are_finite_and_physical():
 def test_one_observation_space_for_every_map():
     # A suite's sub-envs (different maps) must share one space: it is the config's alone.
     spaces = {
-        name: vform_env.parallel_env(name).observation_space("robot_0")
+        name: vform_v1.parallel_env(name).observation_space("robot_0")
         for name in ("paper", "open", "corridor", "forest", "maze")
     }
     assert all(space == spaces["paper"] for space in spaces.values())
-    wider = vform_env.parallel_env("paper", obs_reach=30.0).observation_space("robot_0")
+    wider = vform_v1.parallel_env("paper", obs_reach=30.0).observation_space("robot_0")
     assert wider.high[3] == 30.0 and wider != spaces["paper"]
     with pytest.raises(ValueError, match="obs_reach"):
-        vform_env.parallel_env("paper", obs_reach=0.0)
+        vform_v1.parallel_env("paper", obs_reach=0.0)
 
 
 @pytest.mark.parametrize(("scenario", "overrides"), [("paper", {}), ("open", {"num_robots": 9})])
@@ -174,6 +174,7 @@ def test_registered_in_pettingzoo_on_import():
         "for kind in ('parallel', 'aec'):\n"
         "    registry = getattr(pettingzoo, kind + '_registry')\n"
         "    assert 'vform/VFormation-v1' in registry, kind\n"
+        "    assert 'vform/VFormation-v2' in registry, kind\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -185,13 +186,18 @@ def test_pettingzoo_make_builds_both_forms():
     assert parallel.metadata["name"] == "vform_v1"
     aec = pettingzoo.make("aec", "vform/VFormation-v1", scenario="open", max_cycles=5)
     assert type(aec) is OrderEnforcingWrapper and aec.unwrapped.max_steps == 5
-    # Unversioned: the latest version.
-    assert pettingzoo.spec("parallel", "vform/VFormation").id == "vform/VFormation-v1"
-    assert set(ENV_IDS) == {"vform/VFormation-v1"}
-    parallel_api_test(
-        pettingzoo.make("parallel", "vform/VFormation-v1", scenario="cluttered", max_cycles=30),
-        num_cycles=30,
-    )
+    # v2 beside it, and the unversioned id the latest version.
+    v2 = pettingzoo.make("parallel", "vform/VFormation-v2", scenario="open", max_cycles=5)
+    assert v2.metadata["name"] == "vform_v2" and v2.config.reward == "learning"
+    assert pettingzoo.spec("parallel", "vform/VFormation").id == "vform/VFormation-v2"
+    assert set(ENV_IDS) == {"vform/VFormation-v1", "vform/VFormation-v2"}
+    for version in ("v1", "v2"):
+        parallel_api_test(
+            pettingzoo.make(
+                "parallel", f"vform/VFormation-{version}", scenario="cluttered", max_cycles=30
+            ),
+            num_cycles=30,
+        )
 
 
 def test_reimporting_registers_nothing_twice():

@@ -15,6 +15,7 @@ import pytest
 
 import vform_env
 from controllers.policy import DMPCPolicy
+from vform_env import vform_v1
 from vform_env.config import EnvConfig
 from vform_env.env import VFormationEnv
 from vform_env.infos import INFO_KEYS
@@ -189,7 +190,7 @@ def test_a_missing_measurement_is_the_pose_of_the_last_fresh_one():
 def test_observations_are_built_from_the_held_poses():
     # The leader's observation [3:6] is its error to the reference, in the frame of the pose
     # it measured: while its measurement is missing, that is the held pose, not the true one.
-    env = vform_env.parallel_env("cluttered", noise=True, measurement_dropout=0.5)
+    env = vform_v1.parallel_env("cluttered", noise=True, measurement_dropout=0.5)
     leader = env.possible_agents[env.formation.leader]
     observations, infos = env.reset(seed=1)
     held_steps = 0
@@ -270,7 +271,8 @@ def test_deepcopy_mid_episode_branches_bit_identically_with_faults_on():
         assert rew_a == rew_b
         for agent in env.possible_agents:
             assert np.array_equal(obs_a[agent], obs_b[agent])
-            for key in INFO_KEYS:
+            assert list(inf_a[agent]) == list(inf_b[agent]) == list(env.info_layout)
+            for key in env.info_layout:
                 assert np.array_equal(inf_a[agent][key], inf_b[agent][key]), key
     assert np.array_equal(env.measured_poses, clone.measured_poses)
     assert env._rng.bit_generator.state == clone._rng.bit_generator.state

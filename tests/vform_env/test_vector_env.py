@@ -35,12 +35,20 @@ def _check_row(vector, k, obs, rewards, terminations, truncations, infos, step):
             assert infos[key].dtype == np.asarray(value).dtype, key
 
 
-@pytest.mark.parametrize("options", [{"max_steps": 17}, HARD], ids=["plain", "conditions"])
+# VFormation-v1's reward and observations (the defaults are v2's).
+V1 = {"reward": "paper", "observation": "v1"}
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{"max_steps": 17}, HARD, {"max_steps": 17, **V1}, {**HARD, **V1}],
+    ids=["plain", "conditions", "plain-v1", "conditions-v1"],
+)
 def test_equals_independent_parallel_envs_step_for_step(options):
     vector = _compare(options)
     # An ideal channel is sensed in one batch for every env (vform_env.batched), a lossy
     # one env by env.
-    assert all(_batched(vector)) == (options is not HARD)
+    assert all(_batched(vector)) == ("comm_loss" not in options)
 
 
 # Batched sensing (vform_env.batched) with a sensor bias, and a failure, after which an env
@@ -55,11 +63,20 @@ def test_batched_sensing_equals_parallel_envs(mixed):
     assert sum(_batched(vector)) == 3 - mixed
 
 
-def test_batched_sensing_with_obstacles_in_view():
+@pytest.mark.parametrize("options", [{}, V1], ids=["v2", "v1"])
+def test_batched_sensing_with_obstacles_in_view(options):
     """On the warehouse the robots see rack and pillar cells from the start: the batch's
     per-robot cell lists (vform_env.gridcache) answer as each env's own, across resets."""
-    vector = _compare({"max_steps": 15}, scenario="warehouse")
+    vector = _compare({"max_steps": 15, **options}, scenario="warehouse")
     assert all(_batched(vector))
+
+
+def test_random_starts_and_moving_discs_equal_parallel_envs():
+    """Episodes that start part-way along the path (their own stream, resets included) and
+    moving discs in the free-range sectors: the vector env is still the parallel envs."""
+    vector = _compare({"max_steps": 9, "random_start": 0.7})
+    assert any(env._start_row > 0 for env in vector.envs)
+    _compare({"max_steps": 9, "obs_moving": 2}, scenario="forest-moving")
 
 
 def _batched(vector) -> list[bool]:
@@ -124,7 +141,12 @@ def _compare(options, unbatched=(), scenario="paper"):
             episodes += ended[k]
     assert episodes >= b  # every env ended and was reset at least once
     assert (failed_rows > 0) == ("failures" in options)
-    assert (seen > 0) == (scenario != "paper")  # the paper's start sees no obstacle cell
+    # The warehouse's robots see cells from the start; the paper's start sees none (a
+    # random start may).
+    if scenario == "warehouse":
+        assert seen > 0
+    elif scenario == "paper" and "random_start" not in options:
+        assert seen == 0
     return vector
 
 

@@ -128,7 +128,12 @@ def test_the_run_folder_keeps_the_arrays_and_report_recomputes_the_metrics(
     assert np.array_equal(loaded.failed_at, crossing.failed_at)
     meta = json.loads((crossing_run / "meta.json").read_text())
     assert [o["radius"] for o in meta["moving_obstacles"]] == [0.8, 0.5]
-    assert meta["env_options"] == {"max_steps": 60, "noise": False}
+    assert meta["env_options"] == {
+        "max_steps": 60,
+        "noise": False,
+        "reward": "learning",
+        "observation": "v2",
+    }
     copy = tmp_path / "copy"
     copy.mkdir()
     shutil.copy(crossing_run / "run.npz", copy / "run.npz")

@@ -61,7 +61,7 @@ def test_bc_and_dagger_are_saved_kinds():
     assert {"bc", "dagger"} <= set(TRAINED_KINDS) <= set(SAVED_KINDS)
     for kind in ("bc", "dagger"):
         spec = PolicySpec.parse(f"{kind}:runs/x/model.zip")
-        assert spec.trained and spec.kind == kind and spec.factories == ("trained", "bind")
+        assert spec.trained and spec.kind == kind and spec.loader == "trained"
         with pytest.raises(ValueError, match=f"give the saved model as {kind}:PATH"):
             PolicySpec.parse(kind)
 
@@ -125,9 +125,6 @@ def test_vform_run_with_a_shielded_policy(tmp_path, capsys):
 def test_a_saved_model_behind_the_shield_is_loaded_once(monkeypatch):
     loads, binds = [], []
 
-    class Loaded:
-        model = "the model"
-
     class Bound:
         def reset(self):
             pass
@@ -135,16 +132,16 @@ def test_a_saved_model_behind_the_shield_is_loaded_once(monkeypatch):
         def act(self, observations, infos):
             return {agent: np.zeros(3, dtype=np.float32) for agent in infos}
 
-    class Binder:
-        @staticmethod
-        def bind(model, env, kind, name):
-            binds.append((model, kind, name))
+    class Loaded:
+        model = "the model"
+
+        def for_env(self, env, name):
+            binds.append((self.model, name))
             return Bound()
 
     def resolve(name):
-        if name == "trained":
-            return lambda *args: loads.append(args) or Loaded()
-        return Binder
+        assert name == "trained"
+        return lambda *args: loads.append(args) or Loaded()
 
     monkeypatch.setattr("vform_eval.policies._resolve", resolve)
     env = vform_env.parallel_env("open", max_steps=5)
@@ -153,7 +150,7 @@ def test_a_saved_model_behind_the_shield_is_loaded_once(monkeypatch):
     assert len(loads) == 1 and loads[0][:2] == ("dagger", "runs/d/model.zip")
     policy = factory.make(specs[1], env)
     assert isinstance(policy, ShieldedPolicy) and isinstance(policy.inner, Bound)
-    assert binds == [("the model", "dagger", "dagger:runs/d/model.zip")]
+    assert binds == [("the model", "dagger:runs/d/model.zip")]
 
 
 def test_vform_run_passes_dmpc_options_to_the_shield(tmp_path, capsys):

@@ -7,6 +7,7 @@ import json
 
 import pytest
 import ray
+import torch
 from ray.rllib.algorithms.ppo.ppo_catalog import PPOCatalog
 from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import DefaultPPOTorchRLModule
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
@@ -53,42 +54,26 @@ def ray_session():
 def test_ray_rows_equal_the_in_process_rows(untrained_module, ray_session):
     entries = suites.suite("smoke")[:2]
     policies = ["dmpc", "pf", f"rllib:{untrained_module}"]
-    here = compare(entries, policies, max_steps=30, plots=False)
+    # A Ray worker runs torch on one thread (Ray sets OMP_NUM_THREADS=1): so does this
+    # process here, so that a torch network sums its products in the same order on both
+    # sides and the rows are the same bits (with every core, they differ in the last float32
+    # digits, which a closed loop carries on).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        here = compare(entries, policies, max_steps=30, plots=False)
+    finally:
+        torch.set_num_threads(threads)
     there = compare(entries, policies, max_steps=30, plots=False, backend="ray")
     assert ray.is_initialized()  # the caller's Ray is left to the caller
     assert len(here["rows"]) == len(entries) * len(policies)
     assert all(row["steps"] == 30 for row in here["rows"])
-    # numpy policies give the same rows bit for bit. A torch network does not, across
-    # processes: a Ray worker runs torch on one thread (Ray sets OMP_NUM_THREADS=1), this
-    # process on every core, and a matrix product summed in another order rounds otherwise
-    # in the last float32 digits, which a closed loop carries into the metrics' 8th digit.
-    for a, b in zip(_without_timings(there["rows"]), _without_timings(here["rows"]), strict=True):
-        if a["policy"].startswith("rllib:"):
-            assert a.keys() == b.keys()
-            for key, value in b.items():
-                if isinstance(value, float):
-                    assert a[key] == pytest.approx(value, rel=1e-5, abs=1e-9), key
-                else:
-                    assert a[key] == value, key
-        else:
-            assert a == b
+    assert _without_timings(there["rows"]) == _without_timings(here["rows"])
     assert there["backend"] == "ray" and here["backend"] == "inproc"
     for policy in policies:
-        exact = not policy.startswith("rllib:")
         for key, value in here["aggregates"][policy].items():
             if key not in TIMINGS:
-                got = there["aggregates"][policy][key]
-                if exact:
-                    assert got == value, (policy, key)
-                    continue
-                assert got.keys() == value.keys(), key
-                for part, number in value.items():
-                    # A CI half-width over two episodes is a difference of two close values
-                    # times t(0.975, 1) = 12.7: the rows' last digits, magnified.
-                    close = number is None or got[part] == pytest.approx(
-                        number, rel=1e-3, abs=1e-6
-                    )
-                    assert close, (key, part)
+                assert there["aggregates"][policy][key] == value, (policy, key)
 
 
 def test_cli_ray_backend_starts_and_stops_its_own_ray(tmp_path, capsys, monkeypatch):
@@ -127,7 +112,7 @@ def test_a_saved_model_is_checked_by_the_driver_before_any_task(tmp_path, untrai
         compare(
             suites.suite("smoke")[:1],
             [f"rllib:{untrained_module}"],
-            overrides={"obs_obstacles": 2},
+            overrides={"obs_sectors": 8},
             backend="ray",
             plots=False,
         )
