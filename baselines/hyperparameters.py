@@ -23,8 +23,16 @@ import numpy as np
 
 from baselines.sb3 import ALGORITHMS, IMITATION_ALGOS
 
+MAPPO = "mappo"
+"""MAPPO (:mod:`baselines.mappo`): trained by vform's own loop on TorchRL, not an SB3 class."""
+# Every algorithm `vform train` knows, and those whose settings are their defaults' keys.
+KNOWN_ALGOS = (*ALGORITHMS, MAPPO)
+_OWN_LOOP = (*IMITATION_ALGOS, MAPPO)
+
 __all__ = [
     "HYPERPARAMETER_RULES",
+    "KNOWN_ALGOS",
+    "MAPPO",
     "check_hyperparameters",
     "check_resume_hyperparameters",
     "check_rollout",
@@ -88,7 +96,24 @@ def default_hyperparameters(algo: str) -> dict[str, Any]:
             # drives alone (beta_i = beta_decay ** i, the probability of the DMPC's command).
             params |= {"rounds": 4, "beta_decay": 0.0}
         return params
-    raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
+    if algo == MAPPO:
+        return {
+            # PPO's defaults above, so that the two compare alike; the critic's net too.
+            "n_steps": 64,
+            "batch_size": 4096,
+            "n_epochs": 4,
+            "learning_rate": 3e-4,
+            "gamma": 0.99,
+            "gae_lambda": 0.95,
+            "clip_range": 0.2,
+            "ent_coef": 0.0,
+            "vf_coef": 0.5,
+            "max_grad_norm": 0.5,
+            "net_arch": [64, 64],
+            "critic_arch": [64, 64],
+            "log_std_init": -1.0,
+        }
+    raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(KNOWN_ALGOS)}")
 
 
 def _real(v: Any) -> bool:
@@ -222,6 +247,25 @@ _IMITATION = {
     "policy_kwargs": _COMMON["policy_kwargs"],
     "noise": ("a number in [0, 1]", _in(0, 1)),
 }
+_ARCH = (
+    f"a list of whole numbers in [1, {_MAX_WIDTH}]",
+    lambda v: isinstance(v, list | tuple) and bool(v) and _net_arch(v),
+)
+HYPERPARAMETER_RULES[MAPPO] = {
+    "n_steps": _count(1, _MAX_ROLLOUT_STEPS),
+    "batch_size": _count(2, _MAX_BUFFER),
+    "n_epochs": _count(1),
+    "learning_rate": ("a number > 0", _in(0, open_low=True)),
+    "gamma": ("a number in (0, 1]", _in(0, 1, open_low=True)),
+    "gae_lambda": ("a number in [0, 1]", _in(0, 1)),
+    "clip_range": ("a number > 0", _in(0, open_low=True)),
+    "ent_coef": ("a number >= 0", _in(0)),
+    "vf_coef": ("a number >= 0", _in(0)),
+    "max_grad_norm": ("a number > 0", _in(0, open_low=True)),
+    "net_arch": _ARCH,
+    "critic_arch": _ARCH,
+    "log_std_init": ("a number in [-20, 2]", _in(-20, 2)),
+}
 HYPERPARAMETER_RULES["bc"] = dict(_IMITATION)
 HYPERPARAMETER_RULES["dagger"] = _IMITATION | {
     "rounds": ("a whole number in [1, 1000]", lambda v: _whole(v) and 1 <= v <= 1000),
@@ -255,9 +299,9 @@ def check_hyperparameters(algo: str, hyperparameters: dict) -> dict:
         ValueError: A key the algorithm has no use for, one :func:`train` sets itself, or a
             value of the wrong type or range; the message names the key and the value.
     """
-    if algo not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
-    if algo in IMITATION_ALGOS:  # the imitation loop's own settings, not PPO's
+    if algo not in KNOWN_ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(KNOWN_ALGOS)}")
+    if algo in _OWN_LOOP:  # vform's own training loop's settings, not an SB3 class's
         accepted = set(default_hyperparameters(algo))
     else:
         accepted = set(inspect.signature(ALGORITHMS[algo].__init__).parameters) - {"self"}
@@ -270,7 +314,7 @@ def check_hyperparameters(algo: str, hyperparameters: dict) -> dict:
         if key in _SET_BY_TRAIN:
             raise ValueError(f"{where}: not a hyperparameter ({_SET_BY_TRAIN[key]})")
         if key not in accepted:
-            others = [a for a in ALGORITHMS if a != algo and key in HYPERPARAMETER_RULES[a]]
+            others = [a for a in KNOWN_ALGOS if a != algo and key in HYPERPARAMETER_RULES[a]]
             hint = f" (a {others[0]} hyperparameter)" if others else ""
             valid = ", ".join(sorted(accepted - set(_SET_BY_TRAIN)))
             raise ValueError(f"{where}: unknown key for {algo}{hint}; valid keys: {valid}")
@@ -286,21 +330,22 @@ def check_hyperparameters(algo: str, hyperparameters: dict) -> dict:
 
 
 def fit_batch(algo: str, params: dict, given: dict, slots: int) -> dict:
-    """``params`` with PPO's default ``batch_size`` cut to one rollout of ``slots`` slots
-    when it is larger (a ``batch_size`` given is kept: :func:`check_rollout` judges it)."""
-    if algo != "ppo" or "batch_size" in given:
+    """``params`` with PPO's (and MAPPO's) default ``batch_size`` cut to one rollout of
+    ``slots`` slots when it is larger (a ``batch_size`` given is kept: :func:`check_rollout`
+    judges it)."""
+    if algo not in ("ppo", MAPPO) or "batch_size" in given:
         return params
     return {**params, "batch_size": min(params["batch_size"], params["n_steps"] * slots)}
 
 
 def check_rollout(algo: str, params: dict, slots: int, n_envs: int) -> None:
-    """PPO's minibatches are cut from one rollout of ``n_steps`` per slot."""
-    if algo != "ppo":
+    """PPO's (and MAPPO's) minibatches are cut from one rollout of ``n_steps`` per slot."""
+    if algo not in ("ppo", MAPPO):
         return
     rollout = params["n_steps"] * slots
     if params["batch_size"] > rollout:
         raise ValueError(
-            f"bad ppo hyperparameters: batch_size={params['batch_size']} is larger than a "
+            f"bad {algo} hyperparameters: batch_size={params['batch_size']} is larger than a "
             f"rollout (n_steps={params['n_steps']} x {slots} slots = {rollout}; the slots are "
             f"{n_envs} sub-env(s) x {slots // n_envs} robots)"
         )

@@ -59,6 +59,7 @@ import vform_env
 from baselines.hyperparameters import check_hyperparameters, default_hyperparameters
 from baselines.imitation_data import Collector, Dataset
 from baselines.provenance import check_init_options, warn_provenance
+from baselines.safe_load import load_sb3
 from baselines.sb3 import ALGORITHMS, IMITATION_ALGOS
 from baselines.train_output import MODEL, TrainingWrite, check_training_output
 from baselines.training_envs import resolve_tasks, training_options
@@ -356,11 +357,15 @@ def _summary(algo, params, threads, source, name, tasks, timesteps, labelled, se
     }
 
 
-def load_init(init: str | Path, options: dict, given: dict, params: dict):
+def load_init(
+    init: str | Path, options: dict, given: dict, params: dict, trust_pickle: bool = False
+):
     """``(model, file, params)`` of ``vform train --init``: the PPO model at ``init`` (a
     ``.zip`` or a training folder), checked against the training's env ``options``
     (:func:`~baselines.provenance.check_init_options`) and the hyperparameters ``given``;
-    ``params`` with the model's ``policy_kwargs`` (the nets must be the same to copy).
+    ``params`` with the model's ``policy_kwargs`` (the nets must be the same to copy). The
+    file is read without unpickling anything (:func:`baselines.safe_load.load_sb3`) unless
+    ``trust_pickle``.
 
     Raises:
         FileNotFoundError: No model at ``init``.
@@ -372,10 +377,13 @@ def load_init(init: str | Path, options: dict, given: dict, params: dict):
     if not path.is_file():
         raise FileNotFoundError(f"init model {path} not found")
     warn_provenance(check_init_options(f"init {path}", path, options))
-    try:
-        model = ALGORITHMS["ppo"].load(path, device="cpu")
-    except Exception as exc:
-        raise ValueError(f"{path} is not a loadable PPO model ({exc})") from None
+    if not trust_pickle:
+        model = load_sb3(ALGORITHMS["ppo"], path, device="cpu")  # nothing in it unpickled
+    else:
+        try:
+            model = ALGORITHMS["ppo"].load(path, device="cpu")
+        except Exception as exc:
+            raise ValueError(f"{path} is not a loadable PPO model ({exc})") from None
     kwargs = dict(model.policy_kwargs)
     if "policy_kwargs" in given and given["policy_kwargs"] != kwargs:
         raise ValueError(

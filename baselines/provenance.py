@@ -235,12 +235,14 @@ def load_trained(
     envs: Sequence,
     allow_mismatch: bool = False,
     name: str | None = None,
+    trust_pickle: bool = False,
 ):
     """The saved ``kind`` (``"ppo"``, ``"sac"``, ``"bc"``, ``"dagger"``) model at ``path``
     as a policy for ``envs[0]``, after checking it against every env of ``envs`` (options,
     then spaces); each warning is given once however many envs share it. The caller has
     parsed the policy spec (:meth:`vform_eval.policies.PolicySpec.parse`); ``name`` is how
-    messages call the model (default ``KIND:PATH``).
+    messages call the model (default ``KIND:PATH``); ``trust_pickle`` lets SB3 unpickle
+    the file's pickled entries (else they are replaced or refused: :func:`SB3Policy.load`).
 
     Raises:
         FileNotFoundError: No model at ``path``.
@@ -257,7 +259,9 @@ def load_trained(
         for message in check_env_options(name, model, env, allow_mismatch):
             if message not in messages:
                 messages.append(message)
-    policy = SB3Policy.load(kind, model, envs[0], actions=action_convention(model))
+    policy = SB3Policy.load(
+        kind, model, envs[0], actions=action_convention(model), trust_pickle=trust_pickle
+    )
     for env in envs[1:]:
         policy.for_env(env, name)
     warn_provenance(messages)

@@ -39,6 +39,7 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper
 
+from baselines.safe_load import load_sb3
 from baselines.train_record import action_convention
 from vform_env.infos import REWARD_KEYS
 from vform_env.rewards import LEARNING_TERMS
@@ -495,13 +496,23 @@ class SB3Policy:
 
     @classmethod
     def load(
-        cls, kind: str, path: str | Path, env, device: str = "cpu", actions: str | None = None
+        cls,
+        kind: str,
+        path: str | Path,
+        env,
+        device: str = "cpu",
+        actions: str | None = None,
+        trust_pickle: bool = False,
     ) -> SB3Policy:
         """Loads ``path`` (a ``.zip``, or a training folder holding ``model.zip``) for ``env``,
         its actions of the convention ``actions`` (:data:`ACTION_CONVENTIONS`; ``None``: the
         one its ``train.json`` records, :func:`baselines.train_record.action_convention`).
+        Nothing in the file is unpickled (:func:`baselines.safe_load.load_sb3`) unless
+        ``trust_pickle`` lets SB3 load it its own way.
 
         Raises:
+            UnsafeModelError: (a ``ValueError``) a pickled entry vform cannot rebuild, or
+                ``.pth`` members that are not plain weights, and ``trust_pickle`` is False.
             ValueError: Unknown ``kind``, a file that is not such a model, or an observation
                 or action space that differs from the env's.
             FileNotFoundError: No model at ``path``.
@@ -513,6 +524,11 @@ class SB3Policy:
             path = path / "model.zip"
         if not path.is_file():
             raise FileNotFoundError(f"{kind} model {path} not found")
+        if not trust_pickle:
+            model = load_sb3(ALGORITHMS[kind], path, device=device)
+            if actions is None:
+                actions = action_convention(path)
+            return cls.bind(model, env, kind, str(path), actions)
         try:
             model = ALGORITHMS[kind].load(path, device=device)
         except Exception as exc:

@@ -36,6 +36,12 @@ class VectorAgentVecEnv(AgentSlots, VecEnv):
         info_keys: Env info entries copied into each slot's info dict.
         normalise_actions: SB3 acts in ``[-1, 1]^3``, each env's fraction of its own
             action box (:data:`baselines.sb3.ACTION_CONVENTIONS`), instead of in its units.
+        action_filter: Called as ``filter(vector, commands, observations, infos, fresh)``
+            before every step with the commands in the envs' units ``(B, N, 3)``, the state
+            they act on (the last observations and infos) and ``fresh`` ``(B,)``, whether
+            each env's episode has just begun; returns the commands to apply (the training
+            shield, :class:`baselines.training_shield.TrainingShield`). SB3 keeps its own
+            actions.
 
     Raises:
         ValueError: Another autoreset mode.
@@ -46,6 +52,7 @@ class VectorAgentVecEnv(AgentSlots, VecEnv):
         vector: VectorVFormationEnv,
         info_keys: Sequence[str] = DEFAULT_INFO_KEYS,
         normalise_actions: bool = False,
+        action_filter=None,
     ) -> None:
         if vector.autoreset_mode is not AutoresetMode.SAME_STEP:
             raise ValueError(
@@ -59,6 +66,9 @@ class VectorAgentVecEnv(AgentSlots, VecEnv):
         first = vector.envs[0]
         self._actions: np.ndarray | None = None
         self.normalise_actions = bool(normalise_actions)
+        self.action_filter = action_filter
+        self._last: tuple | None = None  # (observations, infos) the next actions act on
+        self._fresh = np.ones(vector.num_envs, dtype=bool)
         action_space = first.action_space(self.agents[0])
         if self.normalise_actions:
             action_space = unit_box(action_space)
@@ -77,6 +87,7 @@ class VectorAgentVecEnv(AgentSlots, VecEnv):
         a = self.num_agents
         seeds = [self._seeds[k * a] for k in range(self.num_sub_envs)]
         obs, infos = self.vector.reset(seed=seeds)
+        self._last, self._fresh[:] = (obs, infos), True
         self._reset_seeds()
         self._reset_options()
         self.reset_infos = [
@@ -90,11 +101,16 @@ class VectorAgentVecEnv(AgentSlots, VecEnv):
             agent = self.agents[0]
             bounds = np.stack([env.action_space(agent).high for env in self.vector.envs])
             actions = actions * bounds[:, None, :].astype(np.float64)
+        if self.action_filter is not None:
+            actions = self.action_filter(self.vector, actions, *self._last, self._fresh)
         self._actions = actions
 
     def step_wait(self):
         obs, rewards, _, truncations, infos = self.vector.step(self._actions)
         ended = infos["_final_obs"]
+        if self.action_filter is not None:
+            self._last = (obs, {k: v for k, v in infos.items() if k in self.vector.info_layout})
+            self._fresh[:] = ended
         final_obs, final_info = infos["final_obs"], infos["final_info"]
         slot_infos = []
         a = self.num_agents

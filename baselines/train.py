@@ -50,9 +50,11 @@ fails or is interrupted, and deleted once the new one is written
 from __future__ import annotations
 
 import importlib.util
+import json
 import platform
 import re
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,10 +65,13 @@ import stable_baselines3
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.vec_env import VecNormalize
+from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 import vform_env
 from baselines.hyperparameters import (
+    KNOWN_ALGOS,
+    MAPPO,
     check_hyperparameters,
     check_resume_hyperparameters,
     check_rollout,
@@ -74,6 +79,14 @@ from baselines.hyperparameters import (
     fit_batch,
 )
 from baselines.imitation import load_init, start_from, train_imitation
+from baselines.safe_load import (
+    PICKLE_RISK,
+    load_normalisation,
+    load_pickled_normalisation,
+    load_pickled_replay_buffer,
+    load_sb3,
+    save_normalisation,
+)
 from baselines.sb3 import ALGORITHMS, IMITATION_ALGOS
 from baselines.train_output import MODEL, TrainingOutput, TrainingWrite, check_training_output
 from baselines.train_record import action_convention
@@ -85,7 +98,9 @@ from baselines.training_envs import (
     make_training_env,
     resolve_tasks,
     training_options,
+    training_vector_env,
 )
+from baselines.training_shield import TrainingShield
 from vform_env.suites import SuiteEntry
 from vform_io.paths import check_writable_folder
 
@@ -145,13 +160,26 @@ class TrainResult:
     summary: dict
 
 
-def _beside(checkpoint: Path, what: str) -> Path | None:
-    """The ``replay_buffer`` or ``vecnormalize`` file CheckpointCallback saved with it."""
+def _beside(checkpoint: Path, what: str, extension: str = "pkl") -> Path | None:
+    """The ``replay_buffer`` or ``vecnormalize`` file saved with the checkpoint."""
     match = _CHECKPOINT.match(checkpoint.name)
     if match is None:
         return None
-    path = checkpoint.with_name(f"{match['prefix']}_{what}_{match['steps']}_steps.pkl")
+    path = checkpoint.with_name(f"{match['prefix']}_{what}_{match['steps']}_steps.{extension}")
     return path if path.is_file() else None
+
+
+class _Checkpoints(CheckpointCallback):
+    """SB3's checkpoints, with the reward statistics as JSON (``*_vecnormalize_*.json``,
+    :func:`~baselines.safe_load.save_normalisation`) instead of SB3's pickle, so that
+    ``--resume`` reads them as data."""
+
+    def _on_step(self) -> bool:
+        super()._on_step()
+        normaliser = self.model.get_vec_normalize_env()
+        if self.n_calls % self.save_freq == 0 and normaliser is not None:
+            save_normalisation(normaliser, self._checkpoint_path("vecnormalize_", "json"))
+        return True
 
 
 def _versions() -> dict[str, str]:
@@ -162,17 +190,67 @@ def _versions() -> dict[str, str]:
     }
 
 
-def _load_checkpoint(cls, resume: Path, env, algo: str, tb: str, verbose: int):
-    statistics = _beside(resume, "vecnormalize")
-    if statistics is not None and isinstance(env, VecNormalize):
-        env = VecNormalize.load(str(statistics), env.venv)
+def _training_entries(algo: str, resume: Path, given: dict) -> dict:
+    """What only ``learn`` reads of a checkpoint and SB3 saves as a pickle with nothing
+    readable beside it (SAC's ``train_freq``): the value given (``--hp``), else the one the
+    run's ``train.json`` (JSON, beside ``checkpoints/``) records; none known: nothing, and
+    :func:`~baselines.safe_load.load_sb3` asks for it by name."""
+    if algo != "sac":
+        return {}
+    if "train_freq" in given:
+        return {"train_freq": given["train_freq"]}
     try:
-        model = cls.load(resume, env=env, device="cpu", tensorboard_log=tb, verbose=verbose)
-    except Exception as exc:
-        raise ValueError(f"{resume} is not a loadable {algo.upper()} checkpoint ({exc})") from None
+        recorded = json.loads((resume.parent.parent / "train.json").read_text())
+        value = recorded["hyperparameters"]["train_freq"]
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):
+        return {}
+    if isinstance(value, int) or (isinstance(value, list) and len(value) == 2):
+        return {"train_freq": tuple(value) if isinstance(value, list) else value}
+    return {}
+
+
+def _load_checkpoint(
+    cls,
+    resume: Path,
+    env,
+    algo: str,
+    tb: str,
+    verbose: int,
+    trust_pickle: bool = False,
+    given: dict | None = None,
+):
+    """The checkpoint ``resume`` on ``env`` (with its reward statistics, JSON, or a legacy
+    pickle with ``trust_pickle``), read without unpickling unless ``trust_pickle``
+    (:mod:`baselines.safe_load`)."""
+    if isinstance(env, VecNormalize):
+        statistics = _beside(resume, "vecnormalize", "json")
+        legacy = _beside(resume, "vecnormalize")
+        if statistics is not None:
+            env = load_normalisation(statistics, env.venv)
+        elif legacy is not None:
+            env = load_pickled_normalisation(legacy, env.venv, trust_pickle)
+    kwargs = {"env": env, "device": "cpu", "tensorboard_log": tb, "verbose": verbose}
+    if trust_pickle:
+        try:
+            model = cls.load(resume, **kwargs)
+        except Exception as exc:
+            raise ValueError(
+                f"{resume} is not a loadable {algo.upper()} checkpoint ({exc})"
+            ) from None
+    else:
+        known = _training_entries(algo, resume, given or {})
+        model = load_sb3(cls, resume, for_training=True, custom_objects=known, **kwargs)
     buffer = _beside(resume, "replay_buffer")
     if buffer is not None and hasattr(model, "load_replay_buffer"):
-        model.load_replay_buffer(buffer)
+        if trust_pickle:
+            load_pickled_replay_buffer(model, buffer, trust_pickle)
+        else:
+            # SB3 pickles replay buffers: without the user's say-so the run goes on without it.
+            warnings.warn(
+                f"{buffer} not loaded: SB3's replay buffers are pickles, {PICKLE_RISK}; "
+                "the run continues with an empty buffer",
+                stacklevel=2,
+            )
     return model, env
 
 
@@ -188,7 +266,7 @@ def train(
     max_steps: int | None = DEFAULT_MAX_STEPS,
     overrides: dict | None = None,
     hyperparameters: dict | None = None,
-    checkpoint_every: int = 50_000,
+    checkpoint_every: int = 1_000_000,
     processes: bool | None = None,
     torch_threads: int | None = None,
     progress: bool = True,
@@ -196,6 +274,8 @@ def train(
     command: str | None = None,
     verbose: int = 0,
     init: str | Path | None = None,
+    shield: bool = False,
+    trust_pickle: bool = False,
 ) -> TrainResult:
     """Trains ``algo`` on a scenario or a suite and saves it in ``out_dir``.
 
@@ -248,6 +328,12 @@ def train(
             (:func:`baselines.provenance.check_init_options`). Nothing else is carried
             over: the models here never normalise observations, so there are no
             statistics to carry.
+        shield: Filter the learner's commands through the DMPC's safety shield while it
+            trains (:class:`~baselines.training_shield.TrainingShield`; in-process vector
+            env only); ``train.json`` counts the contacts and interventions.
+        trust_pickle: Let SB3 unpickle the ``resume``/``init`` files (and a checkpoint's
+            pickled statistics and replay buffer) instead of reading them as data
+            (:mod:`baselines.safe_load`): a pickle runs code when loaded.
 
     Raises:
         ValueError: Unknown algorithm, scenario, suite or hyperparameter; a bad
@@ -291,8 +377,14 @@ def train(
         torch_threads,
         overwrite,
         init,
+        trust_pickle,
     )
     torch.set_num_threads(plan.threads)
+    if shield and processes:
+        raise ValueError("the training shield filters the in-process vector env: use --vec inproc")
+    guard = TrainingShield() if shield else None
+    if algo == MAPPO:
+        return _train_mappo(plan, n_envs, progress, command, guard)
     start = time.perf_counter()
     write = TrainingWrite(plan.output)
     try:
@@ -305,6 +397,7 @@ def train(
             plan.params["gamma"],
             scale_rewards=plan.scale_rewards,
             normalise_actions=plan.actions == "normalised",
+            action_filter=guard,
         )
         try:
             model, env = _build_or_load_model(plan, env, verbose)
@@ -316,8 +409,11 @@ def train(
         finally:
             env.close()
         wall = time.perf_counter() - start
-        summary = _summary(plan, model, resumed_from, env.num_envs // n_envs, wall, command)
+        summary = _summary(
+            plan, model.num_timesteps, resumed_from, env.num_envs // n_envs, wall, command
+        )
         summary["training_envs"] = stats.summary()
+        summary["shield"] = None if guard is None else guard.summary()
         write.write_summary(summary)
     except BaseException:
         write.abort()  # an earlier training set aside (--overwrite) is put back
@@ -353,6 +449,7 @@ class _Plan:
     given_overrides: dict | None = None  # the env options given (train.json's env_overrides)
     actions: str = "normalised"  # the model's action convention (baselines.sb3)
     scale_rewards: bool = False  # VecNormalize of rewards (the paper reward's)
+    trust_pickle: bool = False  # let SB3 unpickle the resume/init files (--trust-pickle)
 
 
 def _check_and_resolve(
@@ -370,11 +467,14 @@ def _check_and_resolve(
     torch_threads: int | None,
     overwrite: bool,
     init: str | Path | None = None,
+    trust_pickle: bool = False,
 ) -> _Plan:
     """Every check of :func:`train` that needs no worker and writes nothing, in the order
     their errors are reported; resolves the tasks and their env options."""
-    if algo not in ALGORITHMS or algo in IMITATION_ALGOS:
-        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
+    if algo not in KNOWN_ALGOS or algo in IMITATION_ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(KNOWN_ALGOS)}")
+    if algo == MAPPO and (resume is not None or init is not None):
+        raise ValueError("mappo trains anew: resume and init are for ppo/sac (sb3)")
     if init is not None and (algo != "ppo" or resume is not None):
         raise ValueError(
             "init starts a new PPO training from a saved policy: it needs algo ppo and no resume"
@@ -398,7 +498,8 @@ def _check_and_resolve(
     params = default_hyperparameters(algo) | given
     out_dir = Path(out_dir)
     check_writable_folder(out_dir)
-    output = check_training_output(out_dir, "sb3", overwrite, resume is not None)
+    backend = "torchrl" if algo == MAPPO else "sb3"
+    output = check_training_output(out_dir, backend, overwrite, resume is not None)
     if resume is not None and not Path(resume).is_file():
         raise FileNotFoundError(f"checkpoint {resume} not found")
     source, name, tasks = resolve_tasks(scenario_or_suite, seed)
@@ -406,7 +507,7 @@ def _check_and_resolve(
     init_model, init_path = None, None
     actions = "normalised"
     if init is not None:
-        init_model, init_path, params = load_init(init, options, given, params)
+        init_model, init_path, params = load_init(init, options, given, params, trust_pickle)
         actions = action_convention(init_path)
     elif resume is not None:
         actions = action_convention(resume)
@@ -437,7 +538,57 @@ def _check_and_resolve(
         given_overrides=given_overrides,
         actions=actions,
         scale_rewards=_reward_of(options) == "paper",
+        trust_pickle=trust_pickle,
     )
+
+
+def _train_mappo(
+    plan: _Plan, n_envs: int, progress: bool, command: str | None, guard=None
+) -> TrainResult:
+    """MAPPO on the in-process vector env (:mod:`baselines.mappo`), written like the others:
+    ``model.zip`` (the actor, no pickle), ``train.json``, ``tb/mappo_1``."""
+    # TorchRL is the marl extra's, not the rl extra's: PPO and SAC train without it.
+    try:
+        from baselines.mappo import mappo_learn, save_actor, training_spec
+    except ModuleNotFoundError as exc:
+        if exc.name is None or exc.name.split(".")[0] not in ("torchrl", "tensordict"):
+            raise
+        raise ValueError(f"--algo mappo needs {exc.name}: pip install 'vform[marl]'") from None
+    start = time.perf_counter()
+    write = TrainingWrite(plan.output)
+    try:
+        vector = training_vector_env(plan.tasks, n_envs, plan.overrides, plan.max_steps)
+        try:
+            write.start()
+            writer = SummaryWriter(str(plan.out_dir / "tb" / f"{MAPPO}_1"))
+            try:
+                net, totals = mappo_learn(
+                    vector,
+                    plan.params,
+                    plan.timesteps,
+                    plan.seed,
+                    writer,
+                    progress,
+                    guard,
+                    checkpoints=(plan.out_dir / "checkpoints", plan.checkpoint_every),
+                )
+            finally:
+                writer.close()
+            spec = training_spec(vector, plan.params)
+            write.install_model(lambda path: save_actor(Path(path), net, spec))
+        finally:
+            vector.close()
+        wall = time.perf_counter() - start
+        summary = _summary(plan, totals["transitions"], 0, vector.num_robots, wall, command)
+        summary["training_envs"] = totals
+        summary["shield"] = None if guard is None else guard.summary()
+        summary["critic"] = "agent-specific global state: observation and state()"
+        write.write_summary(summary)
+    except BaseException:
+        write.abort()
+        raise
+    write.finish()
+    return TrainResult(net, plan.model_path, summary)
 
 
 def _reward_of(options: dict) -> str:
@@ -469,7 +620,9 @@ def _build_or_load_model(plan: _Plan, env: VecNormalize, verbose: int) -> tuple[
         if plan.init is not None:
             start_from(model, plan.init, plan.init_path, env)
         return model, env
-    model, env = _load_checkpoint(cls, Path(plan.resume), env, plan.algo, tb, verbose)
+    model, env = _load_checkpoint(
+        cls, Path(plan.resume), env, plan.algo, tb, verbose, plan.trust_pickle, plan.given
+    )
     # Fresh but reproducible randomness for the continuation.
     model.set_random_seed(plan.seed + model.num_timesteps)
     check_resume_hyperparameters(model, plan.given, Path(plan.resume))
@@ -483,13 +636,13 @@ def _learn(model, plan: _Plan, num_slots: int, progress: bool) -> TrainingStats:
     stats = TrainingStats(plan.options["num_robots"])
     callbacks = [
         stats,
-        CheckpointCallback(
+        _Checkpoints(
             save_freq=max(plan.checkpoint_every // num_slots, 1),
             save_path=str(plan.out_dir / "checkpoints"),
             name_prefix=plan.algo,
             save_replay_buffer=plan.algo == "sac",
-            save_vecnormalize=True,
-        )
+            save_vecnormalize=False,
+        ),
     ]
     use_rich = progress and importlib.util.find_spec("rich") is not None
     if progress and not use_rich:
@@ -508,7 +661,7 @@ def _learn(model, plan: _Plan, num_slots: int, progress: bool) -> TrainingStats:
 
 def _summary(
     plan: _Plan,
-    model,
+    num_timesteps: int,
     resumed_from: int,
     num_agents: int,
     wall: float,
@@ -519,13 +672,13 @@ def _summary(
     resume = plan.resume
     summary = {
         "algo": plan.algo,
-        "backend": "sb3",
+        "backend": plan.output.backend,
         "source": plan.source,
         "scenario": plan.name if plan.source in ("scenario", "map") else None,
         "suite": plan.name if plan.source == "suite" else None,
         "tasks": [task.as_dict() for task in plan.tasks],
         "timesteps": int(plan.timesteps),
-        "num_timesteps": int(model.num_timesteps),
+        "num_timesteps": int(num_timesteps),
         "resumed_from": str(resume) if resume is not None else None,
         "resumed_at_timesteps": int(resumed_from) if resume is not None else None,
         "seed": int(plan.seed),

@@ -96,7 +96,7 @@ SUMMARY_KEYS = frozenset(
         "command",
     }
 )
-_BACKENDS = ("sb3", "rllib")
+_BACKENDS = ("sb3", "rllib", "torchrl")  # torchrl: MAPPO (baselines.mappo), a model.zip
 _MAX_SUMMARY_BYTES = 64 * 2**20
 _ZIP_MAGIC = b"PK\x03\x04"
 _ASIDE = "train"  # DIR/.train.old-PID-TOKEN
@@ -104,7 +104,7 @@ _ASIDE = "train"  # DIR/.train.old-PID-TOKEN
 _TB_RUN = re.compile(r"^[a-z0-9]+(?:_\d+)?$")  # SB3: ppo_1, RLlib: ppo
 _TB_FILE = re.compile(r"^events\.out\.tfevents\.[^/]+$")
 _SB3_CHECKPOINT = re.compile(
-    r"^[a-z0-9]+_(?:(?:replay_buffer|vecnormalize)_)?\d+_steps\.(?:zip|pkl)$"
+    r"^[a-z0-9]+_(?:(?:replay_buffer|vecnormalize)_)?\d+_steps\.(?:zip|pkl|json)$"
 )
 _RLLIB_CHECKPOINT = re.compile(r"^[a-z0-9]+_\d+_steps$")
 _RLLIB_METADATA = "rllib_checkpoint.json"
@@ -119,6 +119,8 @@ def read_summary(path: Path) -> tuple[dict | None, str]:
         content = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError):
         return None, "it is not JSON"
+    except RecursionError:
+        return None, "it is nested too deeply for a train.json"
     if not isinstance(content, dict):
         return None, "it is not a JSON object"
     missing = sorted(SUMMARY_KEYS - content.keys())
@@ -242,7 +244,7 @@ def check_training_output(
                 f"refusing to write {out_dir}: its train.json was not written by vform train "
                 f"({why}); move it away or choose another folder"
             )
-    product, other = (MODEL, CHECKPOINT) if backend == "sb3" else (CHECKPOINT, MODEL)
+    product, other = (CHECKPOINT, MODEL) if backend == "rllib" else (MODEL, CHECKPOINT)
     if other in entries:
         kind = "an SB3 model (model.zip)" if other == MODEL else "an RLlib checkpoint (checkpoint/)"
         raise OutputFolderError(f"{out_dir} holds {kind}: give another folder")

@@ -186,6 +186,7 @@ def make_training_env(
     gamma: float = 0.99,
     scale_rewards: bool = True,
     normalise_actions: bool = False,
+    action_filter=None,
 ):
     """The agent-slot ``VecEnv`` of ``n_envs`` sub-envs over ``tasks``, monitored (episode
     returns in the raw reward), with rewards scaled by their running return deviation when
@@ -195,11 +196,14 @@ def make_training_env(
 
     Observations are never normalised here, so a trained model needs no saved statistics to
     act: ``SB3Policy`` feeds it the env's observations (v2's are normalised by the env).
+    ``action_filter`` (the training shield) needs the in-process vector env.
     """
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     if processes is None:  # make_vec_env's rule: workers only with a spare core each
         processes = n_envs > 1 and (os.cpu_count() or 1) > n_envs
+    if processes and action_filter is not None:
+        raise ValueError("the training shield filters the in-process vector env: use --vec inproc")
     if processes:
         fns = [
             EnvFactory(tuple(tasks), dict(overrides or {}), max_steps, start=k)
@@ -210,7 +214,12 @@ def make_training_env(
         vector = training_vector_env(tasks, n_envs, overrides, max_steps)
         # Only the contacts, for the training's statistics (baselines.train_stats): a dict
         # per slot and step costs, and SB3 reads none of the rest.
-        slots = VectorAgentVecEnv(vector, ("collisions",), normalise_actions=normalise_actions)
+        slots = VectorAgentVecEnv(
+            vector,
+            ("collisions",),
+            normalise_actions=normalise_actions,
+            action_filter=action_filter,
+        )
     monitored = VecMonitor(slots)
     if not scale_rewards:
         return monitored

@@ -2,14 +2,14 @@
 
     python studies/reward_terms.py --out docs/results/data/reward_terms.json
 
-For each reward (``paper``, the DMPC's stage cost; ``learning``, v2's bounded terms) and each
-policy (``random``, ``pf``, ``dmpc``), one whole episode of ``paper`` (seed 0, the paper's
-noise) is driven by the policy and every robot's ``reward_<term>`` infos are kept at every
-step. The JSON holds, per (reward, policy, term): the mean, standard deviation, median, 99th
-percentile and maximum of the weighted term (what it adds to the cost), and the same of the
-whole per-step reward. It prints one markdown table per reward. What the policies do does not
-depend on the reward (none of them reads it), so the two rewards are measured on the same
-trajectories.
+For each reward (``paper``, the DMPC's stage cost; ``learning``, v2's bounded terms) and
+each policy (``random``, ``pf``, ``dmpc``, or those ``--policies`` names), one whole episode
+of ``paper`` (seed 0, the paper's noise) is driven by the policy and every robot's
+``reward_<term>`` infos are kept at every step. The JSON holds, per (reward, policy, term):
+the mean, standard deviation, median, 99th percentile and maximum of the weighted term (what
+it adds to the cost), and the same of the whole per-step cost (minus the reward). It prints
+one markdown table per reward. What the policies do does not depend on the reward (none of
+them reads it), so the two rewards are measured on the same trajectories.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def measure(reward: str, policy: str, seed: int = 0, max_steps: int | None = Non
             rewards.append(step_rewards[agent])
     weighted = np.array(rows) * weights
     out = {t: _stats(weighted[:, k]) for k, t in enumerate(terms)}
-    out["reward"] = _stats(np.array(rewards))
+    out["cost"] = _stats(-np.array(rewards))  # minus the reward: every entry is a cost
     out["robot_steps"] = len(rows)
     return out
 
@@ -75,22 +75,29 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=None, help="JSON file to write")
     parser.add_argument("--max-steps", type=int, default=None, help="cap the episodes")
+    parser.add_argument(
+        "--policies",
+        default=",".join(POLICIES),
+        help="comma-separated policy specs (a trained one as ppo:RUN)",
+    )
     args = parser.parse_args()
+    policies = args.policies.split(",")
     result = {
         "command": "python studies/reward_terms.py"
-        + ("" if args.max_steps is None else f" --max-steps {args.max_steps}"),
+        + ("" if args.max_steps is None else f" --max-steps {args.max_steps}")
+        + ("" if policies == list(POLICIES) else f" --policies {args.policies}"),
         "commit": _commit(),
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "scenario": "paper",
         "seed": 0,
         "rewards": {
-            reward: {p: measure(reward, p, max_steps=args.max_steps) for p in POLICIES}
+            reward: {p: measure(reward, p, max_steps=args.max_steps) for p in policies}
             for reward in REWARD_TERMS
         },
     }
     for reward, by_policy in result["rewards"].items():
         print(f"\n{reward} reward (weighted terms per robot-step: mean / p99 / max)\n")
-        terms = [*REWARD_TERMS[reward], "reward"]
+        terms = [*REWARD_TERMS[reward], "cost"]
         print("| policy | " + " | ".join(terms) + " |")
         print("|---" * (len(terms) + 1) + "|")
         for policy, stats in by_policy.items():

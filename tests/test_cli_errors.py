@@ -181,7 +181,7 @@ def test_report_that_cannot_write_its_metrics(tmp_path, capsys):
     (out / "metrics.json").unlink()
     (out / "metrics.json").mkdir()  # a folder where the report must write a file
     err = _one_line(capsys, main(["report", str(out), "--no-figures"]))
-    assert "metrics.json: Is a directory" in err
+    assert "its metrics.json is a symbolic link or not a regular file" in err
 
 
 def _env_of(argv: list[str]):

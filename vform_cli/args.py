@@ -14,11 +14,13 @@ __all__ = [
     "add_dmpc",
     "add_env_overrides",
     "add_solver",
+    "add_trust_pickle",
     "cap",
     "check_solver",
     "count",
     "dmpc_options",
     "key_value",
+    "policy_options",
     "seed_list",
     "unique_pairs",
 ]
@@ -76,6 +78,24 @@ def unique_pairs(flag: str, pairs: list[tuple[str, object]]) -> dict[str, object
     if twice:
         raise UsageError(f"{flag} {', '.join(twice)} given more than once")
     return dict(pairs)
+
+
+def add_trust_pickle(parser: argparse.ArgumentParser) -> None:
+    """``--trust-pickle`` into ``args.trust_pickle``: let a saved model's pickles be
+    unpickled (they run code when loaded; ``docs/security.md``)."""
+    parser.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="load the pickles of a saved model that vform cannot read as data (an SB3 model "
+        "with a pickled entry vform does not rebuild, an RLlib checkpoint without train.json, "
+        "legacy statistics): a pickle runs code when loaded, so only for files you made or "
+        "trust",
+    )
+
+
+def policy_options(args: argparse.Namespace) -> dict[str, bool]:
+    """What the policy loaders take from the command line besides the specs."""
+    return {"trust_pickle": bool(args.trust_pickle)}
 
 
 def add_solver(parser: argparse.ArgumentParser) -> None:

@@ -23,8 +23,10 @@ from vform_cli.args import (
     add_dmpc,
     add_env_overrides,
     add_solver,
+    add_trust_pickle,
     count,
     dmpc_options,
+    policy_options,
     seed_list,
     unique_pairs,
 )
@@ -80,6 +82,7 @@ def add_parser(commands) -> None:
         help="let a saved model drive entries built with other env options than its "
         "train.json records (refused by default, with the list of differences)",
     )
+    add_trust_pickle(parser)
     parser.add_argument(
         "--backend",
         choices=BACKENDS,
@@ -156,4 +159,5 @@ def _compare(args: argparse.Namespace, policies: list[str], solver: str, dmpc: d
         backend=args.backend,
         address=args.address,
         name=name,
+        **policy_options(args),
     )

@@ -2,31 +2,38 @@
 
 Each subcommand lives in its own module and registers itself through ``add_parser``; this
 file only wires them together, so that ``vform --help`` lists everything.
+
+Ctrl-C is one line and status 130 at any moment of a command: the subcommands (numpy,
+numba, pymunk, matplotlib: a second or two of imports) are imported inside :func:`main`'s
+handler rather than at the top of this module, so an interrupt while they load is caught
+like one during the work; once the command has finished, the program ignores Ctrl-C while
+the interpreter shuts down (its exit status is decided).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
+import signal
 import sys
+import threading
 import warnings
 from collections.abc import Sequence
 
-from vform_cli import (
-    compare_cmd,
-    plan_cmd,
-    report_cmd,
-    run_cmd,
-    scenarios_cmd,
-    sweep_cmd,
-    train_cmd,
-)
 from vform_cli.errors import UsageError, one_line
-from vform_env.suites import ScenarioChangedError
 
 __all__ = ["build_parser", "main"]
 
-_SUBCOMMANDS = (run_cmd, report_cmd, plan_cmd, scenarios_cmd, train_cmd, compare_cmd, sweep_cmd)
+_SUBCOMMANDS = (
+    "run_cmd",
+    "report_cmd",
+    "plan_cmd",
+    "scenarios_cmd",
+    "train_cmd",
+    "compare_cmd",
+    "sweep_cmd",
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -44,8 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
         "scenarios, runs, reports, RL baselines.",
     )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module in _SUBCOMMANDS:
-        module.add_parser(commands)
+    for name in _SUBCOMMANDS:
+        importlib.import_module(f"vform_cli.{name}").add_parser(commands)
     return parser
 
 
@@ -55,15 +62,35 @@ def build_parser() -> argparse.ArgumentParser:
 # suite scenario that changed. Anything else is a bug and keeps its traceback.
 # MemoryError: a size the checks let through but this machine cannot hold (a replay buffer of
 # 10^13 transitions): the user's to change, so one line too.
-_USER_ERRORS = (UsageError, ValueError, OSError, MemoryError, ScenarioChangedError)
+# (ScenarioChangedError is added on use: vform_env is one of the imports main() guards.)
+_USER_ERRORS = (UsageError, ValueError, OSError, MemoryError)
 INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs ``vform ARGS``; returns the exit status (2: bad input, one line on stderr;
-    130: interrupted)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    130: interrupted, one line). ``argv`` ``None``: the program's own arguments, and this
+    is the program (Ctrl-C is then ignored on the way out)."""
+    command = "vform"
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = f"vform {args.command}" if args.command else command
+        return _run(parser, args)
+    except KeyboardInterrupt:
+        # The run folder is written under a hidden name and removed on the way out, so an
+        # interrupted command leaves nothing that looks finished.
+        print(f"\n{command}: interrupted", file=sys.stderr)
+        return INTERRUPTED
+    finally:
+        if argv is None and threading.current_thread() is threading.main_thread():
+            # Atexit handlers (Ray's, tqdm's) must not print a traceback for a late Ctrl-C.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from vform_env.suites import ScenarioChangedError
+
     if args.command is None:
         parser.print_help()
         return 0
@@ -79,12 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # stdout at /dev/null so that the interpreter's final flush does not complain again.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except KeyboardInterrupt:
-        # The run folder is written under a hidden name and removed on the way out, so an
-        # interrupted command leaves nothing that looks finished.
-        print(f"\nvform {args.command}: interrupted", file=sys.stderr)
-        return INTERRUPTED
-    except _USER_ERRORS as exc:
+    except (*_USER_ERRORS, ScenarioChangedError) as exc:
         print(f"vform {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
 

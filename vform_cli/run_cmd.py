@@ -14,7 +14,15 @@ import json
 from pathlib import Path
 
 import vform_env
-from vform_cli.args import add_dmpc, add_env_overrides, add_solver, dmpc_options, unique_pairs
+from vform_cli.args import (
+    add_dmpc,
+    add_env_overrides,
+    add_solver,
+    add_trust_pickle,
+    dmpc_options,
+    policy_options,
+    unique_pairs,
+)
 from vform_cli.errors import UsageError
 from vform_cli.scenario_args import (
     add_scenario_args,
@@ -75,6 +83,7 @@ def add_parser(commands) -> None:
         action="store_true",
         help="evaluate a trained model under env options other than those it was trained with",
     )
+    add_trust_pickle(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run)
 
@@ -132,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         allow_mismatch=args.allow_mismatch,
         dmpc=dmpc,
+        **policy_options(args),
     )
     record = record_episode(
         env,

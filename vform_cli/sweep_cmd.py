@@ -22,9 +22,11 @@ from vform_cli.args import (
     add_dmpc,
     add_env_overrides,
     add_solver,
+    add_trust_pickle,
     count,
     dmpc_options,
     key_value,
+    policy_options,
     seed_list,
     unique_pairs,
 )
@@ -118,6 +120,7 @@ def add_parser(commands) -> None:
         help="let a saved model drive envs built with other options than its train.json "
         "records (refused by default)",
     )
+    add_trust_pickle(parser)
     parser.add_argument(
         "--backend",
         choices=BACKENDS,
@@ -188,6 +191,7 @@ def run(args: argparse.Namespace) -> int:
         address=args.address,
         log=lambda text: print(f"vform sweep: {text}", file=sys.stderr),
         map_task=map_task(args),
+        **policy_options(args),
     )
     result = outcome.result
     summary = {}

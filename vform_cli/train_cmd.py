@@ -25,7 +25,14 @@ import shlex
 import sys
 from pathlib import Path
 
-from vform_cli.args import add_env_overrides, cap, count, key_value, unique_pairs
+from vform_cli.args import (
+    add_env_overrides,
+    add_trust_pickle,
+    cap,
+    count,
+    key_value,
+    unique_pairs,
+)
 from vform_cli.errors import UsageError
 from vform_cli.scenario_args import (
     add_scenario_args,
@@ -45,6 +52,9 @@ RLLIB_ALGOS = ("ppo", "appo", "sac")
 # baselines.sb3.IMITATION_ALGOS (named here for the same reason): trained by imitation of
 # the DMPC, saved as PPO models.
 IMITATION_ALGOS = ("bc", "dagger")
+# baselines.hyperparameters.MAPPO: PPO with a centralised critic, on TorchRL (the default
+# backend's flags; no --resume, --init or --vec).
+MAPPO_ALGO = "mappo"
 # Flags of one backend only: given with the other, they are an error, not ignored.
 _SB3_ONLY = {"resume": "--resume", "vec": "--vec", "init": "--init"}
 # Flags of the RL algorithms that an imitation has no use for.
@@ -56,6 +66,9 @@ _RL_ONLY = {
     "checkpoint_every": "--checkpoint-every",
 }
 _RL_MAX_STEPS = 500  # the RL default episode cap (imitation: whole scenarios)
+# Robot transitions between checkpoints: at 20,000 a second, one every 50 s, a learning
+# curve's points (studies/learning_curves.py).
+DEFAULT_CHECKPOINT_EVERY = 1_000_000
 _UNSET = object()
 _RLLIB_ONLY = {"env_runners": "--env-runners", "address": "--address", "num_cpus": "--num-cpus"}
 
@@ -76,10 +89,10 @@ def add_parser(commands) -> None:
     parser.add_argument(
         "--algo",
         required=True,
-        choices=sorted({*TRAINED_KINDS, *IMITATION_ALGOS, *RLLIB_ALGOS}),
-        help="ppo or sac (sb3); bc or dagger (sb3: imitation of the DMPC; --hp epochs, "
-        "batch_size, learning_rate, policy_kwargs, and dagger's rounds, beta_decay); ppo, "
-        "appo or sac (rllib)",
+        choices=sorted({*TRAINED_KINDS, *IMITATION_ALGOS, MAPPO_ALGO, *RLLIB_ALGOS}),
+        help="ppo or sac (sb3); mappo (PPO with a centralised critic on state(), TorchRL); "
+        "bc or dagger (sb3: imitation of the DMPC; --hp epochs, batch_size, learning_rate, "
+        "policy_kwargs, and dagger's rounds, beta_decay); ppo, appo or sac (rllib)",
     )
     parser.add_argument(
         "--backend",
@@ -143,7 +156,7 @@ def add_parser(commands) -> None:
         "--checkpoint-every",
         type=count,
         default=None,
-        help="robot transitions per checkpoint (default 50000)",
+        help=f"robot transitions per checkpoint (default {DEFAULT_CHECKPOINT_EVERY})",
     )
     parser.add_argument(
         "--torch-threads",
@@ -188,13 +201,23 @@ def add_parser(commands) -> None:
         help="replace the training in DIR (only what vform train wrote; the old one is kept "
         "until the new one is written)",
     )
+    add_trust_pickle(parser)
+    parser.add_argument(
+        "--shield",
+        action="store_true",
+        help="ppo / sac / mappo: filter the learner's commands through the DMPC's safety "
+        "shield while it trains (in-process envs; a few thousand transitions/s); train.json "
+        "records the commands it changed and the training envs' contacts",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run)
 
 
 def _check_backend_flags(args: argparse.Namespace) -> None:
     """The flags of the other backend, or an algorithm this backend lacks: one line each."""
-    algos = RLLIB_ALGOS if args.backend == "rllib" else (*TRAINED_KINDS, *IMITATION_ALGOS)
+    algos = (
+        RLLIB_ALGOS if args.backend == "rllib" else (*TRAINED_KINDS, *IMITATION_ALGOS, MAPPO_ALGO)
+    )
     if args.algo not in algos:
         raise UsageError(
             f"--algo {args.algo} needs --backend rllib"
@@ -216,6 +239,12 @@ def _check_backend_flags(args: argparse.Namespace) -> None:
                 raise UsageError(f"{flag} is for ppo/sac training, not for --algo {args.algo}")
     if args.init is not None and args.algo != "ppo":
         raise UsageError(f"--init starts a ppo training, not --algo {args.algo}")
+    if args.shield and (args.backend == "rllib" or args.algo in IMITATION_ALGOS):
+        raise UsageError(f"--shield is for ppo, sac and mappo (sb3), not --algo {args.algo}")
+    if args.algo == MAPPO_ALGO:
+        for dest, flag in (("resume", "--resume"), ("vec", "--vec")):
+            if getattr(args, dest) is not None:
+                raise UsageError(f"{flag} is for ppo/sac training, not for --algo mappo")
     if args.init is not None and args.resume is not None:
         raise UsageError("--init starts a new training: it does not go with --resume")
 
@@ -243,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
     if args.max_steps is _UNSET:
         args.max_steps = None if args.algo in IMITATION_ALGOS else _RL_MAX_STEPS
     if args.checkpoint_every is None and args.algo not in IMITATION_ALGOS:
-        args.checkpoint_every = 50_000
+        args.checkpoint_every = DEFAULT_CHECKPOINT_EVERY
     overrides = unique_pairs("--set", args.overrides)
     # The env option length_scale: recorded in train.json, so a model trained at one scale
     # is refused on envs of another (--allow-mismatch aside).
@@ -281,6 +310,8 @@ def run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         command=shlex.join(["vform", *sys.argv[1:]]),
         init=args.init,
+        shield=args.shield,
+        trust_pickle=args.trust_pickle,
     )
     summary = result.summary
     print(

@@ -364,12 +364,12 @@ class EnvConfig:
     collision: float = 10.0
     tracking: float = 1.0
     heading: float = 0.5
-    clearance: float = 1.0
+    clearance: float = 3.0
     separation: float = 1.0
-    contact: float = 2.0
+    contact: float = 10.0
     control: float = 0.05
     tracking_scale: float = 1.0
-    clearance_margin: float = 0.5
+    clearance_margin: float = 1.0
     obstacle_radius: float = 2.5
     safety_radius: float = 4.0
 

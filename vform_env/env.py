@@ -1,17 +1,25 @@
 """V-formation of omnidirectional robots among grid obstacles — a PettingZoo parallel env.
 
-| Import             | ``from vform_env import vform_v1; env = vform_v1.parallel_env()``      |
+| Import             | ``from vform_env import vform_v2; env = vform_v2.parallel_env()``      |
 |--------------------|-------------------------------------------------------------------------|
-| Registered as      | ``pettingzoo.make("parallel" or "aec", "vform/VFormation-v1", ...)``    |
+| Registered as      | ``pettingzoo.make("parallel" or "aec", "vform/VFormation-v2", ...)``    |
 | Actions            | Continuous                                                              |
-| Parallel API       | Yes (``vform_v1.env()`` is the AEC form, ``raw_env()`` unwrapped)       |
+| Parallel API       | Yes (``vform_v2.env()`` is the AEC form, ``raw_env()`` unwrapped)       |
 | Agents             | ``robot_0 ... robot_{N-1}`` (N = 5 by default, leader ``robot_2``)      |
 | Action shape       | ``(3,)``                                                                |
 | Action values      | ``Box([-v_max, -v_max, -w_max], [v_max, v_max, w_max])``               |
-| Observation shape  | ``(9 + 4 M + 3 K + 6 P + A + 3,)`` = ``(44,)`` by default (M = 2,      |
-|                    | K = 8, P = ``obs_moving`` = 0, A = M if ``obs_ages`` else 0)            |
-| Observation values | finite, entry by entry (table below), float32                           |
+| Observation shape  | v2: ``(9 + 4 M + S + 3 R + 6 P + A + 3,)`` = ``(45,)`` by default (M = |
+|                    | 2, S = ``obs_sectors`` = 16, R = ``obs_robots`` = 3, P = ``obs_moving`` |
+|                    | = 0, A = M if ``obs_ages`` else 0); v1: ``(9 + 4 M + 3 K + 6 P + A +    |
+|                    | 3,)`` = ``(44,)`` (K = ``obs_obstacles`` = 8)                           |
+| Observation values | finite, entry by entry (tables below), float32; v2's normalised         |
 | State shape        | ``(6 N,)``: true poses then targets, finite bounds, float32              |
+
+``VFormation-v2`` (``vform_v2``, the unversioned ``vform_env.parallel_env``) is the env with
+``reward="learning"`` and ``observation="v2"``; ``VFormation-v1`` (``vform_v1``) keeps the
+paper's stage cost and the v1 layout, as they were. Both have the same dynamics, scenarios,
+infos (but for the reward's terms) and termination: a policy reading infos, the DMPC's,
+flies both alike, bit for bit.
 
 A V of omnidirectional robots tracks a reference path on an occupancy-grid map (the paper's
 hierarchical virtual-leader task). The physical leader tracks the reference; every follower
@@ -24,7 +32,49 @@ Observations
 ------------
 Every agent gets the same fixed-size float32 vector, built from *measured* poses (true pose
 plus Gaussian noise when ``noise`` is on, and the sensor faults below when set). Body frame =
-the robot's measured pose.
+the robot's measured pose. The layout is the ``observation`` option's.
+
+**v2** (``observation="v2"``, VFormation-v2's): every entry normalised, so that one policy
+reads the same numbers on maps at any length scale. Lengths of the V are in its spacing
+(clipped to ``+-OBS_SPAN`` = 10 spacings), sensor ranges in their radius, speeds in the
+action box:
+
+==========================  ==========================================  =====================
+entries                     meaning                                     bound
+==========================  ==========================================  =====================
+``[0:3]``                   own last applied command / ``[v_max, v_max,  ``[-1, 1]``
+                            w_max]``
+``[3:5]``                   target minus own position, body frame, in   ``+-10``
+                            V spacings
+``[5]``                     wrapped heading error / pi                  ``[-1, 1]``
+``[6:8]``                   the target's motion (as in v1), body frame, ``+-sqrt(2)``
+                            / v_max
+``[8]``                     the target's turn rate / w_max              ``[-1, 1]``
+``[9 : 9+4M]``              M neighbour slots: ``[dx, dy]`` in V        ``+-10``, ``[-1, 1]``,
+                            spacings, ``dtheta / pi``, ``mask``         ``[0, 1]``
+``[.. : .. + S]``           the free range in S = ``obs_sectors``       ``[0, 1]``
+                            body-frame sectors (sector ``q`` bears
+                            ``-pi + (q + 1/2) 2 pi / S``): the gap from
+                            the robot's disc to the nearest obstacle
+                            cell's square or sensed moving disc whose
+                            centre bears in it, / ``obs_radius``; 1:
+                            nothing within ``obs_radius`` (from the
+                            ``max_obstacles`` cells the infos list, the
+                            nearest within ``obstacle_filter_radius``)
+``[.. : .. + 3R]``          the R = ``obs_robots`` nearest robots of    ``[-1, 1]``, ``[0, 1]``
+                            the range sensor (``nearby_*``): ``[dx,
+                            dy]`` body frame / ``sensing_radius``,
+                            ``mask``
+``[.. : .. + 6P]``          P = ``obs_moving`` sensed moving obstacles  ``+-4``, radius
+                            (none by default): ``[dx, dy]`` and radius  ``[0, 4]``, ``[0, 1]``
+                            / ``sensing_radius``, ``[vx, vy]`` / v_max,
+                            ``mask``
+``[.. : .. + M]``           with ``obs_ages``: each neighbour slot's    ``[-0.01, 1]``
+                            message age, in hundreds of steps
+last 3                      role, as in v1                              as in v1
+==========================  ==========================================  =====================
+
+**v1** (``observation="v1"``, VFormation-v1's), in map units:
 
 ==========================  ==========================================  =====================
 entries                     meaning                                     bound
@@ -195,11 +245,34 @@ missing agent.
 
 Rewards
 -------
-``reward_i = -(formation * f_i + consensus * c_i + obstacle * o_i + effort * e_i +
-collision * k_i)`` where the weights are config fields and the terms
-(:func:`vform_env.rewards.stage_terms`, evaluated on the true state) are listed per agent in
-``infos[agent]["reward_<term>"]``: squared target error, consensus mismatch with topology
-neighbours, capped log barrier to nearby obstacle cells, ``|v|^2``, new collisions.
+``reward_i = -sum_k weight_k * term_k[i]``: the terms of the ``reward`` option's reward
+(:mod:`vform_env.rewards`, every one evaluated on the true state), each weighted by the
+config field of its name and listed per agent in ``infos[agent]["reward_<term>"]``. What
+``vform compare`` scores never reads a reward.
+
+* ``reward="learning"`` (VFormation-v2's), every term in ``[0, 1]``, so a step's reward is
+  in ``[-(sum of the weights), 0]`` (``-15.55`` at the defaults, about ``-0.1`` when
+  tracking well): ``tracking`` (the distance to the target, ``0.7 tanh(e / s) + 0.3 tanh(e
+  / 10 s)``, ``s`` = ``tracking_scale``), ``heading`` (``|heading error| / pi``),
+  ``clearance`` and ``separation`` (``(1 - gap / clearance_margin)^2`` where an obstacle's
+  square or a moving disc, or another robot's disc, comes within ``clearance_margin`` of
+  the robot's disc), ``contact`` (1 on a step a contact began), ``control`` (the command's
+  size in the action box).
+* ``reward="paper"`` (VFormation-v1's): ``-(formation * f_i + consensus * c_i + obstacle *
+  o_i + effort * e_i + collision * k_i)`` (:func:`vform_env.rewards.stage_terms`): squared
+  target error, consensus mismatch with topology neighbours, capped log barrier to nearby
+  obstacle cells, ``|v|^2``, new collisions.
+
+Starting state
+--------------
+Every robot in its slot of the V laid out on the reference's pose, at rest: at the
+reference's start, at ``reset(options={"start_time": t})``'s time ``t`` (rounded to a
+control step; every slot must be in the map and clear of obstacles there), or, with
+probability ``random_start`` (an option, 0 by default; ``vform train`` sets 0.8), at a
+random control step of the reference where every slot is (``env.free_start_rows``), drawn
+from a stream of its own seeded by ``reset(seed=...)``. Env time is then the reference's
+time at the start, ``steps`` counts from 0, and ``max_steps`` caps the steps of the
+episode.
 
 Termination and truncation
 --------------------------
@@ -242,6 +315,11 @@ episode). This is what vectorised envs that ship envs to worker processes rely o
 
 Version history
 ---------------
+* v2: the ``learning`` reward (bounded named terms) and the normalised ``v2`` observations
+  (free-range sectors, nearby robots) by default; random starts and
+  ``reset(options={"start_time": ...})``; ``reset`` refuses a seed that is not an int in
+  ``[0, 2**63 - 1]`` and options it does not know (v1 too). Dynamics, infos and termination
+  are v1's; v1 is kept beside it.
 * v0: the first version (spaces, observations, infos, rewards and termination as above,
   pymunk physics); then, still v0 as valid inputs give the same results: actions checked
   before anything moves (bad ones raise ``ValueError`` naming the agent, huge finite ones
@@ -748,7 +826,12 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
 
     def state(self) -> np.ndarray:
         """Global state ``(6 N,)`` float32: true poses, then targets, positions clipped to
-        the arena and headings wrapped (the module docstring's *State*)."""
+        the arena and headings wrapped (the module docstring's *State*).
+
+        Raises:
+            RuntimeError: Before the first ``reset()``.
+        """
+        self._check_reset("state")
         poses = np.concatenate((self._true_poses, self._targets))
         x0, x1, y0, y1 = self.arena
         np.clip(poses[:, 0], x0, x1, out=poses[:, 0])
@@ -757,9 +840,14 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         return poses.ravel().astype(np.float32)
 
     # -- rendering ------------------------------------------------------------------------
+    def _check_reset(self, what: str) -> None:
+        if getattr(self, "_true_poses", None) is None:
+            raise RuntimeError(f"{what}() called before reset()")
+
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             return None
+        self._check_reset("render")
         if self._renderer is None:
             self._renderer = Renderer(self.grid, self.reference.poses[:, :2])
         frame = self._renderer.frame(

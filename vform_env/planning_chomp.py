@@ -116,7 +116,6 @@ class ChompConfig:
                     f"ChompConfig.{name} must be a non-negative integer, got {value!r}"
                 )
 
-
     def in_paper_units(self, cells_per_unit: float, **overrides) -> ChompConfig:
         """These settings read in the paper's units and converted to cells of a map with
         ``cells_per_unit`` cells per paper unit (``length_scale / resolution``), so that a

@@ -33,15 +33,19 @@ into this env's batch arrays, which are allocated once, and give the same bits.
   ``None``: its streams go on) and returns the reset observation with rewards 0 and
   terminations / truncations ``False``;
 * ``SAME_STEP``: the ending step resets env ``b`` at once and returns the reset observation;
-  the last one is in ``infos["final_obs"]`` ``(B, N, obs_dim)`` and its infos in
-  ``infos["final_info"]`` (``{key: (B, N, ...)}``), valid where ``infos["_final_obs"]``
-  ``(B,)`` is ``True`` (dense arrays, not gymnasium's object arrays: numbers only);
+  the last one is in ``infos["final_obs"]`` ``(B, N, obs_dim)``, its infos in
+  ``infos["final_info"]`` (``{key: (B, N, ...)}``) and its global state in
+  ``infos["final_state"]`` ``(B, 6 N)``, valid where ``infos["_final_obs"]`` ``(B,)`` is
+  ``True`` (dense arrays, not gymnasium's object arrays: numbers only);
 * ``DISABLED``: stepping an ended env raises; call ``reset()``.
 
 **Failures** (the ``failures`` option): a failed robot keeps its rows. From the step it
 fails on, ``terminations[b, i]`` is ``True``; its later rewards are 0 and its actions are
 ignored (the parallel env drops it from its dicts instead). The episode ends, for every
 robot, when the V reaches its goal or time runs out.
+
+:meth:`VectorVFormationEnv.state` is every env's ``state()``, ``(B, 6 N)`` (a centralised
+critic's input).
 
 Copies: with ``copy=True`` (the default, like gymnasium's ``SyncVectorEnv``) the arrays
 returned are the caller's; with ``copy=False`` they are this env's buffers, overwritten by
@@ -53,6 +57,7 @@ Rendering is not offered: render a parallel env.
 from __future__ import annotations
 
 import copy
+import numbers
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -63,11 +68,16 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from vform_env import vform_v2
+from vform_env.actions import check_seed
 from vform_env.batched import BatchSensing
 from vform_env.env import VFormationEnv
 from vform_env.scenario import Scenario
 
-__all__ = ["VectorVFormationEnv", "copy_env"]
+__all__ = ["MAX_NUM_ENVS", "VectorVFormationEnv", "copy_env"]
+
+MAX_NUM_ENVS = 65_536
+"""The most envs one vector env holds: each is a pymunk world of its own, and this many is
+already far more than one process steps in useful time (refused before any is built)."""
 
 
 class VectorVFormationEnv(gymnasium.vector.VectorEnv):
@@ -75,13 +85,13 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
 
     Args:
         scenario: A registry name or a :class:`vform_env.Scenario`.
-        num_envs: B, the number of envs (>= 1).
+        num_envs: B, the number of envs, in ``[1, MAX_NUM_ENVS]``.
         autoreset_mode: A :class:`gymnasium.vector.AutoresetMode` or its value.
         copy: Return copies of the observation / info arrays (else this env's buffers).
         **options: The parallel env's options (:class:`vform_env.EnvConfig` fields).
 
     Raises:
-        ValueError: ``num_envs`` < 1, an unknown autoreset mode, or bad options (the
+        ValueError: ``num_envs`` out of range, an unknown autoreset mode, or bad options (the
             parallel env's one-line errors).
     """
 
@@ -101,8 +111,8 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer):
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if not 1 <= num_envs <= MAX_NUM_ENVS:
+            raise ValueError(f"num_envs must be in [1, {MAX_NUM_ENVS:,}], got {num_envs:,}")
         self.autoreset_mode = _mode(autoreset_mode)
         first = vform_v2.parallel_env(scenario, **options)
         # Copies share the scenario, map and reference (planned once) and own their state;
@@ -199,6 +209,7 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         if self.autoreset_mode is AutoresetMode.SAME_STEP:
             self._final_obs = np.zeros_like(self._obs)
             self._final_info = {key: np.zeros_like(a) for key, a in self._infos.items()}
+            self._final_state = np.zeros((b, *first.state_space.shape), dtype=np.float32)
             self._final_mask = np.zeros(b, dtype=bool)
 
     # -- gymnasium VectorEnv API --------------------------------------------------------
@@ -206,8 +217,19 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         self, *, seed: int | Sequence[int | None] | None = None, options: dict | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Resets every env: ``seed`` s gives env ``b`` the seed ``s + b``, a sequence one
-        seed each (``None`` entries keep that env's streams); ``options`` are ignored, as the
-        parallel env ignores them."""
+        seed each (``None`` entries keep that env's streams); a seed that is not an int in
+        ``[0, 2**63 - 1]`` is refused. ``options`` must be ``None`` or empty: the parallel
+        env's ``start_time`` names one env's start, not ``B`` of them.
+
+        Raises:
+            ValueError: A bad seed (naming the env), or options given.
+        """
+        if options:
+            raise ValueError(
+                f"the vector env takes no reset options, got {sorted(map(str, options))}"
+                if isinstance(options, dict)
+                else f"reset options must be None, got {type(options).__name__}"
+            )
         for k, value in enumerate(self._seeds(seed)):
             self._reset_one(k, value)
         self._rewards[:] = 0.0
@@ -288,6 +310,7 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
                 if self.copy
                 else self._final_info
             )
+            infos["final_state"] = self._final_state.copy()
             infos["_final_obs"] = self._final_mask.copy()
         return (
             self._out(self._obs),
@@ -324,12 +347,18 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         if done or truncated:
             if same_step:
                 self._final_obs[k] = self._obs[k]
+                self._final_state[k] = env.state()
                 for key, array in self._final_info.items():
                     array[k] = self._infos[key][k]
                 self._final_mask[k] = True
                 self._reset_one(k, None)
             else:
                 self._ended[k] = True
+
+    def state(self) -> np.ndarray:
+        """``(B, 6 N)`` float32: every env's global state (:meth:`VFormationEnv.state`: true
+        poses, then targets) now."""
+        return np.stack([env.state() for env in self.envs])
 
     def close_extras(self, **kwargs: Any) -> None:
         for slot in getattr(self, "_slots", ()):  # () when __init__ refused its arguments
@@ -350,6 +379,24 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
         return batch
 
     def _seeds(self, seed: int | Sequence[int | None] | None) -> list[int | None]:
+        """Each env's seed, every one checked (:func:`vform_env.actions.check_seed`)."""
+        b = self.num_envs
+        if isinstance(seed, numbers.Integral) and not isinstance(seed, bool | np.bool_):
+            check_seed(seed)
+            check_seed(int(seed) + b - 1, f"reset(seed={int(seed)}) for env {b - 1}")
+        elif seed is not None and (
+            isinstance(seed, str | bytes) or not isinstance(seed, Sequence | np.ndarray)
+        ):
+            raise ValueError(
+                f"reset(seed=...): an int, a sequence of {b} ints or None, or None; got "
+                f"{type(seed).__name__} {seed!r:.40}"
+            )
+        elif seed is not None:
+            for k, value in enumerate(seed):
+                check_seed(value, f"reset(seed=...) for env {k}")
+        return self._seed_list(seed)
+
+    def _seed_list(self, seed: int | Sequence[int | None] | None) -> list[int | None]:
         b = self.num_envs
         if seed is None:
             return [None] * b
@@ -376,6 +423,10 @@ class VectorVFormationEnv(gymnasium.vector.VectorEnv):
     def _commands(self, actions: Any) -> np.ndarray:
         """``(B, N, 3)`` float64 commands; one-line errors name the env and the robot."""
         shape = (self.num_envs, self.num_robots, 3)
+        if isinstance(actions, np.ma.MaskedArray):
+            raise ValueError(
+                "actions: a masked array (its mask would be ignored); pass a plain one"
+            )
         array = np.asarray(actions)
         if array.shape != shape:
             raise ValueError(f"actions must have shape {shape}, got {array.shape}")

@@ -217,6 +217,7 @@ def compare(
     backend: str = "inproc",
     address: str | None = None,
     name: str | None = None,
+    trust_pickle: bool = False,
 ) -> dict:
     """Runs every policy on every entry of ``suite`` and scores them alike.
 
@@ -246,6 +247,8 @@ def compare(
             starts Ray here (or uses the one this process already started).
         name: What ``comparison.json`` calls the entries (its ``suite``); default: the
             suite's name, ``custom`` for entries.
+        trust_pickle: Let saved models' pickles be unpickled where vform cannot read them
+            as data (``--trust-pickle``; they run code when loaded).
 
     Returns:
         The content of ``comparison.json``.
@@ -262,6 +265,8 @@ def compare(
             it, a name too long, a place that cannot be written.
         EnvMismatchError: A saved model was trained under other env options than an
             entry's (and ``allow_mismatch`` is False).
+        UnsafeModelError: (a ``ValueError``, :mod:`baselines.safe_load`) a saved model
+            vform cannot read without unpickling, and ``trust_pickle`` is False.
         FileExistsError: ``out`` exists and ``overwrite`` is False.
     """
     specs = [PolicySpec.parse(p) for p in policies]
@@ -293,7 +298,7 @@ def compare(
     dmpc = scaled_dmpc(dmpc, overrides or {})  # the DMPC at the env's length scale
     envs = [entry_env(entry, max_steps, overrides) for entry in entries]
     # Built here for either backend: every spec and saved model is checked up front.
-    factory = PolicyFactory(specs, envs, solver, dmpc, allow_mismatch)
+    factory = PolicyFactory(specs, envs, solver, dmpc, allow_mismatch, trust_pickle)
     jobs = [(i, spec, k) for i in range(len(entries)) for k in range(episodes) for spec in specs]
     if backend == "ray":
         module, _, attribute = _RAY_RUNNER.partition(":")
@@ -310,6 +315,7 @@ def compare(
             solver=solver,
             dmpc=dmpc,
             allow_mismatch=allow_mismatch,
+            trust_pickle=trust_pickle,
             address=address,
             progress=progress,
         )

@@ -1,6 +1,7 @@
 """Policies by name, as the command line spells them: ``dmpc``, ``pf``, ``random``,
 ``ppo:PATH``, ``sac:PATH``, ``bc:PATH``, ``dagger:PATH`` (saved models SB3's PPO loads),
-``rllib:PATH`` (an RLlib run or checkpoint), and the alternative MPC architectures
+``rllib:PATH`` (an RLlib run or checkpoint), ``mappo:PATH`` (a MAPPO actor of ``vform train
+--algo mappo``), and the alternative MPC architectures
 ``dmpc-jacobi``, ``dmpc-flat``, ``cmpc`` (:mod:`controllers.architectures`). Any of them
 may end in ``+shield`` (``random+shield``, ``ppo:PATH+shield``): its commands then pass
 through the DMPC's safety shield (:class:`controllers.shield.ShieldedPolicy`, a one-step
@@ -64,7 +65,7 @@ __all__ = [
 TRAINED_KINDS = ("ppo", "sac", "bc", "dagger")
 """SB3 kinds that take a saved model as ``KIND:PATH`` (``baselines.sb3.ALGORITHMS``' keys;
 ``bc`` and ``dagger`` are imitation-learned policies saved as PPO models)."""
-SAVED_KINDS = (*TRAINED_KINDS, "rllib")
+SAVED_KINDS = (*TRAINED_KINDS, "rllib", "mappo")
 """Every kind that takes a saved model as ``KIND:PATH``."""
 _PLAIN_KINDS = ("dmpc", "pf", "random")
 BASELINE_FACTORIES = MappingProxyType(
@@ -76,6 +77,8 @@ BASELINE_FACTORIES = MappingProxyType(
         "trained": "baselines.provenance:load_trained",
         # The same for an RLlib run or checkpoint (rllib:PATH): needs the rllib extra.
         "rllib_trained": "baselines.rllib_policy:load_rllib",
+        # And for a MAPPO actor (mappo:PATH, baselines.mappo): needs TorchRL (clients extra).
+        "mappo_trained": "baselines.mappo:load_mappo",
     }
 )
 _VARIANTS = tuple(a for a in ARCHITECTURES if a != "dmpc")  # the other MPC architectures
@@ -91,7 +94,7 @@ POLICY_NAMES = (
 
 
 # The optional extra each factory's module needs, for the error when it is not installed.
-_EXTRAS = {"rllib_trained": "rllib"}
+_EXTRAS = {"rllib_trained": "rllib", "mappo_trained": "clients"}
 
 
 def _resolve(name: str) -> Any:
@@ -187,7 +190,7 @@ class PolicySpec:
     @property
     def loader(self) -> str:
         """A saved kind's loader in :data:`BASELINE_FACTORIES`."""
-        return "rllib_trained" if self.kind == "rllib" else "trained"
+        return {"rllib": "rllib_trained", "mappo": "mappo_trained"}.get(self.kind, "trained")
 
     @property
     def short_name(self) -> str:
@@ -231,6 +234,9 @@ class PolicyFactory:
         dmpc: Other :class:`controllers.DMPCConfig` fields for the DMPC.
         allow_mismatch: Let saved models drive envs built with other options than their
             ``train.json`` records (a warning lists the differences).
+        trust_pickle: Let a saved model's pickles be unpickled where vform cannot read
+            them as data (``--trust-pickle``: they run code when loaded). Off, such a file
+            is refused (:mod:`baselines.safe_load`).
 
     Raises:
         ValueError: A bad spec, a bad DMPC option, or a saved model that does not fit an env.
@@ -244,6 +250,7 @@ class PolicyFactory:
         solver: str = "sqp",
         dmpc: Mapping[str, Any] | None = None,
         allow_mismatch: bool = False,
+        trust_pickle: bool = False,
     ) -> None:
         self.specs = [s if isinstance(s, PolicySpec) else PolicySpec.parse(s) for s in specs]
         self.dmpc_config = dmpc_config(solver, dmpc)
@@ -254,7 +261,7 @@ class PolicyFactory:
             inner = spec.inner
             if inner.trained and inner.text not in self._models:
                 self._models[inner.text] = _resolve(inner.loader)(
-                    inner.kind, inner.path, list(envs), allow_mismatch, inner.text
+                    inner.kind, inner.path, list(envs), allow_mismatch, inner.text, trust_pickle
                 )
 
     def config_for(self, env) -> DMPCConfig:
@@ -294,6 +301,8 @@ def make_policy(
     seed: int = 0,
     allow_mismatch: bool = False,
     dmpc: Mapping[str, Any] | None = None,
+    trust_pickle: bool = False,
 ):
     """The policy ``spec`` for ``env``: :class:`PolicyFactory` for one spec and one env."""
-    return PolicyFactory([spec], [env], solver, dmpc, allow_mismatch).make(spec, env, seed)
+    factory = PolicyFactory([spec], [env], solver, dmpc, allow_mismatch, trust_pickle)
+    return factory.make(spec, env, seed)

@@ -46,7 +46,12 @@ def _episode(job: Job, settings: Mapping[str, Any]) -> tuple[dict, EpisodeRecord
         warnings.simplefilter("ignore")
         env = entry_env(entry, settings["max_steps"], settings["overrides"])
         factory = PolicyFactory(
-            [spec], [env], settings["solver"], settings["dmpc"], settings["allow_mismatch"]
+            [spec],
+            [env],
+            settings["solver"],
+            settings["dmpc"],
+            settings["allow_mismatch"],
+            settings["trust_pickle"],
         )
     try:
         row, record = run_episode(entry, env, factory, spec, k)
@@ -66,6 +71,7 @@ def run_episodes(
     solver: str = "sqp",
     dmpc: dict | None = None,
     allow_mismatch: bool = False,
+    trust_pickle: bool = False,
     address: str | None = None,
     num_cpus: int | None = None,
     progress: bool = False,
@@ -83,6 +89,7 @@ def run_episodes(
         "solver": solver,
         "dmpc": dict(dmpc or {}),
         "allow_mismatch": bool(allow_mismatch),
+        "trust_pickle": bool(trust_pickle),
     }
     with ray_session(address, num_cpus):
         shared = ray.put(settings)

@@ -31,7 +31,12 @@ from vform_eval.metrics import (
 )
 from vform_model.formation import FormationSpec
 
-__all__ = ["OPTIONAL_ARRAYS", "EpisodeRecord", "RunFormatError"]
+__all__ = ["MAX_MAGNITUDE", "OPTIONAL_ARRAYS", "EpisodeRecord", "RunFormatError"]
+
+MAX_MAGNITUDE = 1e12
+"""No episode records a coordinate, time, command or solve time beyond this (10^12 map
+units, or s): a larger one is damage, and its square (errors, control effort) could
+overflow the scores to infinity."""
 
 OPTIONAL_ARRAYS = (
     "moving_obstacles",
@@ -74,6 +79,13 @@ def _finite(name: str, array: np.ndarray) -> None:
     if bad.any():
         where = tuple(int(i) for i in np.argwhere(bad)[0])
         raise RunFormatError(f"{name} is not finite at index {where} ({array[where]})")
+    big = np.abs(array) > MAX_MAGNITUDE
+    if big.any():
+        where = tuple(int(i) for i in np.argwhere(big)[0])
+        raise RunFormatError(
+            f"{name} is {array[where]:g} at index {where}, beyond +-{MAX_MAGNITUDE:g} "
+            "(MAX_MAGNITUDE)"
+        )
 
 
 def _non_negative(name: str, array: np.ndarray) -> None:
@@ -210,6 +222,11 @@ class EpisodeRecord:
             acting = self.flying()[:-1]
             _finite("solve_time", np.where(acting, solve, 0.0))
             _non_negative("solve_time", np.where(acting, solve, 0.0))
+        elif np.asarray(self.iterations).any():
+            # A solver that iterated reports its times: all NaN there is a damaged record.
+            raise RunFormatError(
+                "solve_time is NaN throughout while iterations counts solver iterations"
+            )
         for name in ("layer", "branch"):
             _array(name, getattr(self, name), (n,), "int")
         _finite("goal", _array("goal", self.goal, (2,)))
@@ -411,6 +428,11 @@ class EpisodeRecord:
         values = {}
         for f in fields(cls):
             if f.name == "grid":
+                if np.asarray(data["grid"]).dtype != bool:
+                    raise RunFormatError(
+                        f"grid must be a bool array (run.npz stores occupancy as bool), got "
+                        f"dtype {np.asarray(data['grid']).dtype}"
+                    )
                 origin = _array("origin", data["origin"], (2,))
                 resolution = _scalar("resolution", data["resolution"], float)
                 try:  # GridMap checks its own arrays
@@ -446,7 +468,23 @@ class EpisodeRecord:
                 values[f.name] = _scalar(f.name, data[f.name], float)
             else:
                 values[f.name] = np.asarray(data[f.name])
-        return cls(**values)
+        record = cls(**values)
+        record._check_free_ends()
+        return record
+
+    def _check_free_ends(self) -> None:
+        """Refuses a map on which this episode could not have been flown: the leader's
+        reference starts and its goal lies in a free cell of every scenario."""
+        grid = self.grid
+        if grid.occupancy.all():
+            raise RunFormatError("grid: every cell is occupied, so no robot flew in it")
+        for label, point in (("start", self.reference[0, :2]), ("goal", self.goal)):
+            point = np.asarray(point, dtype=float)
+            if grid.contains(point[None])[0] and grid.is_occupied(point[None])[0]:
+                raise RunFormatError(
+                    f"grid: the {label} ({point[0]:.2f}, {point[1]:.2f}) lies in an occupied "
+                    "cell, so it is not the map this episode flew"
+                )
 
     def metrics(self) -> dict:
         """Every number of ``metrics.json``: per robot the position and heading errors (the

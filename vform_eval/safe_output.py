@@ -26,6 +26,9 @@ someone dropped a file of their own is not replaced either.
   renamed in, then the old one deleted; a failure in between renames the old one back.
   Both take the rule of what may be replaced (``refusal``), so other kinds of output
   folder (``vform compare``'s) are replaced the same way.
+* :func:`restore_interrupted` — called by :func:`check_output_folder` first: a folder that
+  a killed replacement left only in its aside (killed between the two renames) is renamed
+  back to its name, with a warning that says where it was.
 * :func:`clean_stale` — what a killed run left behind in a parent folder, touched only when
   it is provably vform's: the name has exactly the form above, its process is gone, and a
   partial holds the marker that names the same PID and token (it is deleted), or an aside
@@ -41,6 +44,7 @@ import json
 import os
 import secrets
 import shutil
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -69,6 +73,8 @@ __all__ = [
     "clean_stale",
     "foreign_reason",
     "replace_refusal",
+    "report_refusal",
+    "restore_interrupted",
     "staging_folder",
     "swap_in",
 ]
@@ -93,6 +99,7 @@ RUN_FOLDER_FILES = frozenset(
 # The keys record_episode has put in meta.json since the first release: a folder written
 # before the marker existed is recognised by them (with a zip archive as run.npz).
 _LEGACY_META_KEYS = frozenset({"scenario", "content_hash", "seed"})
+_MAX_META_BYTES = 16 * 2**20  # vform writes a few kB; a larger meta.json is not its
 _ZIP_MAGIC = b"PK\x03\x04"
 
 
@@ -103,8 +110,10 @@ def _is_run_folder(folder: Path, legacy: bool = True) -> bool:
     if meta_path.is_symlink() or not meta_path.is_file():
         return False
     try:
+        if meta_path.stat().st_size > _MAX_META_BYTES:
+            return False
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # RecursionError: nested too deeply
         return False
     if not isinstance(meta, dict):
         return False
@@ -143,6 +152,37 @@ def replace_refusal(folder: str | os.PathLike) -> str | None:
     return foreign_reason(foreign)
 
 
+def report_refusal(folder: str | os.PathLike) -> str | None:
+    """Why ``vform report`` may not write its files into the existing folder ``folder``, or
+    ``None``: only a folder whose ``meta.json`` carries :data:`MARKER_KEY` is vform's own
+    (a copy of a ``run.npz`` beside someone's ``table2.md`` is not), and never through a
+    link."""
+    folder = Path(folder)
+    if folder.is_symlink():
+        return "it is a symbolic link"
+    try:
+        if not _is_run_folder(folder, legacy=False):
+            return (
+                f"its meta.json does not carry vform's run-folder marker ({MARKER_KEY}): the "
+                "files there may be someone else's"
+            )
+        links = sorted(
+            name
+            for name in RUN_FOLDER_FILES
+            if os.path.lexists(folder / name)
+            and ((folder / name).is_symlink() or not (folder / name).is_file())
+        )
+    except OSError as exc:
+        return f"it cannot be read ({exc.strerror or exc})"
+    if links:
+        one = len(links) == 1
+        return (
+            f"its {', '.join(links[:3])} {'is a' if one else 'are'} symbolic "
+            f"link{'' if one else 's'} or not {'a regular file' if one else 'regular files'}"
+        )
+    return None
+
+
 def foreign_reason(foreign: list[str]) -> str | None:
     """``"it holds files vform did not write (a, b and 3 more)"``, or ``None`` for none."""
     if not foreign:
@@ -160,9 +200,11 @@ def check_output_folder(
 ) -> Path:
     """Checks, before any work, that a folder may be created or replaced whole at ``path``.
 
-    Returns the absolute path. Nothing is created or removed. ``refusal`` says why an
-    existing folder may not be replaced (default: :func:`replace_refusal`, the run-folder
-    rule); ``what`` names the kind of folder in the messages.
+    Returns the absolute path. Nothing is created or removed; a folder that an interrupted
+    replacement left in its aside is put back first (:func:`restore_interrupted`, with a
+    warning). ``refusal`` says why an existing folder may not be replaced (default:
+    :func:`replace_refusal`, the run-folder rule); ``what`` names the kind of folder in the
+    messages.
 
     Raises:
         FileExistsError: ``path`` is an existing folder and ``overwrite`` is False.
@@ -178,6 +220,7 @@ def check_output_folder(
     check_name_lengths(absolute, shown)
     if Path(path).is_symlink() or absolute.is_symlink():
         raise OutputFolderError(f"refusing to write {shown}: it is a symbolic link")
+    restore_interrupted(absolute, refusal)
     reason = protected_reason(Path(os.path.realpath(absolute)))
     if reason is not None:
         raise OutputFolderError(f"refusing to write {shown}: {reason}")
@@ -220,9 +263,12 @@ def swap_in(
         if reason is not None:
             raise OutputFolderError(f"refusing to replace {out}: {reason}")
         aside = out.parent / hidden_name(out.name, "old", secrets.token_hex(4))
-        drop_marker(staging)
+        # Killed from here on: the old folder is in the aside, which the next run puts
+        # back (restore_interrupted) or, once the new one is in place, deletes (clean_stale).
         os.rename(out, aside)
         try:
+            # Unmarked only now, so that a staging folder killed before is still cleaned up.
+            drop_marker(staging)
             os.rename(staging, out)
         except BaseException:
             os.rename(aside, out)
@@ -232,6 +278,52 @@ def swap_in(
     else:
         drop_marker(staging)
         os.rename(staging, out)
+
+
+def restore_interrupted(
+    out: str | os.PathLike, refusal: Callable[[Path], str | None] = replace_refusal
+) -> Path | None:
+    """Puts back the folder ``out`` where a replacement killed between its two renames left
+    it: ``out`` is missing and a sibling ``.NAME.old-PID-TOKEN`` of a process that is gone
+    is a real folder that ``refusal`` accepts (vform's, holding only vform's files). It is
+    renamed back (the newest, if there are several) and a warning says where it was; returns
+    the aside it came from, or ``None`` when there was nothing to restore."""
+    out = Path(out)
+    if os.path.lexists(out):
+        return None
+    try:
+        entries = list(out.parent.iterdir())
+    except OSError:
+        return None
+    found = []
+    for entry in entries:
+        match = parse_hidden_name(entry.name)
+        if match is None or match["kind"] != "old" or match["name"] != out.name:
+            continue
+        try:
+            if entry.is_symlink() or not entry.is_dir() or process_alive(int(match["pid"])):
+                continue
+            if refusal(entry) is None:
+                found.append((entry.stat().st_mtime, entry))
+        except OSError:
+            continue
+    if not found:
+        return None
+    aside = max(found)[1]
+    try:
+        os.rename(aside, out)
+    except OSError as exc:
+        warnings.warn(
+            f"{aside} holds the folder {out} an interrupted run set aside; it could not be "
+            f"put back ({exc.strerror or exc}): move it there yourself",
+            stacklevel=2,
+        )
+        return None
+    warnings.warn(
+        f"{out} was put back from {aside}, where an interrupted run had set it aside",
+        stacklevel=2,
+    )
+    return aside
 
 
 def clean_stale(parent: str | os.PathLike) -> list[Path]:

@@ -193,6 +193,7 @@ def sweep(
     address: str | None = None,
     log: Callable[[str], None] | None = None,
     map_task: MapTask | None = None,
+    trust_pickle: bool = False,
 ) -> SweepOutcome:
     """Runs every policy on every cell of ``grid`` with every seed, resumably, into ``out``.
 
@@ -220,6 +221,8 @@ def sweep(
         map_task: A user map to plan each episode's scenario on (per seed, V and length
             scale) instead of ``scenario``; recorded with its file and grid hash, so that a
             rerun on a changed map is refused.
+        trust_pickle: Let saved models' pickles be unpickled where vform cannot read them
+            as data (``--trust-pickle``; they run code when loaded).
 
     Everything is checked before the first episode: the grid (every cell is a valid
     EnvConfig and builds an env), the policies against every cell's env, the folder, and
@@ -266,7 +269,7 @@ def sweep(
                 envs.append(episode_env(settings, cell, seeds[0], cache))
             except ValueError as exc:
                 raise ValueError(f"grid cell {cell_label(cell)}: {exc}") from None
-        factory = PolicyFactory(specs, envs, solver, settings.dmpc, allow_mismatch)
+        factory = PolicyFactory(specs, envs, solver, settings.dmpc, allow_mismatch, trust_pickle)
         for cell, env in zip(cells, envs, strict=True):
             for spec in specs:
                 try:
@@ -285,7 +288,13 @@ def sweep(
     log(f"{reused} of {len(wanted)} episodes already in {out} (reused), {len(jobs)} to run")
     open_sweep_folder(out, overwrite)
     if backend == "ray":
-        runner = _ray_runner()(jobs, settings, allow_mismatch=allow_mismatch, address=address)
+        runner = _ray_runner()(
+            jobs,
+            settings,
+            allow_mismatch=allow_mismatch,
+            trust_pickle=trust_pickle,
+            address=address,
+        )
     else:
         runner = _in_process(jobs, settings, factory)
     ran = 0

@@ -118,15 +118,18 @@ def run_cell(
     seed: int,
     factory: PolicyFactory | None = None,
     allow_mismatch: bool = False,
+    trust_pickle: bool = False,
 ) -> dict:
     """One episode, as the content of its cell file (what both backends run): the policy,
     the cell, its id, the seed, the settings it ran under and its row. ``factory``: the
-    driver's (else one is built for this env)."""
+    driver's (else one is built for this env, with ``allow_mismatch`` and ``trust_pickle``)."""
     spec = PolicySpec.parse(policy)
     env = episode_env(settings, cell, seed)
     try:
         if factory is None:
-            factory = PolicyFactory([spec], [env], settings.solver, settings.dmpc, allow_mismatch)
+            factory = PolicyFactory(
+                [spec], [env], settings.solver, settings.dmpc, allow_mismatch, trust_pickle
+            )
         record = record_episode(env, factory.make(spec, env, seed), seed=seed)
     finally:
         env.close()

@@ -33,6 +33,7 @@ from vform_eval.safe_output import (
     check_output_folder,
     clean_stale,
     foreign_reason,
+    restore_interrupted,
     staging_folder,
     swap_in,
 )
@@ -150,7 +151,7 @@ def _has_marker(folder: Path) -> bool:
         if marker.stat().st_size > _MAX_MARKER_BYTES:
             return False
         content = json.loads(marker.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError):
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return False
     return isinstance(content, dict) and content.get("vform_sweep") == 1
 
@@ -202,6 +203,9 @@ def check_sweep_folder(out: str | os.PathLike, overwrite: bool = False) -> Path:
             symbolic link, a file, an existing folder that is not empty and not a sweep
             folder vform wrote (or holds other files), a place that cannot be written;
             with ``overwrite``, also a protected folder (``.``, its parents, home, ``/``).
+
+    A sweep folder that an interrupted ``--overwrite`` left in its aside is put back first
+    (:func:`vform_eval.safe_output.restore_interrupted`, with a warning).
     """
     shown = str(out)
     check_path_text(out, shown)
@@ -209,6 +213,8 @@ def check_sweep_folder(out: str | os.PathLike, overwrite: bool = False) -> Path:
     check_name_lengths(absolute, shown, hidden=overwrite)
     if Path(out).is_symlink() or absolute.is_symlink():
         raise OutputFolderError(f"refusing to write {shown}: it is a symbolic link")
+    # A sweep whose --overwrite swap was killed between its renames: its episodes come back.
+    restore_interrupted(absolute, sweep_refusal)
     if not os.path.lexists(absolute):
         check_creatable_in(absolute.parent, shown)
         return absolute
@@ -292,6 +298,8 @@ def load_cells(out: Path) -> list[tuple[Path, dict]]:
             payload = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, ValueError) as exc:
             raise _bad(path, f"unreadable: {exc}") from None
+        except RecursionError:
+            raise _bad(path, "nested too deeply") from None
         if not isinstance(payload, dict) or payload.keys() < _CELL_KEYS:
             raise _bad(path, "its keys are not a cell file's")
         if payload["vform_sweep_cell"] != CELL_FORMAT:

@@ -27,13 +27,15 @@ from vform_eval.sweep_episode import Job, SweepSettings, run_cell
 __all__ = ["run_episodes"]
 
 
-def _episode(job: Job, settings: SweepSettings, allow_mismatch: bool) -> dict:
+def _episode(job: Job, settings: SweepSettings, allow_mismatch: bool, trust_pickle: bool) -> dict:
     """One job, where Ray runs it: the content of its cell file."""
     policy, cell, seed = job
     with warnings.catch_warnings():
         # The driver checked every model against every cell and gave its warnings once.
         warnings.simplefilter("ignore")
-        return run_cell(settings, policy, cell, seed, allow_mismatch=allow_mismatch)
+        return run_cell(
+            settings, policy, cell, seed, allow_mismatch=allow_mismatch, trust_pickle=trust_pickle
+        )
 
 
 _remote_episode = ray.remote(num_cpus=1)(_episode)
@@ -44,6 +46,7 @@ def run_episodes(
     settings: SweepSettings,
     *,
     allow_mismatch: bool = False,
+    trust_pickle: bool = False,
     address: str | None = None,
     num_cpus: int | None = None,
 ) -> Iterator[tuple[int, dict]]:
@@ -60,7 +63,9 @@ def run_episodes(
     with ray_session(address, num_cpus):
         try:
             shared = ray.put(settings)
-            refs = [_remote_episode.remote(job, shared, allow_mismatch) for job in jobs]
+            refs = [
+                _remote_episode.remote(job, shared, allow_mismatch, trust_pickle) for job in jobs
+            ]
             index = {ref: i for i, ref in enumerate(refs)}
             pending = list(refs)
             while pending:

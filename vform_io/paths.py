@@ -258,7 +258,7 @@ def marked_hidden_folder(folder: Path, kind: str | None = None) -> re.Match | No
         if marker.stat().st_size > _MAX_MARKER_BYTES:
             return None
         content = json.loads(marker.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # RecursionError: nested too deeply
         return None
     expected = {
         "vform_staging": _MARKER_FORMAT,

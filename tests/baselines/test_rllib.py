@@ -138,8 +138,11 @@ def test_the_checkpoint_acts_as_rllib_path_with_the_gaussian_mean(ppo_run):
     # The run folder, its final checkpoint, a periodic one and the bare module all load.
     module = out / CHECKPOINT / "learner_group" / "learner" / "rl_module" / "shared"
     final = make_policy(f"rllib:{out / CHECKPOINT}", env)
+    # A bare module has no train.json to vouch for its layout: RLlib's pickles only on trust.
+    with pytest.raises(ValueError, match="--trust-pickle"):
+        make_policy(f"rllib:{module}", env)
     with pytest.warns(ProvenanceWarning, match="no train.json beside the model"):
-        bare = make_policy(f"rllib:{module}", env)
+        bare = make_policy(f"rllib:{module}", env, trust_pickle=True)
     for again in (final.act(observations, infos), bare.act(observations, infos)):
         for agent in actions:
             np.testing.assert_array_equal(again[agent], actions[agent])

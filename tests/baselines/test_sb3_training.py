@@ -126,6 +126,7 @@ def test_sac_smoke_run_keeps_its_replay_buffer_for_resume(tmp_path):
     assert result.model.num_timesteps >= 150
     buffer = tmp_path / "checkpoints" / "sac_replay_buffer_100_steps.pkl"
     assert buffer.is_file()
+    # SB3 pickles replay buffers: loaded only on trust (train_freq comes from train.json).
     resumed = train(
         "sac",
         "corridor",
@@ -137,9 +138,11 @@ def test_sac_smoke_run_keeps_its_replay_buffer_for_resume(tmp_path):
         max_steps=40,
         hyperparameters=TINY_SAC,
         progress=False,
+        trust_pickle=True,
     )
     assert resumed.model.num_timesteps == 200
-    assert resumed.model.replay_buffer.size() >= 100 // 5
+    # 100 transitions of the first run plus 100 of this one, 5 robots per env step.
+    assert resumed.model.replay_buffer.size() >= 200 // 5
     env, observations, infos = _observations()
     actions = make_policy(f"sac:{tmp_path / 'model.zip'}", env).act(observations, infos)
     assert all(env.action_space(a).contains(v) for a, v in actions.items())
@@ -160,7 +163,7 @@ def test_bad_training_requests_fail_before_any_work(tmp_path):
     with pytest.raises(FileNotFoundError):
         make_policy(f"ppo:{tmp_path / 'missing.zip'}", env)
     (tmp_path / "junk.zip").write_bytes(b"not a zip")
-    with pytest.raises(ValueError, match="not a loadable PPO model"):
+    with pytest.raises(ValueError, match="not a zip archive, so not an SB3 model"):
         make_policy(f"ppo:{tmp_path / 'junk.zip'}", env)
     assert not (tmp_path / "model.zip").exists()
 

@@ -61,10 +61,11 @@ def test_ray_rows_equal_the_in_process_rows(untrained_module, ray_session):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        here = compare(entries, policies, max_steps=30, plots=False)
+        # The bare module (no train.json) loads only on trust, on both sides alike.
+        here = compare(entries, policies, max_steps=30, plots=False, trust_pickle=True)
     finally:
         torch.set_num_threads(threads)
-    there = compare(entries, policies, max_steps=30, plots=False, backend="ray")
+    there = compare(entries, policies, max_steps=30, plots=False, backend="ray", trust_pickle=True)
     assert ray.is_initialized()  # the caller's Ray is left to the caller
     assert len(here["rows"]) == len(entries) * len(policies)
     assert all(row["steps"] == 30 for row in here["rows"])
@@ -115,5 +116,6 @@ def test_a_saved_model_is_checked_by_the_driver_before_any_task(tmp_path, untrai
             overrides={"obs_sectors": 8},
             backend="ray",
             plots=False,
+            trust_pickle=True,
         )
     assert not ray.is_initialized()

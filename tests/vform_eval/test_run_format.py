@@ -179,7 +179,7 @@ BAD_RECORDS = {
     "duration": (_set("reference_duration", np.float64(-1.0)), "reference_duration"),
     "terminated": (_set("terminated", np.int64(3)), "terminated must be a single bool"),
     "grid-3d": (_set("grid", lambda a: a[None]), "grid: occupancy must be"),
-    "grid-values": (_set("grid", lambda a: a * 7), "grid: occupancy must be"),
+    "grid-values": (_set("grid", lambda a: a * 7), "grid must be a bool array"),
     "resolution": (_set("resolution", np.float64(-1.0)), "grid: resolution"),
     "origin": (_set("origin", np.zeros(3)), "origin has shape"),
     "extra-shape": (_set("extra_obstacles", np.zeros((2, 3), dtype=np.int64)), "extra_obstacles"),
@@ -249,11 +249,13 @@ def test_report_on_damaged_runs_is_one_line_exit_2(good_run, tmp_path, capsys):
         folder = tmp_path / name
         folder.mkdir()
         (folder / "run.npz").write_bytes(data)
-        assert main(["report", str(folder)]) == 2
+        # Not a run folder of vform's (no meta.json): read only for a report elsewhere.
+        out = tmp_path / f"{name}-report"
+        assert main(["report", str(folder), "--out", str(out)]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and str(folder / "run.npz") in err, err
         assert "not a readable run.npz" in err
-        assert not (folder / "metrics.json").exists()
+        assert not (folder / "metrics.json").exists() and not out.exists()
     folder = _copy(good_run, tmp_path)
     np.savez_compressed(folder / "run.npz", **_at("poses", (1, 2, 0), np.nan)(_arrays(good_run)))
     assert main(["report", str(folder)]) == 2

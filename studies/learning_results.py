@@ -1,0 +1,216 @@
+"""The results page of learning from the reward (``docs/results/learning.md``), generated
+from saved runs so that it cannot drift from them.
+
+    # after `vform train ... --out RUN` and `vform compare ... --out CMP` (one per suite):
+    python studies/learning_results.py collect ppo_s0 RUN CMP [CMP ...]
+    python studies/learning_results.py collect dmpc - CMP        # a policy with no training
+    python studies/learning_results.py page
+
+``collect`` keeps a run's ``train.json`` and each comparison's ``comparison.json`` (rows
+included: every number on the page is recomputed from them) in
+``docs/results/data/learning/NAME.json``, stamped with the commit, date and machine.
+``page`` writes one table per suite: each group of runs (the name before ``_s<seed>``) as
+the mean over its seeds with a 95 % confidence half-width (Student t), each seed below it,
+and the training's wall time, throughput and contacts. Nothing on the page is typed in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from scipy import stats
+
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "docs" / "results" / "data" / "learning"
+PAGE = ROOT / "docs" / "results" / "learning.md"
+_SEED = re.compile(r"^(?P<group>.+)_s(?P<seed>\d+)$")
+
+
+def _git(*args: str) -> str:
+    out = subprocess.run(["git", *args], capture_output=True, text=True, cwd=ROOT)
+    return out.stdout.strip()
+
+
+def stamp() -> dict:
+    """Where and when: the commit (``+dirty`` with uncommitted changes), date and machine."""
+    dirty = "+dirty" if _git("status", "--porcelain", "--untracked-files=no") else ""
+    return {
+        "commit": (_git("rev-parse", "--short", "HEAD") or "unknown") + dirty,
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python "
+        f"{platform.python_version()}",
+    }
+
+
+def collect(name: str, run: str, comparisons: list[str], policy: str | None = None) -> Path:
+    """Writes ``DATA/NAME.json`` from the training folder ``run`` (``-``: none) and the
+    rows of ``policy`` (default: a comparison's only policy) in each comparison folder."""
+    record = {"name": name, "stamp": stamp(), "train": None, "comparisons": {}}
+    if run != "-":
+        record["train"] = json.loads((Path(run) / "train.json").read_text())
+    for folder in comparisons:
+        result = json.loads((Path(folder) / "comparison.json").read_text())
+        chosen = policy
+        if chosen is None:
+            if len(result["policies"]) != 1:
+                raise SystemExit(f"{folder} compares {result['policies']}: give --policy")
+            chosen = result["policies"][0]
+        if chosen not in result["policies"]:
+            raise SystemExit(f"{folder} has no policy {chosen!r} ({result['policies']})")
+        record["comparisons"][result["suite"]] = {
+            "suite": result["suite"],
+            "policy": chosen,
+            "command": result.get("command"),
+            "entries": result["entries"],
+            "rows": [row for row in result["rows"] if row["policy"] == chosen],
+        }
+    DATA.mkdir(parents=True, exist_ok=True)
+    path = DATA / f"{name}.json"
+    path.write_text(json.dumps(record, indent=1) + "\n")
+    return path
+
+
+def metrics(comparison: dict) -> dict:
+    """Goals, collisions per episode and mean position error, from the rows."""
+    rows = comparison["rows"]
+    return {
+        "goals": sum(bool(r["goal_reached"]) for r in rows),
+        "episodes": len(rows),
+        "collisions": sum(r["collisions"] for r in rows) / len(rows),
+        "mean_pos_error": sum(r["mean_pos_error"] for r in rows) / len(rows),
+    }
+
+
+def _mean_ci(values: list[float]) -> tuple[float, float | None]:
+    mean = sum(values) / len(values)
+    if len(values) < 2:
+        return mean, None
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+    return mean, float(stats.t.ppf(0.975, len(values) - 1) * sd / math.sqrt(len(values)))
+
+
+def _fmt(mean: float, half: float | None, digits: int) -> str:
+    text = f"{mean:.{digits}f}"
+    return text if half is None else f"{text} ± {half:.{digits}f}"
+
+
+def _training(train: dict | None) -> dict:
+    if train is None:
+        return {"wall": "—", "rate": "—", "contacts": "—"}
+    wall = train["wall_time_s"]
+    envs = train.get("training_envs") or {}
+    contacts = envs.get("contacts")
+    text = "—" if contacts is None else f"{contacts:,}"
+    shield = train.get("shield")
+    if shield:
+        text += f" (shield changed {shield['changed_fraction']:.1%} of commands)"
+    return {
+        "wall": f"{wall / 60:.1f}",
+        "rate": f"{train['num_timesteps'] / wall:,.0f}",
+        "contacts": text,
+    }
+
+
+def _table(suite: str, records: list[dict]) -> list[str]:
+    groups: dict[str, list[tuple[int | None, dict]]] = {}
+    for record in records:
+        if suite not in record["comparisons"]:
+            continue
+        match = _SEED.match(record["name"])
+        group, seed = (match["group"], int(match["seed"])) if match else (record["name"], None)
+        groups.setdefault(group, []).append((seed, record))
+    if not groups:
+        return []
+    lines = [
+        f"### `{suite}`",
+        "",
+        "| policy | seeds | goals | collisions / episode | mean position error | "
+        "training [min] | transitions / s | training contacts |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    commands = []
+    for group, members in sorted(groups.items(), key=lambda g: (g[0] != "dmpc", g[0])):
+        members.sort(key=lambda m: -1 if m[0] is None else m[0])
+        scored = [(seed, metrics(r["comparisons"][suite]), r) for seed, r in members]
+        episodes = scored[0][1]["episodes"]
+        cells = []
+        for key, digits in (("goals", 1), ("collisions", 2), ("mean_pos_error", 3)):
+            cells.append(_fmt(*_mean_ci([m[key] for _, m, _ in scored]), digits))
+        cells[0] += f" / {episodes}"
+        seeds = ", ".join("—" if s is None else str(s) for s, _, _ in scored)
+        lines.append(f"| **{group}** | {seeds} | " + " | ".join(cells) + " | | | |")
+        for seed, m, record in scored:
+            if seed is None and len(scored) == 1 and record["train"] is None:
+                continue
+            t = _training(record["train"])
+            lines.append(
+                f"| {record['name']} | | {m['goals']} / {m['episodes']} | "
+                f"{m['collisions']:.2f} | {m['mean_pos_error']:.3f} | {t['wall']} | "
+                f"{t['rate']} | {t['contacts']} |"
+            )
+        for _, _, record in scored:
+            train = record["train"]
+            if train is not None and train.get("command"):
+                commands.append(f"`{train['command']}`")
+            command = record["comparisons"][suite].get("command")
+            if command:
+                commands.append(f"`{command}`")
+    stamps = sorted({json.dumps(r["stamp"], sort_keys=True) for m in groups.values() for _, r in m})
+    lines += ["", "Commands:", ""] + [f"- {c}" for c in dict.fromkeys(commands)]
+    lines += ["", "Collected at: " + "; ".join(_stamp_text(json.loads(s)) for s in stamps), ""]
+    return lines
+
+
+def _stamp_text(s: dict) -> str:
+    return f"commit {s['commit']}, {s['date']}, {s['machine']}"
+
+
+def page() -> Path:
+    """Writes :data:`PAGE` from every record in :data:`DATA`."""
+    records = [json.loads(p.read_text()) for p in sorted(DATA.glob("*.json"))]
+    suites = list(dict.fromkeys(s for r in records for s in r["comparisons"]))
+    lines = [
+        "# Learning from the reward: results",
+        "",
+        "Generated by `python studies/learning_results.py page` from the records in "
+        "`docs/results/data/learning/` (each holds its run's `train.json` and the rows of its "
+        "`comparison.json`); do not edit by hand. Scores are those of `vform compare`, which "
+        "never read the reward. Means over seeds carry a 95 % confidence half-width "
+        "(Student t); a group of one seed has none. Training contacts are the robot-robot and "
+        "robot-obstacle contacts of the training envs over the whole run. The study that "
+        "explains these numbers is [the diagnosis](../learning_study.md).",
+        "",
+    ]
+    for suite in suites:
+        lines += _table(suite, records)
+    PAGE.write_text("\n".join(lines))
+    return PAGE
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="what", required=True)
+    c = sub.add_parser("collect", help="keep a run and its comparisons as a record")
+    c.add_argument("name", help="GROUP_sSEED, or a name of its own")
+    c.add_argument("run", help="the training folder, or - for none")
+    c.add_argument("comparisons", nargs="+", help="vform compare --out folders")
+    c.add_argument("--policy", default=None, help="the policy spec whose rows to keep")
+    sub.add_parser("page", help="write docs/results/learning.md")
+    args = parser.parse_args()
+    if args.what == "collect":
+        print(collect(args.name, args.run, args.comparisons, args.policy))
+    else:
+        print(page())
+
+
+if __name__ == "__main__":
+    sys.exit(main())
