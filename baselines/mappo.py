@@ -7,9 +7,14 @@ older than the ``clients`` extra's, and PyPI's torchvision, which it requires, d
 import beside the CPU torch build, so it cannot share a venv with the rest):
 
 * the actor: one :class:`torchrl.modules.MultiAgentMLP` shared by every robot
-  (``share_params``, not centralised) from the robot's own observation to the location of a
-  :class:`~torchrl.modules.TanhNormal` over normalised actions (fractions of the env's action
-  box: ``train.json``'s ``actions`` is ``"normalised"``), with a state-independent scale;
+  (``share_params``, not centralised) from the robot's own observation to the mean of a
+  Gaussian (:class:`~torchrl.modules.IndependentNormal`) over normalised actions (fractions
+  of the env's action box: ``train.json``'s ``actions`` is ``"normalised"``), with a
+  state-independent scale; the sample is clipped to the box before it is sent, and the
+  unclipped sample is what the loss scores, as SB3's PPO does. (A ``TanhNormal`` was tried
+  first: its mean grew until tanh saturated, the commands stuck at the box's corners and
+  10 M transitions ended at 2 goals and 140,000 contacts; ``spec.json``'s ``distribution``
+  says which one a saved actor is);
 * the critic: a shared :class:`~torchrl.modules.MultiAgentMLP` from the robot's observation
   and the env's global state (``state()``: every robot's true pose and target, positions in
   the arena's half-widths about its centre, headings in pi) to the robot's value: MAPPO's
@@ -45,7 +50,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.nn.distributions import AddStateIndependentNormalScale
 from torch import nn
 from torch.utils.tensorboard import SummaryWriter
-from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+from torchrl.modules import IndependentNormal, MultiAgentMLP, ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss
 from tqdm import tqdm
 
@@ -119,8 +124,7 @@ def _actor(obs: int, agents: int, params: dict) -> tuple[nn.Sequential, Probabil
         module,
         in_keys=[("agents", "loc"), ("agents", "scale")],
         out_keys=[("agents", "action")],
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": -1.0, "high": 1.0},
+        distribution_class=IndependentNormal,
         return_log_prob=True,
     )
     return net, actor
@@ -188,7 +192,7 @@ def collect(
             actor(td)
         action = td["agents", "action"].numpy()
         bounds = np.stack([env.action_space(agent).high for env in vector.envs])
-        commands = action * bounds[:, None, :].astype(np.float64)
+        commands = np.clip(action, -1.0, 1.0) * bounds[:, None, :].astype(np.float64)
         if action_filter is not None:
             commands = action_filter(vector, commands, observation, infos, fresh)
         nxt, reward, terminated, truncated, infos = vector.step(commands)
@@ -387,6 +391,8 @@ def _read_actor(path: Path, name: str) -> tuple[nn.Sequential, dict]:
             with archive.open(_WEIGHTS) as handle:
                 data = np.load(handle, allow_pickle=False)
                 weights = {key: torch.from_numpy(np.array(data[key])) for key in data.files}
+        if spec.get("distribution", "tanh") not in ("normal", "tanh"):
+            raise ValueError(f"distribution {spec['distribution']!r:.40} is not normal or tanh")
         net, _ = _actor(int(spec["observation_size"]), int(spec["num_agents"]), spec["params"])
         net.load_state_dict(weights)
     except (OSError, KeyError, ValueError, TypeError, RuntimeError, zipfile.BadZipFile) as exc:
@@ -396,9 +402,15 @@ def _read_actor(path: Path, name: str) -> tuple[nn.Sequential, dict]:
     return net, spec
 
 
+def _clip(loc: torch.Tensor) -> torch.Tensor:
+    return loc.clamp(-1.0, 1.0)
+
+
 class MAPPOPolicy:
     """A trained MAPPO actor as a :class:`vform_model.policy.Policy`: every robot's
-    deterministic action (the TanhNormal's ``tanh(loc)``), scaled to the env's action box.
+    deterministic action (the Gaussian's mean clipped to ``[-1, 1]``; ``tanh(loc)`` for an
+    actor whose ``spec.json`` says ``"distribution": "tanh"``), scaled to the env's action
+    box.
 
     Args:
         net: The actor's network.
@@ -429,7 +441,8 @@ class MAPPOPolicy:
             matrix[self.agents.index(a)] = observations[a]
         with torch.no_grad():
             loc = self.net[0](torch.from_numpy(matrix)[None])[0]
-        actions = torch.tanh(loc).numpy() * self.scale
+        squash = torch.tanh if self.spec.get("distribution", "tanh") == "tanh" else _clip
+        actions = squash(loc).numpy() * self.scale
         return {a: actions[self.agents.index(a)] for a in present}
 
 
@@ -486,6 +499,7 @@ def training_spec(vector: VectorVFormationEnv, params: dict) -> dict:
         "algo": "mappo",
         "observation_size": int(vector.single_observation_space.shape[-1]),
         "num_agents": int(vector.num_robots),
+        "distribution": "normal",  # the mean is clipped to the box (an older actor: "tanh")
         "params": params,
         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }

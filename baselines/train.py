@@ -127,6 +127,8 @@ DEFAULT_TORCH_THREADS = 1
 # fill PPO's minibatches of 4096 five times over.
 DEFAULT_N_ENVS = 64
 _CHECKPOINT = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip$")
+REWARD_SCALINGS = ("auto", "running-std", "none")
+"""``vform train --reward-scaling``: how rewards reach PPO and SAC (:func:`train`)."""
 
 
 class TqdmCallback(BaseCallback):
@@ -276,6 +278,7 @@ def train(
     init: str | Path | None = None,
     shield: bool = False,
     trust_pickle: bool = False,
+    reward_scaling: str = "auto",
 ) -> TrainResult:
     """Trains ``algo`` on a scenario or a suite and saves it in ``out_dir``.
 
@@ -331,6 +334,10 @@ def train(
         shield: Filter the learner's commands through the DMPC's safety shield while it
             trains (:class:`~baselines.training_shield.TrainingShield`; in-process vector
             env only); ``train.json`` counts the contacts and interventions.
+        reward_scaling: :data:`REWARD_SCALINGS`: ``"running-std"`` divides the rewards by
+            a running estimate of the return's standard deviation (``VecNormalize``,
+            rewards only), ``"none"`` passes them as they are, ``"auto"`` scales the paper
+            reward's only (ppo and sac).
         trust_pickle: Let SB3 unpickle the ``resume``/``init`` files (and a checkpoint's
             pickled statistics and replay buffer) instead of reading them as data
             (:mod:`baselines.safe_load`): a pickle runs code when loaded.
@@ -378,6 +385,7 @@ def train(
         overwrite,
         init,
         trust_pickle,
+        reward_scaling,
     )
     torch.set_num_threads(plan.threads)
     if shield and processes:
@@ -468,11 +476,16 @@ def _check_and_resolve(
     overwrite: bool,
     init: str | Path | None = None,
     trust_pickle: bool = False,
+    reward_scaling: str = "auto",
 ) -> _Plan:
     """Every check of :func:`train` that needs no worker and writes nothing, in the order
     their errors are reported; resolves the tasks and their env options."""
     if algo not in KNOWN_ALGOS or algo in IMITATION_ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(KNOWN_ALGOS)}")
+    if reward_scaling not in REWARD_SCALINGS:
+        raise ValueError(
+            f"reward_scaling must be one of {', '.join(REWARD_SCALINGS)}, got {reward_scaling!r}"
+        )
     if algo == MAPPO and (resume is not None or init is not None):
         raise ValueError("mappo trains anew: resume and init are for ppo/sac (sb3)")
     if init is not None and (algo != "ppo" or resume is not None):
@@ -537,7 +550,10 @@ def _check_and_resolve(
         init_path=init_path,
         given_overrides=given_overrides,
         actions=actions,
-        scale_rewards=_reward_of(options) == "paper",
+        scale_rewards=(
+            reward_scaling == "running-std"
+            or (reward_scaling == "auto" and _reward_of(options) == "paper")
+        ),
         trust_pickle=trust_pickle,
     )
 

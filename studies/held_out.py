@@ -4,9 +4,10 @@
 
 The `standard` suite that ``vform train --suite standard`` trains on holds seeds 0-2 of
 `paper`, `open`, `corridor`, `forest`, `maze` and seed 0 of `warehouse`. The held-out
-entries here are other layouts of the families it trained on (`forest` seeds 10-14 and
-`maze` seeds 10-12: new trees and walls), and two families it never saw (`cluttered` seeds
-0-2 and `field` seeds 0-1). They are scored by :func:`vform_eval.compare.compare` (the
+entries here are new layouts of a family it trained on (`forest` seeds 10-14: the seed
+places the trees), the trained `maze` under unseen seeds (10-12: its walls are fixed, so
+only the noise is new), and two families it never saw (`cluttered` seeds 0-2, one map, and
+`field` seeds 0-1, a map per seed). They are scored by :func:`vform_eval.compare.compare` (the
 scoring of ``vform compare``; ``comparison.json`` in ``--out``, its suite named
 ``held-out``).
 """

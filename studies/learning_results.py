@@ -138,22 +138,21 @@ def _table(suite: str, records: list[dict]) -> list[str]:
         "|---|---|---|---|---|---|---|---|",
     ]
     commands = []
-    for group, members in sorted(groups.items(), key=lambda g: (g[0] != "dmpc", g[0])):
+    for group, members in sorted(groups.items(), key=lambda g: (_rank(g[0]), g[0])):
         members.sort(key=lambda m: -1 if m[0] is None else m[0])
         scored = [(seed, metrics(r["comparisons"][suite]), r) for seed, r in members]
-        episodes = scored[0][1]["episodes"]
-        cells = []
-        for key, digits in (("goals", 1), ("collisions", 2), ("mean_pos_error", 3)):
-            cells.append(_fmt(*_mean_ci([m[key] for _, m, _ in scored]), digits))
-        cells[0] += f" / {episodes}"
-        seeds = ", ".join("—" if s is None else str(s) for s, _, _ in scored)
-        lines.append(f"| **{group}** | {seeds} | " + " | ".join(cells) + " | | | |")
+        if len(scored) > 1:  # the mean over seeds, then each seed
+            cells = []
+            for key, digits in (("goals", 1), ("collisions", 2), ("mean_pos_error", 3)):
+                cells.append(_fmt(*_mean_ci([m[key] for _, m, _ in scored]), digits))
+            cells[0] += f" / {scored[0][1]['episodes']}"
+            seeds = ", ".join(str(s) for s, _, _ in scored)
+            lines.append(f"| **{group}** (mean) | {seeds} | " + " | ".join(cells) + " | | | |")
         for seed, m, record in scored:
-            if seed is None and len(scored) == 1 and record["train"] is None:
-                continue
             t = _training(record["train"])
+            name = record["name"] if len(scored) > 1 else f"**{record['name']}**"
             lines.append(
-                f"| {record['name']} | | {m['goals']} / {m['episodes']} | "
+                f"| {name} | {'—' if seed is None else seed} | {m['goals']} / {m['episodes']} | "
                 f"{m['collisions']:.2f} | {m['mean_pos_error']:.3f} | {t['wall']} | "
                 f"{t['rate']} | {t['contacts']} |"
             )
@@ -170,8 +169,45 @@ def _table(suite: str, records: list[dict]) -> list[str]:
     return lines
 
 
+def _rank(group: str) -> int:
+    """The order of the rows: the references, the learned policies, then the ablations."""
+    order = ("dmpc", "pf", "random")
+    if group in order:
+        return order.index(group)
+    return 4 if group.startswith("abl-") else 3
+
+
 def _stamp_text(s: dict) -> str:
     return f"commit {s['commit']}, {s['date']}, {s['machine']}"
+
+
+def _curves() -> list[str]:
+    """The learning-curve figures of ``studies/learning_curves.py`` kept beside the records
+    (``DATA/../curves_*.json`` and ``figures/curves_*.png``), with their command and stamp."""
+    lines = []
+    for record in sorted(DATA.parent.glob("curves_*.json")):
+        saved = json.loads(record.read_text())
+        figure = PAGE.parent / "figures" / f"{record.stem}.png"
+        lines += [f"### Learning curves: {record.stem.removeprefix('curves_')}", ""]
+        if figure.is_file():
+            lines += [f"![{record.stem}](figures/{figure.name})", ""]
+        lines += [
+            f"Each checkpoint scored on `{saved['suite']}` by `vform compare`'s scoring "
+            f"(`{saved['command']}`; commit {saved['commit']}, {saved['date']}, "
+            f"{saved['machine']}); the same points are in each run's TensorBoard logs "
+            "(`RUN/tb/eval`).",
+            "",
+            "| run | transitions | goals | collisions / episode | mean position error |",
+            "|---|---|---|---|---|",
+        ]
+        for run, points in saved["curves"].items():
+            for p in points:
+                lines.append(
+                    f"| {Path(run).name} | {p['transitions']:,} | {p['goals']} / {p['entries']} "
+                    f"| {p['collisions']:.2f} | {p['mean_pos_error']:.3f} |"
+                )
+        lines.append("")
+    return lines
 
 
 def page() -> Path:
@@ -187,11 +223,16 @@ def page() -> Path:
         "never read the reward. Means over seeds carry a 95 % confidence half-width "
         "(Student t); a group of one seed has none. Training contacts are the robot-robot and "
         "robot-obstacle contacts of the training envs over the whole run. The study that "
-        "explains these numbers is [the diagnosis](../learning_study.md).",
+        "explains these numbers is [the diagnosis](../learning_study.md). Each training shared the "
+        "2 cores with one to four other jobs of the same session: its transitions / s is what "
+        "it got, not the machine's best (`benchmarks/rl_throughput.py` measures that alone). "
+        "`abl-*` rows are the ablations of the diagnosis (3 M transitions unless their command "
+        "says otherwise).",
         "",
     ]
     for suite in suites:
         lines += _table(suite, records)
+    lines += _curves()
     PAGE.write_text("\n".join(lines))
     return PAGE
 

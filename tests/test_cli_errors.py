@@ -9,6 +9,7 @@ that fail for root too (a file where a folder must be, a folder where a file mus
 from __future__ import annotations
 
 import errno
+import importlib
 import json
 import os
 import signal
@@ -330,3 +331,14 @@ def test_plan_refuses_an_unexpanded_tilde(tmp_path, capsys, monkeypatch):
     err = _one_line(capsys, main([*PLAN, "~/figures/plan.png"]))
     assert "the shell did not expand" in err, err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_ctrl_c_while_the_subcommands_load_is_one_line(capsys, monkeypatch):
+    # The subcommands' imports (numpy, numba, pymunk, ...) take the first second or two of
+    # every command: an interrupt then is caught like one during the work.
+    def interrupted(name, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(importlib, "import_module", interrupted)
+    err = _one_line(capsys, main(["compare", "--suite", "smoke", "--out", "unused"]), 130)
+    assert err == "vform: interrupted"

@@ -5,13 +5,16 @@ episode."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from vform_cli import run_cmd
 from vform_cli.main import main
+from vform_env.moving import MAX_FILE_BYTES
 
 MOVING = """\
 moving_obstacles:
@@ -127,6 +130,29 @@ BAD_FILES = {
     ),
     "not-yaml": ("moving_obstacles: [{radius: 1\n", ["not valid"]),
     "not-a-list": ("moving_obstacles: 7\n", ["expected a list"]),
+    "mixed-type-keys": (
+        "moving_obstacles:\n  - {radius: 1, speed: 1, waypoints: [[0, 0]], 1: x, a: y}\n",
+        ["obstacle 0", "unknown field(s) ['a', 1]"],
+    ),
+    "string-waypoints": (
+        "- {radius: 1, speed: 1, waypoints: [['1', '2']]}\n",
+        ["obstacle 0", "waypoints[0] must be [x, y] of numbers"],
+    ),
+    "bool-waypoints": (
+        "- {radius: 1, speed: 1, waypoints: [[true, 2]]}\n",
+        ["obstacle 0", "waypoints[0] must be [x, y] of numbers"],
+    ),
+    "huge-radius": (
+        "- {radius: 1.0e+300, speed: 1, waypoints: [[0, 0]]}\n",
+        ["obstacle 0", "radius must be <= 1e+06"],
+    ),
+    "nested-5000": ("moving_obstacles: " + "[" * 5000 + "]" * 5000 + "\n", ["MAX_DEPTH"]),
+    "aliases": (
+        "a: &o {radius: 1, speed: 1, waypoints: [[0, 0]]}\nmoving_obstacles: ["
+        + ", ".join(["*o"] * 10_000)
+        + "]\n",
+        ["MAX_ALIASES"],
+    ),
 }
 
 
@@ -146,6 +172,26 @@ def test_a_bad_moving_file_is_one_line_before_the_episode(
     assert code == 2
     assert len(err.splitlines()) == 1 and err.startswith("vform run: error: "), err
     assert str(path) in err and all(part in err for part in expected), err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device", "folder", "huge"])
+def test_a_moving_file_that_is_not_a_small_regular_file_is_refused_unread(tmp_path, capsys, kind):
+    path = tmp_path / "moving.yaml"
+    if kind == "fifo":
+        os.mkfifo(path)  # reading it would block until a writer comes
+    elif kind == "device":
+        path = Path("/dev/zero")  # reading it would never end
+    elif kind == "folder":
+        path.mkdir()
+    else:
+        with path.open("wb") as handle:
+            handle.truncate(MAX_FILE_BYTES + 1)
+    out = tmp_path / "run"
+    code = main(["run", "--scenario", "open", "--moving", str(path), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and str(path) in err, err
+    assert ("MAX_FILE_BYTES" if kind == "huge" else "not a regular file") in err, err
     assert not out.exists()
 
 

@@ -53,6 +53,19 @@ def test_grid_values_are_parsed_like_set_values():
         (["--grid", "sigma_pos=0", "--scenario", "moon"], "unknown scenario 'moon'"),
         (["--grid", "sigma_pos=0", "--address", "auto"], "needs --backend ray"),
         ([], "give at least one --grid"),
+        (["--grid", "noise=true", "--seeds", "0-100000000"], "more than 100,000 seeds"),
+        (["--grid", "noise=true", "--seeds", "0-99999999999999999999"], "[0, 2**63 - 1]"),
+        (
+            [
+                "--grid",
+                "sigma_pos=" + ",".join(str(i / 1000) for i in range(40)),
+                "--grid",
+                "sigma_theta_deg=" + ",".join(str(i / 10) for i in range(40)),
+                "--grid",
+                "spacing=" + ",".join(str(2 + i / 100) for i in range(40)),
+            ],
+            "40 x 40 x 40 = 64,000 cells, more than MAX_CELLS",
+        ),
     ],
 )
 def test_bad_input_is_one_line_before_any_episode(capsys, tmp_path, extra, expected):

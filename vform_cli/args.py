@@ -157,9 +157,17 @@ def check_solver(name: object) -> None:
         raise UsageError(f"unknown solver {name!r}; choose from {', '.join(SOLVERS)}")
 
 
+MAX_SEEDS = 100_000
+"""The most seeds one command takes (each is at least one whole episode), counted before
+any list is made."""
+_MAX_SEED = 2**63 - 1  # vform_env.actions.MAX_SEED: what reset() takes
+
+
 def seed_list(text: str) -> list[int]:
-    """``0-2`` -> ``[0, 1, 2]``; ``0,3,5``; ``0-2,7``."""
+    """``0-2`` -> ``[0, 1, 2]``; ``0,3,5``; ``0-2,7``; each seed in ``[0, 2**63 - 1]``, at
+    most :data:`MAX_SEEDS` of them."""
     seeds = []
+    count = 0
     for item in text.split(","):
         first, dash, last = item.strip().partition("-")
         try:
@@ -171,6 +179,15 @@ def seed_list(text: str) -> list[int]:
             ) from None
         if high < low:
             raise argparse.ArgumentTypeError(f"seed range {item.strip()!r} runs backwards")
+        if low < 0 or high > _MAX_SEED:
+            raise argparse.ArgumentTypeError(
+                f"seed range {item.strip()[:40]!r}: seeds are ints in [0, 2**63 - 1]"
+            )
+        count += high - low + 1
+        if count > MAX_SEEDS:
+            raise argparse.ArgumentTypeError(
+                f"{text[:40]!r} lists more than {MAX_SEEDS:,} seeds (each is an episode)"
+            )
         seeds.extend(range(low, high + 1))
     if len(set(seeds)) != len(seeds):
         raise argparse.ArgumentTypeError(f"a seed is listed twice in {text!r}")

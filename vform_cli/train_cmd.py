@@ -52,11 +52,18 @@ RLLIB_ALGOS = ("ppo", "appo", "sac")
 # baselines.sb3.IMITATION_ALGOS (named here for the same reason): trained by imitation of
 # the DMPC, saved as PPO models.
 IMITATION_ALGOS = ("bc", "dagger")
+# baselines.train.REWARD_SCALINGS (named here for the same reason).
+REWARD_SCALINGS = ("auto", "running-std", "none")
 # baselines.hyperparameters.MAPPO: PPO with a centralised critic, on TorchRL (the default
 # backend's flags; no --resume, --init or --vec).
 MAPPO_ALGO = "mappo"
 # Flags of one backend only: given with the other, they are an error, not ignored.
-_SB3_ONLY = {"resume": "--resume", "vec": "--vec", "init": "--init"}
+_SB3_ONLY = {
+    "resume": "--resume",
+    "vec": "--vec",
+    "init": "--init",
+    "reward_scaling": "--reward-scaling",
+}
 # Flags of the RL algorithms that an imitation has no use for.
 _RL_ONLY = {
     "resume": "--resume",
@@ -64,6 +71,7 @@ _RL_ONLY = {
     "init": "--init",
     "envs": "--envs",
     "checkpoint_every": "--checkpoint-every",
+    "reward_scaling": "--reward-scaling",
 }
 _RL_MAX_STEPS = 500  # the RL default episode cap (imitation: whole scenarios)
 # Robot transitions between checkpoints: at 20,000 a second, one every 50 s, a learning
@@ -209,6 +217,13 @@ def add_parser(commands) -> None:
         "shield while it trains (in-process envs; a few thousand transitions/s); train.json "
         "records the commands it changed and the training envs' contacts",
     )
+    parser.add_argument(
+        "--reward-scaling",
+        choices=REWARD_SCALINGS,
+        default=None,
+        help="sb3: divide rewards by a running estimate of the return's std (running-std), "
+        "pass them as they are (none), or scale only the paper reward's (auto, the default)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run)
 
@@ -242,7 +257,11 @@ def _check_backend_flags(args: argparse.Namespace) -> None:
     if args.shield and (args.backend == "rllib" or args.algo in IMITATION_ALGOS):
         raise UsageError(f"--shield is for ppo, sac and mappo (sb3), not --algo {args.algo}")
     if args.algo == MAPPO_ALGO:
-        for dest, flag in (("resume", "--resume"), ("vec", "--vec")):
+        for dest, flag in (
+            ("resume", "--resume"),
+            ("vec", "--vec"),
+            ("reward_scaling", "--reward-scaling"),
+        ):
             if getattr(args, dest) is not None:
                 raise UsageError(f"{flag} is for ppo/sac training, not for --algo mappo")
     if args.init is not None and args.resume is not None:
@@ -312,6 +331,7 @@ def run(args: argparse.Namespace) -> int:
         init=args.init,
         shield=args.shield,
         trust_pickle=args.trust_pickle,
+        reward_scaling=args.reward_scaling or "auto",
     )
     summary = result.summary
     print(

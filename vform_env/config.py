@@ -102,7 +102,8 @@ MAX_SECTORS = 360
 MAX_MOVING_SLOTS = 1000
 # The channel keeps every message in flight: (delay + 1, robots, 3) per robot's sends.
 MAX_COMM_DELAY = 1000
-_FAILURE = re.compile(r"^(robot_\d+)@([^:]+):(\w+)$")
+# ASCII digits only: a Unicode digit (robot_١) would read as a number to int() and float().
+_FAILURE = re.compile(r"^(robot_[0-9]+)@([0-9.eE+-]+):([a-z_]+)$")
 FAILURE_MODES = ("stop", "remove")
 
 
@@ -127,7 +128,12 @@ def failure_strings(value: Any) -> tuple[str, ...]:
         ValueError: Naming the entry at fault.
     """
     if isinstance(value, str):
-        value = [part for part in value.split(",") if part.strip()]
+        parts = value.split(",")
+        if value.strip() and any(not part.strip() for part in parts):
+            raise ValueError(
+                f"failures {shown(value)}: an empty entry (a trailing or doubled comma)"
+            )
+        value = [part for part in parts if part.strip()]
     if not isinstance(value, list | tuple):
         raise ValueError(f"failures must be a list of 'robot_I@T:MODE' strings, got {shown(value)}")
     out = []

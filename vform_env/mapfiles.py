@@ -152,6 +152,12 @@ def read_pixels(path: Path, ros: bool) -> tuple[np.ndarray, int, np.ndarray | No
                     pixels = np.asarray(image.convert("L"))
                 else:
                     pixels = np.asarray(image.convert("RGBA") if "P" in image.mode else image)
+                kind = image.format
+            if kind == "PNG":
+                # Decoding stops at the last pixel row: a file cut after it (no IEND) or with
+                # a damaged chunk decodes all the same. verify() reads every chunk's CRC.
+                with Image.open(path) as again:
+                    again.verify()
     except MapFormatError:
         raise
     except Image.DecompressionBombError as exc:

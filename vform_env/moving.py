@@ -26,6 +26,7 @@ A bare list (without the ``moving_obstacles`` key) is accepted too.
 from __future__ import annotations
 
 import json
+import stat
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,13 +36,36 @@ import numba
 import numpy as np
 import yaml
 
-from vform_model.validation import check_keys, is_real, require
+from vform_model.validation import check_keys, is_real, require, shown
 
 __all__ = ["MODES", "MovingObstacle", "MovingSet", "load_moving", "parse_moving"]
 
 MODES = ("bounce", "loop", "once")
 # A file of more would be a mistake (each is a pymunk body and a sensing candidate per robot).
 MAX_MOVING = 10_000
+MAX_RADIUS = 1e6
+"""The largest disc [map units]: far past any map, and finite enough to draw."""
+MAX_FILE_BYTES = 16 * 2**20
+"""The largest moving-obstacle file read (10,000 obstacles are about 2 MB of YAML)."""
+MAX_ALIASES = 1_000
+MAX_DEPTH = 32
+"""YAML aliases and nesting a moving-obstacle file may hold (its natural depth is 4)."""
+
+
+def _check_coordinates(waypoints: Any) -> None:
+    """Every coordinate a real number: strings and booleans are not (numpy would take
+    ``'1'`` and ``True`` for numbers)."""
+    if isinstance(waypoints, np.ndarray):
+        if waypoints.dtype.kind not in "fiu":
+            raise ValueError(f"waypoints must hold numbers, got dtype {waypoints.dtype}")
+        return
+    if not isinstance(waypoints, list | tuple):
+        raise ValueError(f"waypoints must be a list of [x, y] pairs, got {shown(waypoints)}")
+    for k, point in enumerate(waypoints):
+        if not isinstance(point, list | tuple | np.ndarray) or not all(is_real(c) for c in point):
+            raise ValueError(f"waypoints[{k}] must be [x, y] of numbers, got {shown(point)}")
+
+
 _FIELDS = ("radius", "speed", "waypoints", "mode", "start_delay")
 
 
@@ -73,7 +97,11 @@ class MovingObstacle:
             "finite and >= 0",
             self.start_delay,
         )
-        require("mode", self.mode in MODES, " | ".join(MODES), self.mode)
+        require("radius", self.radius <= MAX_RADIUS, f"<= {MAX_RADIUS:g}", self.radius)
+        require(
+            "mode", isinstance(self.mode, str) and self.mode in MODES, " | ".join(MODES), self.mode
+        )
+        _check_coordinates(self.waypoints)
         try:
             points = np.array(self.waypoints, dtype=np.float64)
         except (TypeError, ValueError):
@@ -246,19 +274,62 @@ def parse_moving(data: Any, source: str = "moving obstacles") -> tuple[MovingObs
     return tuple(obstacles)
 
 
+class _BoundedLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses more than :data:`MAX_ALIASES` aliases and nesting
+    deeper than :data:`MAX_DEPTH` while it composes, before any value is built (10,000
+    aliases of one obstacle would build 10,000 obstacles from a few kB)."""
+
+    def __init__(self, stream) -> None:
+        super().__init__(stream)
+        self._aliases = 0
+        self._depth = 0
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            self._aliases += 1
+            if self._aliases > MAX_ALIASES:
+                raise yaml.YAMLError(f"more than MAX_ALIASES ({MAX_ALIASES}) aliases")
+        self._depth += 1
+        try:
+            if self._depth > MAX_DEPTH:
+                raise yaml.YAMLError(f"nested deeper than MAX_DEPTH ({MAX_DEPTH})")
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
 def load_moving(path: str | Path) -> tuple[MovingObstacle, ...]:
     """Reads a moving-obstacle file (YAML, or JSON, which YAML reads too; see the module
     docstring).
 
     Raises:
-        ValueError: The file is not valid YAML/JSON or an obstacle is malformed (one line,
-            naming the file).
+        ValueError: The file is not a regular file, is larger than :data:`MAX_FILE_BYTES`,
+            holds more than :data:`MAX_ALIASES` YAML aliases or nests deeper than
+            :data:`MAX_DEPTH`, is not valid YAML/JSON, or an obstacle is malformed (one
+            line, naming the file; checked before the values are built).
         OSError: The file cannot be read.
     """
     path = Path(path)
-    text = path.read_bytes().decode("utf-8-sig", errors="replace")
+    info = path.stat()
+    if not stat.S_ISREG(info.st_mode):
+        raise ValueError(f"{path}: not a regular file (a FIFO, device or folder is not read)")
+    if info.st_size > MAX_FILE_BYTES:
+        raise ValueError(
+            f"{path}: {info.st_size:,} bytes, more than MAX_FILE_BYTES ({MAX_FILE_BYTES:,})"
+        )
+    with path.open("rb") as handle:
+        raw = handle.read(MAX_FILE_BYTES + 1)
+    if len(raw) > MAX_FILE_BYTES:
+        raise ValueError(f"{path}: more than MAX_FILE_BYTES ({MAX_FILE_BYTES:,}) bytes")
+    text = raw.decode("utf-8-sig", errors="replace")
     try:
-        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+        if path.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            data = yaml.load(text, Loader=_BoundedLoader)  # a SafeLoader: plain values only
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise ValueError(f"{path}: not valid {path.suffix[1:] or 'YAML'} ({exc})") from None
+        message = " ".join(str(exc).split())
+        raise ValueError(f"{path}: not valid {path.suffix[1:] or 'YAML'} ({message})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: nested too deeply for a moving-obstacle file") from None
     return parse_moving([] if data is None else data, str(path))

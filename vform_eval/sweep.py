@@ -23,6 +23,7 @@ import difflib
 import importlib
 import itertools
 import json
+import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +47,7 @@ from vform_eval.sweep_folder import (
 from vform_eval.sweep_report import summarise, write_outputs
 from vform_model.validation import is_int
 
-__all__ = ["BACKENDS", "SweepOutcome", "SweepSettings", "sweep"]
+__all__ = ["BACKENDS", "MAX_CELLS", "SweepOutcome", "SweepSettings", "sweep"]
 
 BACKENDS = ("inproc", "ray")
 # Imported on use, as compare does: Ray is the optional rllib extra.
@@ -68,6 +69,10 @@ class SweepOutcome:
     reused: int
     ran: int
     out: Path
+
+
+MAX_CELLS = 10_000
+"""The most grid cells one sweep takes (each builds an env when the sweep is checked)."""
 
 
 def _check_grid(grid: Mapping, fixed: Mapping, max_steps: int | None) -> dict[str, list]:
@@ -104,6 +109,13 @@ def _check_grid(grid: Mapping, fixed: Mapping, max_steps: int | None) -> dict[st
                 "give it as a fixed option (--scale S) and run one sweep per value"
             )
         checked[key] = values
+    cells = math.prod(len(v) for v in checked.values())
+    if cells > MAX_CELLS:
+        shape = " x ".join(str(len(v)) for v in checked.values())
+        raise ValueError(
+            f"the grid has {shape} = {cells:,} cells, more than MAX_CELLS ({MAX_CELLS:,}): "
+            "every cell's env is built and checked before the first episode"
+        )
     return checked
 
 

@@ -49,6 +49,7 @@ def require(name: str, ok: bool, requirement: str, value: Any) -> None:
 def check_keys(what: str, valid: Iterable[str], given: Iterable[str]) -> None:
     """Refuses keys that are not fields: ``unknown WHAT(s) [...]; valid: ...``."""
     valid = list(valid)
-    unknown = sorted(set(given) - set(valid))
+    # Keys of a parsed file may be of mixed types ({1: .., "a": ..}): ordered by their text.
+    unknown = sorted(set(given) - set(valid), key=repr)
     if unknown:
         raise ValueError(f"unknown {what}(s) {unknown}; valid: {', '.join(valid)}")

@@ -141,8 +141,9 @@ def test_sac_smoke_run_keeps_its_replay_buffer_for_resume(tmp_path):
         trust_pickle=True,
     )
     assert resumed.model.num_timesteps == 200
-    # 100 transitions of the first run plus 100 of this one, 5 robots per env step.
-    assert resumed.model.replay_buffer.size() >= 200 // 5
+    # Env steps of 5 robots: this run adds (200 - 100) / 5 = 20 by itself; the loaded buffer
+    # holds the first run's ~20 more (without it, the size would be 20 exactly).
+    assert resumed.model.replay_buffer.size() > (200 - 100) // 5 + 10
     env, observations, infos = _observations()
     actions = make_policy(f"sac:{tmp_path / 'model.zip'}", env).act(observations, infos)
     assert all(env.action_space(a).contains(v) for a, v in actions.items())

@@ -415,3 +415,19 @@ def test_an_unexpanded_tilde_is_refused(tmp_path, monkeypatch, capsys, no_traini
     err = _one_line_error([*CLI, "--out", "~/runs/ppo"], capsys)
     assert "the shell did not expand" in err, err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_reward_scaling_is_chosen_and_recorded(tmp_path, capsys):
+    assert train_cmd.REWARD_SCALINGS == train_module.REWARD_SCALINGS
+    scaled = _tiny(tmp_path / "scaled", hyperparameters=TINY_PPO, reward_scaling="running-std")
+    assert scaled.summary["reward_scaling"] == "running return std"
+    assert list((tmp_path / "scaled" / "checkpoints").glob("*_vecnormalize_*.json"))
+    plain = _tiny(tmp_path / "plain", hyperparameters=TINY_PPO)  # auto: the learning reward
+    assert plain.summary["reward_scaling"] is None
+    with pytest.raises(ValueError, match="reward_scaling must be one of auto, running-std"):
+        _tiny(tmp_path / "bad", reward_scaling="std")
+    assert not (tmp_path / "bad").exists()
+    argv = ["train", "--algo", "ppo", "--scenario", "open", "--timesteps", "64", "--backend",
+            "rllib", "--reward-scaling", "none", "--out", str(tmp_path / "rllib")]  # fmt: skip
+    err = _one_line_error(argv, capsys)
+    assert err.endswith("--reward-scaling is a --backend sb3 option"), err

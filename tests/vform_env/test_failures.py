@@ -109,6 +109,11 @@ def test_a_copy_after_a_failure_steps_identically():
         ("robot_1@-1:stop", "time"),
         ("robot_0@1:stop,robot_1@2:stop,robot_3@3:stop,robot_4@4:stop", "at least two"),
         (["robot_1@1:stop", "robot_1@2:remove"], "more than once"),
+        ("robot_1@1:stop,", "an empty entry"),
+        ("robot_1@1:stop,,robot_2@2:stop", "an empty entry"),
+        ("robot_\u0661@1:stop", "must be 'robot_I@T:MODE'"),  # an Arabic-Indic digit
+        ("robot_1@\u0661:stop", "must be 'robot_I@T:MODE'"),
+        ("robot_1@1e999:stop", "time"),
     ],
 )
 def test_failures_are_checked_at_construction(failures, message):

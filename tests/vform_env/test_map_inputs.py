@@ -113,6 +113,21 @@ def _truncated_png(path):
     path.write_bytes(path.read_bytes()[:60])
 
 
+def _png_without_iend(path):
+    # Every pixel row is there (a decoder stops after the last one); only the end is cut.
+    Image.fromarray(np.zeros((50, 50), np.uint8)).save(path)
+    raw = path.read_bytes()
+    path.write_bytes(raw[: raw.rfind(b"IEND") - 4])
+
+
+def _png_with_a_bad_crc(path):
+    Image.fromarray(np.zeros((50, 50), np.uint8)).save(path)
+    raw = bytearray(path.read_bytes())
+    end = raw.rfind(b"IEND")
+    raw[end - 5] ^= 0xFF  # the last byte of the IDAT chunk's CRC
+    path.write_bytes(bytes(raw))
+
+
 IMAGE_CASES = {
     "png claiming 10^12 pixels": ("map.png", lambda p: p.write_bytes(_png_claiming(*HUGE))),
     # 1.2 * 10^8: under Pillow's own bomb limit, over MAX_MAP_CELLS.
@@ -125,6 +140,8 @@ IMAGE_CASES = {
         lambda p: p.write_bytes(b"P5\n1000000 1000000\n255\n" + b"\0" * 16),
     ),
     "truncated png": ("map.png", _truncated_png),
+    "png without IEND": ("map.png", _png_without_iend),
+    "png with a bad CRC": ("map.png", _png_with_a_bad_crc),
     "not a picture": ("map.png", lambda p: p.write_bytes(b"not a picture")),
     "empty picture": ("map.pgm", lambda p: p.write_bytes(b"")),
 }
@@ -133,6 +150,8 @@ IMAGE_MESSAGES = {
     "png just over the limit": "exceeds the map size limit",
     "pgm claiming 10^12 pixels": "map size limit",
     "truncated png": "not a readable image",
+    "png without IEND": "not a readable image",
+    "png with a bad CRC": "not a readable image",
     "not a picture": "not a readable image",
     "empty picture": "not a readable image",
 }
