@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from gymnasium import spaces
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from tensordict.nn.distributions import AddStateIndependentNormalScale
@@ -447,8 +448,6 @@ class MAPPOPolicy:
 
 
 def _check_spaces(spec: dict, env, name: str) -> None:
-    from gymnasium import spaces
-
     base = getattr(env, "unwrapped", env)
     observation = spaces.Box(-np.inf, np.inf, (int(spec["observation_size"]),))
     check_model_spaces(base, observation, spaces.Box(-1.0, 1.0, (3,)), name)

@@ -72,6 +72,20 @@ def score(kind: str, model: Path, suite: str, options: dict) -> dict:
     }
 
 
+def scored(folder: Path, policy: str, suite: str) -> dict:
+    """:func:`score`'s numbers for ``policy`` from the rows of the comparison ``folder``."""
+    result = json.loads((folder / "comparison.json").read_text())
+    if result["suite"] != suite or policy not in result["policies"]:
+        raise SystemExit(f"{folder} holds no {suite} rows of {policy}")
+    rows = [r for r in result["rows"] if r["policy"] == policy]
+    return {
+        "goals": sum(bool(r["goal_reached"]) for r in rows),
+        "entries": len(rows),
+        "collisions": sum(r["collisions"] for r in rows) / len(rows),
+        "mean_pos_error": sum(r["mean_pos_error"] for r in rows) / len(rows),
+    }
+
+
 def _commit() -> str:
     try:
         out = subprocess.run(
@@ -129,6 +143,15 @@ def main() -> None:
         help="score every K-th checkpoint (and always the final model)",
     )
     parser.add_argument(
+        "--final",
+        nargs="+",
+        type=Path,
+        default=None,
+        metavar="CMP",
+        help="one `vform compare --out` folder per run, in the runs' order, whose rows of the "
+        "run's final model are its last point (instead of scoring it again)",
+    )
+    parser.add_argument(
         "--set",
         action="append",
         default=[],
@@ -143,13 +166,20 @@ def main() -> None:
     for item in args.set:
         key, _, value = item.partition("=")
         options[key] = json.loads(value) if value[:1] in "[{0123456789-tfn" else value
+    if args.final is not None and len(args.final) != len(args.runs):
+        parser.error(f"--final gives {len(args.final)} folders for {len(args.runs)} runs")
     curves: dict[str, list[dict]] = {}
-    for run in args.runs:
+    for k, run in enumerate(args.runs):
         points = []
         found = checkpoints(run)
         kept = [c for i, c in enumerate(found) if (i + 1) % args.every == 0 or c == found[-1]]
+        if len(kept) > 1 and kept[-2][0] >= 0.98 * kept[-1][0]:
+            del kept[-2]  # a checkpoint of (nearly) the final model's transitions
         for transitions, model, kind in kept:
-            result = score(kind, model, args.suite, options)
+            if args.final is not None and (transitions, model, kind) == found[-1]:
+                result = scored(args.final[k], f"{kind}:{run}", args.suite)
+            else:
+                result = score(kind, model, args.suite, options)
             points.append({"transitions": transitions, **result})
             print(json.dumps({"run": str(run), "transitions": transitions, **result}), flush=True)
         curves[str(run)] = points

@@ -77,7 +77,7 @@ BASELINE_FACTORIES = MappingProxyType(
         "trained": "baselines.provenance:load_trained",
         # The same for an RLlib run or checkpoint (rllib:PATH): needs the rllib extra.
         "rllib_trained": "baselines.rllib_policy:load_rllib",
-        # And for a MAPPO actor (mappo:PATH, baselines.mappo): needs TorchRL (clients extra).
+        # And for a MAPPO actor (mappo:PATH, baselines.mappo): needs TorchRL (the marl extra).
         "mappo_trained": "baselines.mappo:load_mappo",
     }
 )
@@ -94,7 +94,7 @@ POLICY_NAMES = (
 
 
 # The optional extra each factory's module needs, for the error when it is not installed.
-_EXTRAS = {"rllib_trained": "rllib", "mappo_trained": "clients"}
+_EXTRAS = {"rllib_trained": "rllib", "mappo_trained": "marl"}
 
 
 def _resolve(name: str) -> Any:
