@@ -97,22 +97,12 @@ def default_hyperparameters(algo: str) -> dict[str, Any]:
             params |= {"rounds": 4, "beta_decay": 0.0}
         return params
     if algo == MAPPO:
-        return {
-            # PPO's defaults above, so that the two compare alike; the critic's net too.
-            "n_steps": 64,
-            "batch_size": 4096,
-            "n_epochs": 4,
-            "learning_rate": 3e-4,
-            "gamma": 0.99,
-            "gae_lambda": 0.95,
-            "clip_range": 0.2,
-            "ent_coef": 0.0,
-            "vf_coef": 0.5,
-            "max_grad_norm": 0.5,
-            "net_arch": [64, 64],
-            "critic_arch": [64, 64],
-            "log_std_init": -1.0,
-        }
+        # PPO's defaults above, so that the two compare alike (the nets' settings as flat
+        # keys: TorchRL takes no policy_kwargs), SB3's value and gradient-clip weights, and a
+        # critic the size of the actor.
+        params = default_hyperparameters("ppo")
+        nets = params.pop("policy_kwargs")
+        return params | {"vf_coef": 0.5, "max_grad_norm": 0.5, **nets, "critic_arch": [64, 64]}
     raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(KNOWN_ALGOS)}")
 
 

@@ -41,7 +41,6 @@ import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -55,36 +54,19 @@ from torchrl.modules import IndependentNormal, MultiAgentMLP, ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss
 from tqdm import tqdm
 
-from baselines.provenance import check_env_options, warn_provenance
+from baselines.provenance import check_envs_options, warn_provenance
 from baselines.sb3 import check_model_spaces
 from baselines.train_record import model_file
 from vform_env.vector import VectorVFormationEnv
 from vform_io.paths import write_file_atomically
 
 __all__ = [
-    "MAPPO_DEFAULTS",
     "MAPPOPolicy",
     "collect",
     "load_mappo",
     "mappo_learn",
 ]
 
-MAPPO_DEFAULTS: dict[str, Any] = {
-    # PPO's defaults of vform train (baselines.hyperparameters), so the two compare alike.
-    "n_steps": 64,
-    "batch_size": 4096,  # robot transitions per minibatch
-    "n_epochs": 4,
-    "learning_rate": 3e-4,
-    "gamma": 0.99,
-    "gae_lambda": 0.95,
-    "clip_range": 0.2,
-    "ent_coef": 0.0,
-    "vf_coef": 0.5,
-    "max_grad_norm": 0.5,
-    "net_arch": [64, 64],
-    "critic_arch": [64, 64],
-    "log_std_init": -1.0,
-}
 _SPEC = "spec.json"
 _WEIGHTS = "actor.npz"
 
@@ -480,11 +462,7 @@ def load_mappo(
     model = model_file(path)
     if not model.is_file():
         raise FileNotFoundError(f"{kind} model {model} not found")
-    messages: list[str] = []
-    for env in envs:
-        for message in check_env_options(name, model, env, allow_mismatch):
-            if message not in messages:
-                messages.append(message)
+    messages = check_envs_options(name, model, envs, allow_mismatch)
     net, spec = _read_actor(model, name)
     for env in envs:
         _check_spaces(spec, env, name)

@@ -31,6 +31,7 @@ __all__ = [
     "EnvMismatchError",
     "ProvenanceWarning",
     "check_env_options",
+    "check_envs_options",
     "check_init_options",
     "env_options",
     "load_trained",
@@ -222,6 +223,19 @@ def check_init_options(spec: str, model: str | Path, options: dict[str, Any]) ->
     return []
 
 
+def check_envs_options(
+    spec: str, model: str | Path, envs: Sequence, allow_mismatch: bool = False
+) -> list[str]:
+    """:func:`check_env_options` against every env of ``envs``, each warning once however
+    many envs share it."""
+    messages: list[str] = []
+    for env in envs:
+        for message in check_env_options(spec, model, env, allow_mismatch):
+            if message not in messages:
+                messages.append(message)
+    return messages
+
+
 def warn_provenance(messages: list[str]) -> None:
     """Gives each message of :func:`check_env_options` as a :class:`ProvenanceWarning`;
     Python's default filter shows a message once per place it is warned from."""
@@ -254,11 +268,7 @@ def load_trained(
     if not model.is_file():
         raise FileNotFoundError(f"{kind} model {model} not found")
     # Before loading: a mismatch explains itself better than the space check would.
-    messages: list[str] = []
-    for env in envs:
-        for message in check_env_options(name, model, env, allow_mismatch):
-            if message not in messages:
-                messages.append(message)
+    messages = check_envs_options(name, model, envs, allow_mismatch)
     policy = SB3Policy.load(
         kind, model, envs[0], actions=action_convention(model), trust_pickle=trust_pickle
     )

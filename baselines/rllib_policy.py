@@ -38,7 +38,7 @@ from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 from ray.rllib.core.rl_module.rl_module import RLModule
 from ray.rllib.utils.spaces.space_utils import unsquash_action
 
-from baselines.provenance import check_env_options, warn_provenance
+from baselines.provenance import check_envs_options, warn_provenance
 from baselines.rllib import CHECKPOINT, MODULE_ID, rllib_logs
 from baselines.rllib_hyperparameters import ALGORITHMS, split
 from baselines.safe_load import PICKLE_RISK, UnsafeModelError, load_array_pickle
@@ -237,11 +237,7 @@ def load_rllib(
     """
     name = f"{kind}:{path}" if name is None else name
     anchor, folder = resolve_checkpoint(path)
-    messages: list[str] = []
-    for env in envs:
-        for message in check_env_options(name, anchor, env, allow_mismatch):
-            if message not in messages:
-                messages.append(message)
+    messages = check_envs_options(name, anchor, envs, allow_mismatch)
     if trust_pickle:
         module = _unpickled_module(folder, name)
     else:

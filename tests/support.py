@@ -6,7 +6,7 @@ import hashlib
 import os
 from pathlib import Path
 
-__all__ = ["file_tree"]
+__all__ = ["Payload", "file_tree", "one_line"]
 
 
 def file_tree(root: Path) -> dict[str, str]:
@@ -33,3 +33,14 @@ def one_line(capsys, status: int, expected: str) -> str:
     assert len(lines) == 1, captured.err
     assert "Traceback" not in captured.err and expected in lines[0], lines[0]
     return lines[0]
+
+
+class Payload:
+    """Pickled, it creates ``marker`` when unpickled (what any code in a pickle could do):
+    the crafted files of the no-code-from-data tests carry one."""
+
+    def __init__(self, marker: Path):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))

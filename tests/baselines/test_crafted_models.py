@@ -16,21 +16,12 @@ from pathlib import Path
 
 import cloudpickle
 import pytest
+from support import Payload
 
 from baselines.train import train
 from vform_cli.main import main
 
 TINY_PPO = {"n_steps": 32, "batch_size": 80, "n_epochs": 2}
-
-
-class _Payload:
-    """Unpickled, it creates ``marker`` (what any code in a pickle could do)."""
-
-    def __init__(self, marker: Path):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +50,7 @@ def _poison(source: Path, target: Path, marker: Path, entry: str = "observation_
     with zipfile.ZipFile(source) as archive:
         content = {name: archive.read(name) for name in archive.namelist()}
     data = json.loads(content["data"])
-    data[entry][":serialized:"] = base64.b64encode(cloudpickle.dumps(_Payload(marker))).decode()
+    data[entry][":serialized:"] = base64.b64encode(cloudpickle.dumps(Payload(marker))).decode()
     content["data"] = json.dumps(data).encode()
     with zipfile.ZipFile(target, "w") as archive:
         for name, blob in content.items():
@@ -119,7 +110,7 @@ def test_a_pickled_vecnormalize_beside_a_checkpoint_is_refused(crafted, tmp_path
     checkpoint = folder / "checkpoints" / "ppo_160_steps.zip"
     (folder / "checkpoints" / "ppo_vecnormalize_160_steps.json").unlink()
     legacy = folder / "checkpoints" / "ppo_vecnormalize_160_steps.pkl"
-    legacy.write_bytes(pickle.dumps(_Payload(marker)))
+    legacy.write_bytes(pickle.dumps(Payload(marker)))
     argv = ["train", "--algo", "ppo", "--scenario", "open", "--envs", "1", "--max-steps", "40",
             "--quiet", "--timesteps", "320", "--set", "reward=paper", "--hp", "n_steps=32",
             "--hp", "batch_size=80", "--hp", "n_epochs=2", "--resume", str(checkpoint),

@@ -4,11 +4,11 @@ model drives any env like a saved PPO model, and loading it runs no code."""
 from __future__ import annotations
 
 import json
-import pathlib
 import zipfile
 
 import numpy as np
 import pytest
+from support import Payload
 
 import vform_env
 from baselines.mappo import MAPPOPolicy, load_mappo, scaled_state
@@ -63,23 +63,13 @@ def test_the_model_drives_an_env_like_any_policy(trained):
     assert len(result["rows"]) == 8
 
 
-class _Payload:
-    """Pickled, it calls ``Path.touch(marker)`` when unpickled."""
-
-    def __init__(self, marker):
-        self.marker = marker
-
-    def __reduce__(self):
-        return (pathlib.Path.touch, (self.marker,))
-
-
 def test_a_model_holding_a_pickle_is_refused_without_running_it(trained, tmp_path):
     marker = tmp_path / "ran"
     crafted = tmp_path / "model.zip"
     with zipfile.ZipFile(trained / "model.zip") as archive:
         spec = archive.read("spec.json")
     # An object array: numpy can only store it as a pickle, which would run the payload.
-    payload = np.array([_Payload(marker)], dtype=object)
+    payload = np.array([Payload(marker)], dtype=object)
     with zipfile.ZipFile(crafted, "w") as archive:
         archive.writestr("spec.json", spec)
         with archive.open("actor.npz", "w") as handle:

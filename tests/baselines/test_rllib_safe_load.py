@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
-from support import one_line
+from support import Payload, one_line
 
 import vform_env
 from baselines.provenance import env_options
@@ -27,14 +27,6 @@ from vform_cli.main import main
 
 HIDDEN = {"fcnet_hiddens": [16, 16]}
 _MODULE = Path(CHECKPOINT, "learner_group", "learner", "rl_module", "shared")
-
-
-class _Payload:
-    def __init__(self, marker: Path):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
 
 
 def _env():
@@ -91,7 +83,7 @@ def test_a_payload_in_class_and_ctor_args_never_runs(run, tmp_path):
     folder = _copy(run[0], tmp_path / "run")
     marker = tmp_path / "marker"
     for ctor in (folder / _MODULE / "class_and_ctor_args.pkl", folder / _MODULE.parent / "x.pkl"):
-        ctor.write_bytes(pickle.dumps(_Payload(marker)))
+        ctor.write_bytes(pickle.dumps(Payload(marker)))
     env = _env()
     policy = load_rllib("rllib", folder, [env])
     assert not marker.exists()
@@ -107,7 +99,7 @@ def test_a_payload_in_the_weights_is_refused(run, tmp_path):
     folder = _copy(run[0], tmp_path / "run")
     marker = tmp_path / "marker"
     state = folder / _MODULE / "module_state.pkl"
-    state.write_bytes(pickle.dumps({"pi.net.mlp.0.weight": _Payload(marker)}))
+    state.write_bytes(pickle.dumps({"pi.net.mlp.0.weight": Payload(marker)}))
     with pytest.raises(UnsafeModelError) as exc:
         load_rllib("rllib", folder, [_env()])
     assert len(str(exc.value).splitlines()) == 1
@@ -145,7 +137,7 @@ def test_vform_run_refuses_an_untrusted_checkpoint_in_one_line(run, tmp_path, ca
     folder = _copy(run[0], tmp_path / "run")
     (folder / "train.json").unlink()
     marker = tmp_path / "marker"
-    (folder / _MODULE / "class_and_ctor_args.pkl").write_bytes(pickle.dumps(_Payload(marker)))
+    (folder / _MODULE / "class_and_ctor_args.pkl").write_bytes(pickle.dumps(Payload(marker)))
     argv = ["run", "--scenario", "open", "--steps", "3", "--policy", f"rllib:{folder}"]
     line = one_line(capsys, main([*argv, "--out", str(tmp_path / "r"), "--quiet"]), "no train.json")
     assert "--trust-pickle" in line

@@ -20,6 +20,7 @@ import pytest
 import torch
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+from support import Payload
 
 from baselines.safe_load import (
     UnsafeModelError,
@@ -30,16 +31,6 @@ from baselines.safe_load import (
     load_sb3,
     save_normalisation,
 )
-
-
-class _Payload:
-    """Unpickled, it creates ``marker`` (what any code in a pickle could do)."""
-
-    def __init__(self, marker: Path):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
 
 
 class _Tiny(gym.Env):
@@ -95,7 +86,7 @@ def _rewrite(source: Path, target: Path, data=None, members: dict | None = None)
 
 
 def _serialized(marker: Path) -> str:
-    return base64.b64encode(cloudpickle.dumps(_Payload(marker))).decode()
+    return base64.b64encode(cloudpickle.dumps(Payload(marker))).decode()
 
 
 def _observations() -> np.ndarray:
@@ -166,7 +157,7 @@ def test_a_policy_class_of_another_module_is_refused(models, tmp_path):
 def test_a_pth_member_that_is_not_plain_weights_is_refused(models, tmp_path, member):
     marker = tmp_path / "marker"
     buffer = io.BytesIO()
-    torch.save({"weights": _Payload(marker)}, buffer)
+    torch.save({"weights": Payload(marker)}, buffer)
     path = _rewrite(models["PPO"], tmp_path / "model.zip", members={member: buffer.getvalue()})
     with pytest.raises(UnsafeModelError) as exc:
         load_sb3(PPO, path, device="cpu")
@@ -306,7 +297,7 @@ def test_a_bad_normalisation_file_is_one_line(tmp_path, change, message):
 def test_a_pickled_normalisation_needs_trust(tmp_path):
     marker = tmp_path / "marker"
     evil = tmp_path / "evil.pkl"
-    evil.write_bytes(pickle.dumps(_Payload(marker)))
+    evil.write_bytes(pickle.dumps(Payload(marker)))
     with pytest.raises(UnsafeModelError) as exc:
         load_pickled_normalisation(evil, DummyVecEnv([_Tiny]))
     _one_line(exc, str(evil), "is a pickle, which runs code when loaded", "--trust-pickle")
@@ -328,7 +319,7 @@ def test_an_array_pickle_builds_arrays_and_nothing_else(tmp_path):
         loaded = load_array_pickle(good)
         np.testing.assert_array_equal(loaded["a.weight"], weights["a.weight"])
     marker = tmp_path / "marker"
-    for payload in ({"w": _Payload(marker)}, [np.zeros(2), _Payload(marker)]):
+    for payload in ({"w": Payload(marker)}, [np.zeros(2), Payload(marker)]):
         evil = tmp_path / "evil.pkl"
         evil.write_bytes(pickle.dumps(payload))
         with pytest.raises(UnsafeModelError) as exc:
