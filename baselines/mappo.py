@@ -50,6 +50,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.nn.distributions import AddStateIndependentNormalScale
 from torch import nn
 from torch.utils.tensorboard import SummaryWriter
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import IndependentNormal, MultiAgentMLP, ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss
 from tqdm import tqdm
@@ -171,7 +172,10 @@ def collect(
     state = scaled_state(vector.state(), arenas)
     for _ in range(steps):
         td = TensorDict({"agents": {"observation": torch.from_numpy(observation)}}, batch_size=[b])
-        with torch.no_grad():
+        # Sampled, not the mean: TorchRL's actors act deterministically unless told (their
+        # default interaction type), and a rollout of means gives PPO a zero gradient (every
+        # sample's d log pi / d loc is (a - loc) / scale^2 = 0).
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
             actor(td)
         action = td["agents", "action"].numpy()
         bounds = np.stack([env.action_space(agent).high for env in vector.envs])

@@ -8,11 +8,14 @@ import zipfile
 
 import numpy as np
 import pytest
+import torch
 from support import Payload
 
 import vform_env
-from baselines.mappo import MAPPOPolicy, load_mappo, scaled_state
+from baselines.hyperparameters import default_hyperparameters
+from baselines.mappo import MAPPOPolicy, _actor, collect, load_mappo, mappo_learn, scaled_state
 from baselines.train import train
+from baselines.training_envs import training_vector_env
 from vform_cli.main import main
 from vform_eval.compare import compare
 from vform_eval.policies import make_policy
@@ -108,3 +111,32 @@ def test_a_minibatch_remainder_of_one_env_step_trains_to_finite_weights(tmp_path
                    hyperparameters=hp, progress=False)  # fmt: skip
     for parameter in result.model.parameters():
         assert np.isfinite(parameter.detach().numpy()).all()
+
+
+def test_rollouts_sample_actions_and_one_update_moves_the_actors_network():
+    # TorchRL's actors act deterministically unless told: a rollout of the Gaussian's means
+    # gives every sample d log pi / d loc = 0, so PPO moved only the state-independent scale.
+    torch.manual_seed(0)
+    vector = training_vector_env(tuple(vform_env.suites.suite("smoke"))[:1], 2, {}, 20)
+    params = default_hyperparameters("mappo") | {"n_steps": 8, "batch_size": 40, "n_epochs": 1}
+    n, size = vector.num_robots, vector.single_observation_space.shape[-1]
+    net, actor = _actor(size, n, params)
+    observation, infos = vector.reset(seed=0)
+    rollout, *_ = collect(vector, actor, 8, observation, infos, np.ones(2, dtype=bool))
+    data = rollout.data
+    with torch.no_grad():
+        loc, scale = net(data["agents", "observation"])
+    action = data["agents", "action"]
+    assert (action - loc).abs().mean() > 0.1 * scale.mean()  # samples, not the mean
+    normal = torch.distributions.Independent(torch.distributions.Normal(loc, scale), 1)
+    assert torch.allclose(normal.log_prob(action), data["agents", "action_log_prob"], atol=1e-4)
+
+    torch.manual_seed(0)
+    first = _actor(size, n, params)[0][0]
+    trained_net, _ = mappo_learn(vector, params, 2 * n * 8, 0, progress=False)
+    vector.close()
+    moved = [
+        float((after - before).detach().abs().max())
+        for before, after in zip(first.parameters(), trained_net[0].parameters(), strict=True)
+    ]
+    assert min(moved) > 1e-4, moved  # every layer of the MLP, not only the scale
