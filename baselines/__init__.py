@@ -4,7 +4,7 @@ What each module holds:
 
 * :mod:`baselines.sb3` — the RL adapters: the PettingZoo env as an SB3 ``VecEnv`` with a
   slot per robot (one shared policy), and :class:`~baselines.sb3.SB3Policy`, a saved model
-  as a :class:`vform_eval.rollout.Policy`;
+  as a :class:`vform_model.policy.Policy`;
 * :mod:`baselines.train` (``vform train``), with :mod:`baselines.training_envs` (the
   training envs) and :mod:`baselines.hyperparameters` (defaults and checks) — training;
 * :mod:`baselines.provenance` — the check that a trained model meets the env it is asked to
@@ -13,7 +13,8 @@ What each module holds:
   DMPC the rest;
 * :mod:`baselines.classic` — the classical controllers (potential field, random).
 
-The evaluation (:mod:`vform_eval.policies`) names these by module and imports them only
+The evaluation (:mod:`vform_eval.policies`) reaches them through one declared door,
+:mod:`baselines.kinds`, whose saved kinds import their backend (torch, Ray, TorchRL) only
 when a policy spec asks for one. Importing the package registers the gymnasium view
 :data:`FOLLOWER_ENV_ID` (:class:`baselines.gym_follower.FollowerEnv`); the registration is
 by name, so nothing heavy is imported here, and it is skipped when the id is already

@@ -3,7 +3,7 @@ repulsion, and a random policy. Both read only ``infos`` (or the action space), 
 
 They read the env's info layout (:mod:`vform_env.env`): ``parent`` is an index (``-1`` for
 the leader), neighbour slot 0 is the parent, obstacle cells come padded with a mask. Both are
-:class:`vform_eval.rollout.Policy` objects, driven by ``reset()`` and
+:class:`vform_model.policy.Policy` objects, driven by ``reset()`` and
 ``act(observations, infos) -> actions``; the evaluation names them ``pf`` and ``random``
 (:mod:`vform_eval.policies`).
 """

@@ -161,7 +161,7 @@ def _rebuilt_module(folder: Path, anchor: Path, env, name: str) -> RLModule:
 
 
 class RLlibPolicy:
-    """An RLModule as a :class:`vform_eval.rollout.Policy` (deterministic actions).
+    """An RLModule as a :class:`vform_model.policy.Policy` (deterministic actions).
 
     Args:
         module: The loaded single-agent RLModule every robot shares.

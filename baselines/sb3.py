@@ -19,7 +19,7 @@ adapter keeps:
 The adapter relies on the env's rule that all agents of a V terminate and truncate on the
 same step (:meth:`vform_env.env.VFormationEnv.step`) and checks it on every step.
 
-:class:`SB3Policy` wraps a saved SB3 model as a :class:`vform_eval.rollout.Policy`
+:class:`SB3Policy` wraps a saved SB3 model as a :class:`vform_model.policy.Policy`
 (``reset()``, ``act(observations, infos)``); the model's own SB3 ``predict`` stays on
 ``SB3Policy.model``.
 """

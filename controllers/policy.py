@@ -1,7 +1,7 @@
 """The DMPC as a policy for the env: ``DMPCPolicy.from_env(env).act(observations, infos)``.
 
 It follows vform's one policy protocol, ``reset()`` and ``act(observations, infos) ->
-actions`` (:class:`vform_eval.rollout.Policy`), which is what the evaluation drives.
+actions`` (:class:`vform_model.policy.Policy`), which is what the evaluation drives.
 
 The policy reads only ``infos`` in the env's layout (measured poses, the local obstacle
 cells its mask marks, the nearby robots by index, the leader's reference): everything a

@@ -2,7 +2,7 @@
 
 One code path for every policy, the DMPC included. What each module owns:
 
-* :mod:`vform_eval.rollout` — the one policy protocol (:class:`~vform_eval.rollout.Policy`:
+* :mod:`vform_eval.rollout` — the one policy protocol (:class:`~vform_model.policy.Policy`:
   ``reset()``, ``act(observations, infos)``) and :func:`~vform_eval.rollout.record_episode`,
   which drives an episode and returns its record;
 * :mod:`vform_eval.record` — :class:`~vform_eval.record.EpisodeRecord`, an episode as plain

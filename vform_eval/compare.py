@@ -37,12 +37,11 @@ same rows (timings apart), in the same order.
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import re
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from tqdm import tqdm
@@ -66,10 +65,9 @@ from vform_eval.stats import METRICS, aggregate, episode_row
 
 __all__ = ["BACKENDS", "Entry", "compare", "comparison_refusal", "entry_env", "run_episode"]
 
-# The episode runners by name; "ray" is imported on use (Ray is the optional rllib extra),
-# as vform_eval.policies imports the baselines: `vform compare` alone never loads Ray.
+# The episode runners by name; "ray" is imported on use (Ray is the optional rllib extra):
+# `vform compare` alone never loads Ray.
 BACKENDS = ("inproc", "ray")
-_RAY_RUNNER = "vform_eval.ray_backend:run_episodes"
 Entry = SuiteEntry | MapEntry
 """What a comparison runs on: a frozen suite entry or a scenario built on a user map."""
 
@@ -202,7 +200,7 @@ def _write_folder(out: Path, result: dict, overlays: list, plots: bool, overwrit
 
 def compare(
     suite: str | Sequence[SuiteEntry],
-    policies: Sequence[str],
+    policies: Sequence[str | Callable],
     episodes: int = 1,
     out: str | Path | None = None,
     max_steps: int | None = None,
@@ -225,7 +223,9 @@ def compare(
         suite: A suite name, or entries: suite entries and map entries
             (:class:`vform_eval.map_task.MapEntry`, ``vform compare --map``).
         policies: Policy specs (:class:`vform_eval.policies.PolicySpec`), e.g.
-            ``["dmpc", "ppo:runs/ppo/model.zip", "pf", "random"]``.
+            ``["dmpc", "ppo:runs/ppo/model.zip", "pf", "random", "mypkg.module:MyPolicy"]``,
+            or classes / factories of your own (:mod:`vform_model.policy`), each named
+            ``module:qualified_name`` (``backend="ray"`` imports it by that name).
         episodes: Episodes per entry (seeds ``entry.seed + k``).
         out: The comparison folder to create (the JSON, markdown and plots); ``None``
             writes nothing.
@@ -301,9 +301,8 @@ def compare(
     factory = PolicyFactory(specs, envs, solver, dmpc, allow_mismatch, trust_pickle)
     jobs = [(i, spec, k) for i in range(len(entries)) for k in range(episodes) for spec in specs]
     if backend == "ray":
-        module, _, attribute = _RAY_RUNNER.partition(":")
         try:
-            runner = getattr(importlib.import_module(module), attribute)
+            from vform_eval.ray_backend import run_episodes as runner  # Ray: the rllib extra
         except ModuleNotFoundError as exc:
             if exc.name != "ray":
                 raise

@@ -1,7 +1,8 @@
 """Roll out any policy on the env and record what happened: the one scoring path for all.
 
-This module owns the policy protocol. A *policy* is anything with ``reset()`` and
-``act(observations, infos) -> actions`` (:class:`Policy`): the
+A *policy* is anything with ``reset()`` and ``act(observations, infos) -> actions``
+(:class:`vform_model.policy.Policy`, on the model floor so that every package implementing
+it can import it; re-exported here): the
 :class:`controllers.policy.DMPCPolicy`, the classical controllers of
 :mod:`baselines.classic`, SB3 models through :class:`baselines.sb3.SB3Policy`. That is the
 whole protocol: nothing calls a policy's ``predict`` (SB3's own, with SB3's signature, is
@@ -14,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Protocol
 
 import numpy as np
 from tqdm import tqdm
@@ -24,19 +24,9 @@ from controllers.shield import shield_of
 from vform_env.config import EnvConfig, parse_failure
 from vform_env.env import VFormationEnv
 from vform_eval.record import EpisodeRecord
+from vform_model.policy import Policy
 
 __all__ = ["Policy", "env_options", "failure_modes", "record_episode"]
-
-
-class Policy(Protocol):
-    """What :func:`record_episode` drives: ``reset()`` before the episode, then
-    ``act(observations, infos)`` every control step, returning an action per agent
-    present. A policy may also expose ``last_report`` (the last step's solve times,
-    iterations and cycle time) and ``stats.fallbacks``, which the record keeps."""
-
-    def reset(self) -> None: ...
-
-    def act(self, observations: dict, infos: dict) -> dict: ...
 
 
 def _per_robot(name: str, values, live: np.ndarray, n: int, fill: float, dtype: type) -> np.ndarray:

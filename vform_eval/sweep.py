@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import difflib
-import importlib
 import itertools
 import json
 import math
@@ -49,9 +48,7 @@ from vform_model.validation import is_int
 
 __all__ = ["BACKENDS", "MAX_CELLS", "SweepOutcome", "SweepSettings", "sweep"]
 
-BACKENDS = ("inproc", "ray")
-# Imported on use, as compare does: Ray is the optional rllib extra.
-_RAY_RUNNER = "vform_eval.sweep_ray:run_episodes"
+BACKENDS = ("inproc", "ray")  # ray's runner is imported on use, as compare's: the rllib extra
 
 
 @dataclass(frozen=True)
@@ -177,9 +174,10 @@ def _in_process(jobs: Sequence[Job], settings, factory) -> Iterator[tuple[int, d
 
 
 def _ray_runner():
-    module, _, attribute = _RAY_RUNNER.partition(":")
     try:
-        return getattr(importlib.import_module(module), attribute)
+        from vform_eval.sweep_ray import run_episodes  # Ray: the rllib extra
+
+        return run_episodes
     except ModuleNotFoundError as exc:
         if exc.name != "ray":
             raise
@@ -213,7 +211,8 @@ def sweep(
         out: The sweep folder: created if missing; an existing one must be empty or one
             vform sweep wrote (:func:`vform_eval.sweep_folder.sweep_refusal`).
         grid: EnvConfig field -> the values to try (the cells: their cartesian product).
-        policies: Policy specs (:class:`vform_eval.policies.PolicySpec`).
+        policies: Policy specs (:class:`vform_eval.policies.PolicySpec`) or classes /
+            factories of your own (:mod:`vform_model.policy`), as ``compare`` takes them.
         scenario: A registered scenario, built per seed (ignored with ``map_task``).
         seeds: Scenario build and reset seeds.
         overrides: Fixed EnvConfig options of every episode (not gridded).

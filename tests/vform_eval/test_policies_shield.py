@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import vform_env
+from baselines import kinds
 from baselines.classic import PotentialFieldPolicy, RandomPolicy
 from controllers.policy import DMPCPolicy
 from controllers.shield import ShieldedPolicy
@@ -61,7 +62,7 @@ def test_bc_and_dagger_are_saved_kinds():
     assert {"bc", "dagger"} <= set(TRAINED_KINDS) <= set(SAVED_KINDS)
     for kind in ("bc", "dagger"):
         spec = PolicySpec.parse(f"{kind}:runs/x/model.zip")
-        assert spec.trained and spec.kind == kind and spec.loader == "trained"
+        assert spec.trained and spec.kind == kind and kinds.SAVED[kind] is kinds.SAVED["ppo"]
         with pytest.raises(ValueError, match=f"give the saved model as {kind}:PATH"):
             PolicySpec.parse(kind)
 
@@ -139,11 +140,8 @@ def test_a_saved_model_behind_the_shield_is_loaded_once(monkeypatch):
             binds.append((self.model, name))
             return Bound()
 
-    def resolve(name):
-        assert name == "trained"
-        return lambda *args: loads.append(args) or Loaded()
-
-    monkeypatch.setattr("vform_eval.policies._resolve", resolve)
+    saved = {**kinds.SAVED, "dagger": lambda *args: loads.append(args) or Loaded()}
+    monkeypatch.setattr(kinds, "SAVED", saved)
     env = vform_env.parallel_env("open", max_steps=5)
     specs = ["dagger:runs/d/model.zip", "dagger:runs/d/model.zip+shield"]
     factory = PolicyFactory(specs, [env])
