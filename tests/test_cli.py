@@ -13,7 +13,7 @@ import pytest
 from PIL import Image
 
 from controllers.config import PARAM_NAMES, DMPCConfig
-from vform_cli.main import main
+from vform_cli.main import build_parser, joined_negative_values, main
 from vform_eval import policies, run_folder
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -526,3 +526,20 @@ def test_compare_takes_dmpc_options(tmp_path, capsys, monkeypatch):
         "horizon must be",
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cmp"]
+
+
+def test_negative_coordinates_are_values_not_options():
+    # ROS map origins are usually negative: `--start -5,-15` is the start, not a flag.
+    argv = ["plan", "--map", "m.yaml", "--start", "-5,-15", "--goal", "-1.5, 2e1", "--out", "p"]
+    args = build_parser().parse_args(joined_negative_values(argv))
+    assert args.start == (-5.0, -15.0) and args.goal == (-1.5, 20.0)
+    assert joined_negative_values(["--start=-5,-15", "-5"]) == ["--start=-5,-15", "-5"]
+    assert joined_negative_values(["--quiet", "--start", "-x,1"]) == ["--quiet", "--start", "-x,1"]
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0
+    printed = capsys.readouterr().out.split()
+    assert printed[0] == "vform" and printed[1][0].isdigit()

@@ -15,11 +15,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import signal
 import sys
 import threading
 import warnings
 from collections.abc import Sequence
+from importlib import metadata
 
 from vform_cli.errors import UsageError, one_line
 
@@ -44,12 +46,21 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {one_line(message)}\n")
 
 
+def version() -> str:
+    """The installed vform's version (``unknown`` when run from a tree never installed)."""
+    try:
+        return metadata.version("vform")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="vform",
         description="Layered virtual-leader DMPC for V formations of omni robots: "
         "scenarios, runs, reports, RL baselines.",
     )
+    parser.add_argument("--version", action="version", version=f"vform {version()}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _SUBCOMMANDS:
         importlib.import_module(f"vform_cli.{name}").add_parser(commands)
@@ -67,6 +78,24 @@ _USER_ERRORS = (UsageError, ValueError, OSError, MemoryError)
 INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
 
 
+# A list of numbers that starts with a minus (`--start -5,-15`, a ROS map's origin): argparse
+# reads a lone negative number as a value but this as an unknown option.
+_NEGATIVE_LIST = re.compile(r"^-\d[\d.eE+-]*(,\s*[+-]?\d[\d.eE+-]*)+$")
+
+
+def joined_negative_values(argv: Sequence[str]) -> list[str]:
+    """``argv`` with ``--flag -5,-15`` written as ``--flag=-5,-15``, so that argparse takes
+    a comma-separated list of numbers starting with a minus as the flag's value."""
+    out: list[str] = []
+    for token in argv:
+        last = out[-1] if out else ""
+        if _NEGATIVE_LIST.match(token) and last.startswith("--") and "=" not in last:
+            out[-1] = f"{last}={token}"
+        else:
+            out.append(token)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs ``vform ARGS``; returns the exit status (2: bad input, one line on stderr;
     130: interrupted, one line). ``argv`` ``None``: the program's own arguments, and this
@@ -74,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = "vform"
     try:
         parser = build_parser()
-        args = parser.parse_args(argv)
+        args = parser.parse_args(joined_negative_values(sys.argv[1:] if argv is None else argv))
         command = f"vform {args.command}" if args.command else command
         return _run(parser, args)
     except KeyboardInterrupt:
