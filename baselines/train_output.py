@@ -16,8 +16,12 @@ files of its owner, which are never touched. The rules, checked before any work 
   is replaced — ``train.json``, the model, ``tb/`` and ``checkpoints/``, so that a later
   ``--resume`` cannot pick a checkpoint of the run before — provided every entry in them
   is of a name vform writes (otherwise the one line names the others).
-* ``tb/`` or ``checkpoints/`` without a vform ``train.json`` (an interrupted training, or
-  someone's own folders) are refused unless ``resume`` continues there.
+* ``tb/`` or ``checkpoints/`` without a vform ``train.json`` are refused unless ``resume``
+  continues there, or they are those of a vform training that stopped before its end (a
+  full disk, a crash, Ctrl-C): :data:`UNFINISHED` beside them says so, and ``overwrite``
+  then replaces them (every entry of a name vform writes), so that a failed training never
+  blocks its own rerun. Nothing is deleted when a training fails: its checkpoints are left
+  for ``--resume``.
 
 :class:`TrainingWrite` carries it out. :meth:`~TrainingWrite.start`, once the training is
 about to write, moves the earlier training's entries aside into a hidden
@@ -60,6 +64,7 @@ __all__ = [
     "SUMMARY",
     "SUMMARY_KEYS",
     "TB",
+    "UNFINISHED",
     "TrainingOutput",
     "TrainingWrite",
     "check_training_output",
@@ -73,6 +78,10 @@ CHECKPOINTS = "checkpoints"
 TB = "tb"
 OUTPUT_ENTRIES = (SUMMARY, MODEL, CHECKPOINT, CHECKPOINTS, TB)
 """What a training writes into its folder (SB3: ``model.zip``, RLlib: ``checkpoint/``)."""
+UNFINISHED = ".vform-unfinished-training"
+"""Written into the folder when a training starts writing, removed when it has finished:
+left behind, it vouches that the ``tb/`` and ``checkpoints/`` beside it are vform's."""
+_UNFINISHED_TEXT = "vform train: a training that has not finished (yet) wrote here\n"
 # The keys every release of `vform train` (SB3 since the first, RLlib since its own) wrote.
 SUMMARY_KEYS = frozenset(
     {
@@ -256,6 +265,16 @@ def check_training_output(
             )
         leftovers = [name for name in (TB, CHECKPOINTS) if name in entries]
         if leftovers and not resume:
+            if _unfinished(out_dir):
+                if overwrite:
+                    _refuse_foreign(out_dir, leftovers)
+                    return TrainingOutput(out_dir, **asked, replace=tuple(leftovers))
+                hint = "continue it with --resume CHECKPOINT, " if backend == "sb3" else ""
+                raise OutputFolderError(
+                    f"refusing to write {out_dir}: it holds a vform training that did not "
+                    f"finish ({'/, '.join(leftovers)}/, no train.json); {hint}replace it with "
+                    "--overwrite, or choose another folder"
+                )
             hint = "continue it with --resume CHECKPOINT, or " if backend == "sb3" else ""
             raise OutputFolderError(
                 f"refusing to write {out_dir}: it holds {'/, '.join(leftovers)}/ but no "
@@ -269,6 +288,12 @@ def check_training_output(
         shown = out_dir / (product if product in entries else SUMMARY)
         flags = "--overwrite or --resume" if backend == "sb3" else "--overwrite"
         raise FileExistsError(f"{shown} already exists (pass {flags})")
+    _refuse_foreign(out_dir, entries)
+    return TrainingOutput(out_dir, **asked, summary=summary, replace=tuple(entries))
+
+
+def _refuse_foreign(out_dir: Path, entries: list[str]) -> None:
+    """Refuses to replace ``entries`` if any holds a file of a name vform does not write."""
     try:
         foreign = [path for name in entries for path in _foreign(out_dir, name)]
     except OSError as exc:
@@ -282,7 +307,18 @@ def check_training_output(
             f"refusing to replace the training in {out_dir}: it holds files vform did not "
             f"write ({', '.join(foreign[:5])}{more})"
         )
-    return TrainingOutput(out_dir, **asked, summary=summary, replace=tuple(entries))
+
+
+def _unfinished(out_dir: Path) -> bool:
+    """Whether :data:`UNFINISHED` of vform's is in ``out_dir`` (a regular file, not a link,
+    with the text vform writes)."""
+    path = out_dir / UNFINISHED
+    try:
+        if path.is_symlink() or not path.is_file() or path.stat().st_size > 1024:
+            return False
+        return path.read_text(encoding="utf-8", errors="replace") == _UNFINISHED_TEXT
+    except OSError:
+        return False
 
 
 def _remove(path: Path) -> None:
@@ -306,9 +342,11 @@ class TrainingWrite:
         self.aside: Path | None = None
 
     def start(self) -> None:
-        """Creates the folder; with ``overwrite``, checks it again and moves the earlier
-        training's entries aside."""
+        """Creates the folder and marks it :data:`UNFINISHED`; with ``overwrite``, checks it
+        again and moves the earlier training's entries aside."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        if not os.path.lexists(self.out_dir / UNFINISHED):
+            write_text_atomically(self.out_dir / UNFINISHED, _UNFINISHED_TEXT)
         if not self.output.replace:
             return
         output = self.output
@@ -365,7 +403,10 @@ class TrainingWrite:
         return write_text_atomically(path, text, overwrite=self.output.in_place)
 
     def finish(self) -> None:
-        """Deletes the earlier training, now that this one is complete."""
+        """Deletes the earlier training and the :data:`UNFINISHED` mark, now that this one
+        is complete."""
+        if _unfinished(self.out_dir):
+            os.unlink(self.out_dir / UNFINISHED)
         if self.aside is not None:
             shutil.rmtree(self.aside, ignore_errors=True)
             self.aside = None
@@ -376,7 +417,7 @@ class TrainingWrite:
         the aside (never deleted)."""
         aside, self.aside = self.aside, None
         if aside is None:
-            return
+            return  # the UNFINISHED mark stays: it lets --overwrite replace what was written
         for name in OUTPUT_ENTRIES:
             path = self.out_dir / name
             try:
@@ -390,5 +431,7 @@ class TrainingWrite:
             if [entry.name for entry in aside.iterdir()] == [STAGING_MARKER]:
                 drop_marker(aside)
                 os.rmdir(aside)
+            if os.path.lexists(self.out_dir / SUMMARY) and _unfinished(self.out_dir):
+                os.unlink(self.out_dir / UNFINISHED)  # the earlier, finished training is back
         except OSError:
             pass  # something could not be put back: it stays there, marked as vform's

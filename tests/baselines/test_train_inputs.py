@@ -431,3 +431,51 @@ def test_reward_scaling_is_chosen_and_recorded(tmp_path, capsys):
             "rllib", "--reward-scaling", "none", "--out", str(tmp_path / "rllib")]  # fmt: skip
     err = _one_line_error(argv, capsys)
     assert err.endswith("--reward-scaling is a --backend sb3 option"), err
+
+
+def test_a_training_that_failed_on_a_full_disk_does_not_block_its_rerun(
+    tmp_path, capsys, monkeypatch
+):
+    # The disk fills while the model is written: tb/ and checkpoints/ are left (a later
+    # --resume may want them); the folder says they are vform's, so --overwrite replaces them.
+    proj = tmp_path / "proj"
+    real = train_module.TrainingWrite.install_model
+
+    def full(self, save):
+        raise OSError(errno.ENOSPC, "No space left on device", str(self.out_dir / "model.zip"))
+
+    monkeypatch.setattr(train_module.TrainingWrite, "install_model", full)
+    argv = ["train", "--algo", "ppo", "--scenario", "open", "--timesteps", "160", "--hp",
+            "n_steps=32", "--hp", "batch_size=80", "--hp", "n_epochs=2", "--envs", "1",
+            "--max-steps", "40", "--checkpoint-every", "160", "--quiet"]  # fmt: skip
+    argv += ["--out", str(proj)]
+    assert "No space left on device" in _one_line_error(argv, capsys)
+    assert {"tb", "checkpoints"} <= {p.name for p in proj.iterdir()}
+    assert not (proj / "train.json").exists()
+    left = _tree(proj)
+    monkeypatch.setattr(train_module.TrainingWrite, "install_model", real)
+    err = _one_line_error(argv, capsys)
+    assert "a vform training that did not finish" in err and "--overwrite" in err, err
+    assert _tree(proj) == left
+    assert main([*argv, "--overwrite"]) == 0
+    after = _tree(proj)
+    assert "model.zip" in after and "train.json" in after
+    assert not [name for name in after if name.startswith(".")]  # no mark, no aside left
+    assert len([name for name in after if "tfevents" in name]) == 1  # the new run's only
+
+
+def test_tb_and_checkpoints_of_someone_else_beside_a_forged_mark_are_still_refused(
+    tmp_path, trained, no_training
+):
+    proj = _copy_of(trained, tmp_path / "proj")
+    (proj / "train.json").unlink()
+    (proj / "model.zip").unlink()
+    (proj / ".vform-unfinished-training").write_text("anything\n")  # not the text vform writes
+    with pytest.raises(OutputFolderError, match=r"but no train\.json of vform's"):
+        _tiny(proj, hyperparameters=TINY_PPO, overwrite=True)
+    (proj / ".vform-unfinished-training").unlink()
+    train_module.TrainingWrite(train_module.check_training_output(tmp_path / "x", "sb3")).start()
+    shutil.copy(tmp_path / "x" / ".vform-unfinished-training", proj)
+    (proj / "checkpoints" / "best.zip").write_bytes(b"mine")
+    with pytest.raises(OutputFolderError, match=r"files vform did not write"):
+        _tiny(proj, hyperparameters=TINY_PPO, overwrite=True)
