@@ -490,7 +490,10 @@ def test_dmpc_solver_names_the_backend_when_solver_is_not_given(tmp_path, monkey
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--dmpc", "separaton_weight=0"], "unknown DMPCConfig key(s) ['separaton_weight']"),
+        (
+            ["--dmpc", "separaton_weight=0"],
+            "unknown DMPCConfig key 'separaton_weight' (did you mean 'separation_weight'?)",
+        ),
         (["--dmpc", "separation_weight=-1"], "separation_weight must be"),
         (["--dmpc", "horizon=two"], "horizon must be"),
         (["--dmpc", "hessian=newton"], "hessian must be"),

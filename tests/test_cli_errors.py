@@ -342,3 +342,32 @@ def test_ctrl_c_while_the_subcommands_load_is_one_line(capsys, monkeypatch):
     monkeypatch.setattr(importlib, "import_module", interrupted)
     err = _one_line(capsys, main(["compare", "--suite", "smoke", "--out", "unused"]), 130)
     assert err == "vform: interrupted"
+
+
+def test_a_ctrl_c_inside_a_physics_callback_is_given_again_not_lost(monkeypatch):
+    # cffi prints and swallows an exception raised in a C callback (pymunk's collision
+    # handlers): the interrupt there is deferred, not raised.
+    from types import SimpleNamespace
+
+    from vform_cli import main as program
+
+    started = []
+
+    class Timer:
+        def __init__(self, delay, function, args):
+            self.call = (delay, function, args)
+
+        def start(self):
+            started.append(self.call)
+
+    monkeypatch.setattr(program.threading, "Timer", Timer)
+
+    def frame(filename, back=None):
+        return SimpleNamespace(f_code=SimpleNamespace(co_filename=filename), f_back=back)
+
+    inside = frame("/x/vform_env/world.py", frame("/site-packages/pymunk/_callbacks.py"))
+    assert program._interrupt(signal.SIGINT, inside) is None
+    assert started == [(program._RETRY_S, os.kill, (os.getpid(), signal.SIGINT))]
+    with pytest.raises(KeyboardInterrupt):
+        program._interrupt(signal.SIGINT, frame("/x/vform_env/env.py", frame("/x/run_cmd.py")))
+    assert len(started) == 1

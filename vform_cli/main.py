@@ -7,7 +7,9 @@ Ctrl-C is one line and status 130 at any moment of a command: the subcommands (n
 numba, pymunk, matplotlib: a second or two of imports) are imported inside :func:`main`'s
 handler rather than at the top of this module, so an interrupt while they load is caught
 like one during the work; once the command has finished, the program ignores Ctrl-C while
-the interpreter shuts down (its exit status is decided).
+the interpreter shuts down (its exit status is decided). A Ctrl-C that lands inside one of
+pymunk's collision callbacks (Python called from C, where cffi would swallow the
+KeyboardInterrupt) is given again 10 ms later (:func:`_interrupt`).
 """
 
 from __future__ import annotations
@@ -96,11 +98,41 @@ def joined_negative_values(argv: Sequence[str]) -> list[str]:
     return out
 
 
+# pymunk's collision callbacks are Python called from C through cffi, which prints and
+# swallows any exception raised in them: a KeyboardInterrupt raised there was lost (the run
+# went on) or left the physics half-updated (a crash). A Ctrl-C that arrives there is sent
+# again a moment later, when the physics has most likely returned.
+_CALLBACKS = os.path.join("pymunk", "_callbacks.py")
+_RETRY_S = 0.01
+
+
+def _inside_c_callback(frame) -> bool:
+    while frame is not None:
+        if frame.f_code.co_filename.endswith(_CALLBACKS):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _interrupt(signum: int, frame) -> None:
+    """SIGINT as Python's own handler gives it (KeyboardInterrupt), except inside a physics
+    callback, where it is given again :data:`_RETRY_S` later."""
+    if _inside_c_callback(frame):
+        retry = threading.Timer(_RETRY_S, os.kill, (os.getpid(), signal.SIGINT))
+        retry.daemon = True
+        retry.start()
+        return
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs ``vform ARGS``; returns the exit status (2: bad input, one line on stderr;
     130: interrupted, one line). ``argv`` ``None``: the program's own arguments, and this
-    is the program (Ctrl-C is then ignored on the way out)."""
+    is the program (Ctrl-C is then ignored on the way out, and never lost in the physics)."""
     command = "vform"
+    program = argv is None and threading.current_thread() is threading.main_thread()
+    if program and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _interrupt)
     try:
         parser = build_parser()
         args = parser.parse_args(joined_negative_values(sys.argv[1:] if argv is None else argv))
@@ -112,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"\n{command}: interrupted", file=sys.stderr)
         return INTERRUPTED
     finally:
-        if argv is None and threading.current_thread() is threading.main_thread():
+        if program:
             # Atexit handlers (Ray's, tqdm's) must not print a traceback for a late Ctrl-C.
             signal.signal(signal.SIGINT, signal.SIG_IGN)
 

@@ -53,9 +53,13 @@ def test_frozen():
         lambda: DMPCConfig.from_dict({"horizon": 4, "horizen": 4}),
     ],
 )
-def test_unknown_key_raises_naming_it_and_listing_valid_keys(build):
-    with pytest.raises(ValueError, match="horizen") as info:
+def test_unknown_key_raises_naming_it_and_the_key_meant(build):
+    with pytest.raises(
+        ValueError, match=r"unknown DMPCConfig key 'horizen' \(did you mean 'horizon'\?\)"
+    ):
         build()
+    with pytest.raises(ValueError, match="horizen") as info:  # nothing close: every key listed
+        DMPCConfig.from_dict({"horizen": 4, "qqq": 1})
     assert "safety_radius" in str(info.value)
 
 
