@@ -23,7 +23,7 @@ from typing import Any
 
 from baselines.sb3 import SB3Policy
 from baselines.train_record import action_convention, model_file, training_summary
-from vform_env.config import EnvConfig
+from vform_env.config import EnvConfig, env_options
 
 __all__ = [
     "RENAMED_OPTIONS",
@@ -93,27 +93,15 @@ class ProvenanceWarning(UserWarning):
     """A model's training env options are unknown (in part), so they could not be checked."""
 
 
-def env_options(env) -> dict[str, Any] | None:
-    """Every :class:`vform_env.EnvConfig` field of ``env`` as it is in effect: the fields
-    left to the scenario (robot count, spacing, branch angle, leader, noise) and the episode
-    cap are replaced by their resolved values. ``None`` for an env that is not a vform env.
-    """
-    base = getattr(env, "unwrapped", env)
-    config, spec = getattr(base, "config", None), getattr(base, "formation_spec", None)
-    if not isinstance(config, EnvConfig) or spec is None:
-        return None
-    options = {name: getattr(config, name) for name in EnvConfig.field_names()}
-    options.update(
-        num_robots=int(spec.num_robots),
-        spacing=float(spec.spacing),
-        half_angle_deg=float(spec.half_angle_deg),
-        leader_index=int(spec.leader),
-        noise=bool(base.noise),
-        max_steps=int(base.max_steps),
-        # One string, as --set takes it: a JSON list would read as "varied over a suite".
-        failures=",".join(config.failures),
-    )
-    return options
+def _as_recorded_now(recorded: dict[str, Any]) -> dict[str, Any]:
+    """A train.json's ``env_options`` under today's names and conventions: renamed fields
+    (:data:`RENAMED_OPTIONS`), and a ``length_scale`` of ``None``, which the env recorded
+    before it resolved the scale (it then stood for the scenario's, always 1 when left
+    unresolved), as 1.0."""
+    out = {RENAMED_OPTIONS.get(name, name): value for name, value in recorded.items()}
+    if "length_scale" in out and out["length_scale"] is None:
+        out["length_scale"] = 1.0
+    return out
 
 
 def _matches(trained: Any, now: Any) -> bool:
@@ -149,7 +137,7 @@ def check_env_options(spec: str, model: str | Path, env, allow_mismatch: bool = 
         recorded = {} if summary is None else summary.get("env_overrides") or {}
         if not isinstance(recorded, dict):
             raise ValueError(f"{summary_path}: env_overrides is not an object")
-    recorded = {RENAMED_OPTIONS.get(name, name): value for name, value in recorded.items()}
+    recorded = _as_recorded_now(recorded)
     differences = [
         f"{name}: {recorded[name]!r} trained vs {now[name]!r} now"
         for name in EnvConfig.field_names()
@@ -205,7 +193,7 @@ def check_init_options(spec: str, model: str | Path, options: dict[str, Any]) ->
             f"{spec}: no train.json with env_options beside the model, so the env options "
             "it was trained under are unknown and were not checked"
         ]
-    recorded = {RENAMED_OPTIONS.get(name, name): value for name, value in recorded.items()}
+    recorded = _as_recorded_now(recorded)
     differences = [
         f"{name}: {recorded[name]!r} trained vs {options[name]!r} now"
         for name in EnvConfig.field_names()

@@ -131,7 +131,7 @@ class EnvFactory:
         for task in self.tasks:
             caps = [m for m in (task.max_steps, self.max_steps) if m is not None]
             overrides = {**self.overrides, "max_steps": min(caps) if caps else None}
-            options = suites.env_options(task, overrides)  # the entry's own, e.g. its channel
+            options = suites.entry_options(task, overrides)  # the entry's own, e.g. its channel
             envs.append(vform_env.parallel_env(_scenario(task), **options))
         return envs[0] if len(envs) == 1 else TaskCycle(envs, self.start)
 

@@ -109,12 +109,13 @@ def _json_value(value):
     return [_json_value(v) for v in value] if isinstance(value, tuple | list) else value
 
 
-def build_env(args: argparse.Namespace):
+def build_env(args: argparse.Namespace, overrides: dict | None = None):
     """The env of ``args``: the scenario (``--scenario`` or ``--map``, built for the V the
-    options fly) with ``--moving``'s obstacles added, under the env options given; a bad
+    options fly) with ``--moving``'s obstacles added, under the env options given
+    (``overrides``: :func:`env_overrides` of ``args``, worked out once by the caller); a bad
     option or file fails here, before any episode."""
     check_scenario_args(args)
-    overrides = env_overrides(args)
+    overrides = env_overrides(args) if overrides is None else overrides
     # The file first: a malformed one is reported before a scenario is planned.
     moving = load_moving(args.moving) if args.moving is not None else ()
     scenario = build_scenario(args, args.seed, overrides, map_task(args))
@@ -130,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
     check_output_folder(args.out, args.overwrite)
     spec = PolicySpec.parse(args.policy)
     solver, dmpc = dmpc_options(args, uses_dmpc=spec.uses_dmpc)
-    env = build_env(args)
+    given = env_overrides(args)
+    env = build_env(args, given)
     if spec.uses_dmpc and env.length_scale != 1:
         # The DMPC at the env's length scale (--scale's, or the scenario's own).
         dmpc = scaled_dmpc(dmpc, {"length_scale": env.length_scale})
@@ -156,7 +158,6 @@ def run(args: argparse.Namespace) -> int:
         record.meta["dmpc"] = dmpc
     # What the command line gave (record_episode's env_options is what the env ran under,
     # the moving_obstacles it flew among); likewise only when given.
-    given = env_overrides(args)
     if given:
         record.meta["env_overrides"] = {k: _json_value(v) for k, v in given.items()}
     if args.moving is not None:

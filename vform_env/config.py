@@ -37,6 +37,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from vform_env.failure_spec import FAILURE_MODES, failure_strings, parse_failure
 from vform_env.limits import (
     MAX_COMM_DELAY,
@@ -90,6 +92,7 @@ __all__ = [
     "SCALED_LENGTHS",
     "SCALED_SPEEDS",
     "EnvConfig",
+    "env_options",
     "failure_strings",
     "parse_failure",
     "scaled_spacing",
@@ -653,6 +656,28 @@ class EnvConfig:
 
 
 EnvConfig.__doc__ = (EnvConfig.__doc__ or "").rstrip() + "\n\n" + options_doc(EnvConfig)
+
+
+def env_options(env: Any, changed_only: bool = False) -> dict[str, Any] | None:
+    """Every option ``env`` (a vform env, wrapped or not) runs under, as JSON holds it: its
+    ``options``, none left to the scenario, ``failures`` as one comma string (as ``--set``
+    takes it; a JSON list would read as "varied over a suite"). ``changed_only``: only those
+    that differ from :class:`EnvConfig`'s defaults (a run's ``meta.json``). ``None`` for an
+    env that is not a vform env. The one reading of the options in force: runs, training
+    summaries and model provenance all record this."""
+    options = getattr(getattr(env, "unwrapped", env), "options", None)
+    if not isinstance(options, EnvConfig):
+        return None
+    default = EnvConfig()
+    out = {}
+    for name in EnvConfig.field_names():
+        value = getattr(options, name)
+        if changed_only and value == getattr(default, name):
+            continue
+        if name == "failures":
+            value = ",".join(value)
+        out[name] = value.item() if isinstance(value, np.generic) else value
+    return out
 
 
 def with_max_cycles(overrides: dict[str, Any], max_cycles: Any) -> dict[str, Any]:

@@ -498,6 +498,18 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         self.max_nearby = min(config.max_nearby, n - 1)
         self.moving = MovingSet(self.scenario.moving_obstacles)
         self._failures = FailureSchedule(config.failures, n)
+        # Every option in force, none left to the scenario: what the env runs under, as
+        # records and model provenance read it (vform_env.config.env_options).
+        self.options: EnvConfig = dataclasses.replace(
+            config,
+            num_robots=int(self.formation_spec.num_robots),
+            spacing=float(self.formation_spec.spacing),
+            half_angle_deg=float(self.formation_spec.half_angle_deg),
+            leader_index=int(self.formation_spec.leader),
+            noise=bool(self.noise),
+            max_steps=int(self.max_steps),
+            length_scale=float(scale),
+        )
 
         # The reference is only ever read at multiples of dt: tabulate it once, up to a
         # horizon past its end, after which it stands still and the last rows repeat.

@@ -36,7 +36,7 @@ __all__ = [
     "ScenarioChangedError",
     "SuiteEntry",
     "build",
-    "env_options",
+    "entry_options",
     "suite",
     "suite_names",
 ]
@@ -79,7 +79,8 @@ class SuiteEntry:
         EnvConfig.from_overrides(dict(frozen))  # a bad option fails at load, not mid-suite
 
     @property
-    def env_options(self) -> dict[str, Any]:
+    def fixed_options(self) -> dict[str, Any]:
+        """The env options the entry fixes (its task: a channel, failures, ...)."""
         return dict(self.options)
 
     @property
@@ -124,7 +125,7 @@ def suite(name: str) -> list[SuiteEntry]:
 
 def build(entry: SuiteEntry) -> Scenario:
     """The entry's scenario (for the V its options fly), checked against its frozen hash."""
-    scenario = _scenario(entry.scenario, entry.seed, entry.env_options)
+    scenario = _scenario(entry.scenario, entry.seed, entry.fixed_options)
     actual = scenario.content_hash()
     if actual != entry.content_hash:
         raise ScenarioChangedError(
@@ -135,13 +136,13 @@ def build(entry: SuiteEntry) -> Scenario:
     return scenario
 
 
-def env_options(entry: SuiteEntry, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The env options of an episode on ``entry``: its own, plus ``overrides``.
+def entry_options(entry: SuiteEntry, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The env options an episode on ``entry`` asks for: its own, plus ``overrides``.
 
     Raises:
         ValueError: An override changes an option the entry fixes (the task itself).
     """
-    options = entry.env_options
+    options = entry.fixed_options
     for key, value in (overrides or {}).items():
         if key in options and options[key] != value:
             raise ValueError(

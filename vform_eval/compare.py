@@ -76,7 +76,7 @@ def entry_env(entry: Entry, max_steps: int | None, overrides: dict | None = None
     """The env of a suite entry (built from the registry, its hash checked) or of a map
     entry (built already) under the comparison's cap and env overrides."""
     caps = [m for m in (entry.max_steps, max_steps) if m is not None]
-    options = suites.env_options(entry, overrides)  # the entry's own, e.g. its channel
+    options = suites.entry_options(entry, overrides)  # the entry's own, e.g. its channel
     scenario = entry.built if isinstance(entry, MapEntry) else suites.build(entry)
     return vform_env.parallel_env(scenario, **{**options, "max_steps": min(caps) if caps else None})
 

@@ -172,7 +172,8 @@ class MapEntry:
         return self.built.name
 
     @property
-    def env_options(self) -> dict[str, Any]:
+    def fixed_options(self) -> dict[str, Any]:
+        """A map entry fixes no env option."""
         return {}
 
     @property

@@ -13,7 +13,6 @@ the wrapped model's). :func:`record_episode` drives one episode and returns an
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -21,7 +20,7 @@ from tqdm import tqdm
 
 from controllers.architectures import traffic_of
 from controllers.shield import shield_of
-from vform_env.config import EnvConfig, parse_failure
+from vform_env.config import env_options, parse_failure
 from vform_env.env import VFormationEnv
 from vform_eval.record import EpisodeRecord
 from vform_model.policy import Policy
@@ -45,26 +44,6 @@ def _per_robot(name: str, values, live: np.ndarray, n: int, fill: float, dtype: 
             f"or ({len(live)},) for the robots acting"
         )
     return out
-
-
-def _json_safe(value):
-    """A config value as JSON holds it (tuples as lists, numpy scalars as numbers)."""
-    if isinstance(value, tuple | list):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
-def env_options(env: VFormationEnv) -> dict:
-    """The env's options that differ from :class:`vform_env.EnvConfig`'s defaults: with the
-    scenario, what the episode ran under (``meta.json``'s ``env_options``)."""
-    default = EnvConfig()
-    return {
-        f.name: _json_safe(getattr(env.config, f.name))
-        for f in dataclasses.fields(env.config)
-        if getattr(env.config, f.name) != getattr(default, f.name)
-    }
 
 
 def failure_modes(env: VFormationEnv) -> np.ndarray:
@@ -166,7 +145,7 @@ def record_episode(
         "noise": env.noise,
         "steps": env.steps,
         "fallbacks": dict(fallbacks) if fallbacks is not None else None,
-        "env_options": env_options(env),
+        "env_options": env_options(env, changed_only=True),
     }
     # What an MPC architecture sent and what a shield changed, for the episode (else none).
     for key, summary in (("traffic", traffic_of(policy)), ("shield", shield_of(policy))):

@@ -48,10 +48,10 @@ def test_each_entry_builds_the_env_its_condition_names():
 
 def test_a_comparison_may_add_env_options_but_not_change_an_entrys():
     entry = next(e for e in suites.suite("hard") if e.label == "paper-comm/0")
-    assert suites.env_options(entry, {"obs_ages": True})["comm_loss"] == 0.3
-    assert suites.env_options(entry, {"comm_loss": 0.3})["comm_loss"] == 0.3
+    assert suites.entry_options(entry, {"obs_ages": True})["comm_loss"] == 0.3
+    assert suites.entry_options(entry, {"comm_loss": 0.3})["comm_loss"] == 0.3
     with pytest.raises(ValueError, match=r"fixes comm_loss=0\.3") as error:
-        suites.env_options(entry, {"comm_loss": 0.0})
+        suites.entry_options(entry, {"comm_loss": 0.0})
     assert "paper-comm/0" in str(error.value)
 
 

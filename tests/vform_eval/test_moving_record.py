@@ -128,11 +128,17 @@ def test_the_run_folder_keeps_the_arrays_and_report_recomputes_the_metrics(
     assert np.array_equal(loaded.failed_at, crossing.failed_at)
     meta = json.loads((crossing_run / "meta.json").read_text())
     assert [o["radius"] for o in meta["moving_obstacles"]] == [0.8, 0.5]
+    # What the episode ran under, every option the scenario left resolved (the V, the scale).
     assert meta["env_options"] == {
+        "num_robots": 5,
+        "spacing": 2.0,
+        "half_angle_deg": 45.0,
+        "leader_index": 2,
         "max_steps": 60,
         "noise": False,
         "reward": "learning",
         "observation": "v2",
+        "length_scale": 1.0,
     }
     copy = tmp_path / "copy"
     copy.mkdir()
@@ -215,10 +221,8 @@ def test_the_failures_run_folder_round_trips_and_recomputes(failing, tmp_path):
     assert data["failed_at"].tolist() == [10, -1, 30, -1, -1]
     assert data["failure_mode"].tolist() == ["stop", "", "remove", "", ""]
     assert data["moving_obstacles"].shape == (len(failing.t), 0, 2)
-    assert json.loads((out / "meta.json").read_text())["env_options"]["failures"] == [
-        "robot_2@3.0:remove",
-        "robot_0@1.0:stop",
-    ]
+    failures = json.loads((out / "meta.json").read_text())["env_options"]["failures"]
+    assert failures == "robot_2@3.0:remove,robot_0@1.0:stop"  # as --set failures=... takes it
     before = (out / "metrics.json").read_text()
     write_report(out)
     assert json.loads((out / "metrics.json").read_text()) == json.loads(before)
