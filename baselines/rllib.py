@@ -12,7 +12,7 @@ include_dashboard=False)``), or joins a running cluster with ``address`` (``"aut
 (:mod:`baselines.train`), with an RLlib checkpoint where SB3 has ``model.zip``:
 
 * ``checkpoint/`` — the final Algorithm checkpoint (``algo.save_to_path``); its RLModule is
-  ``checkpoint/learner_group/learner/rl_module/shared``; ``vform compare --policies
+  ``checkpoint/learner_group/learner/rl_module/shared``; ``vform compare --policy
   rllib:DIR`` loads it (:mod:`baselines.rllib_policy`);
 * ``train.json`` — the SB3 path's keys where they apply (algo, scenario or suite with
   content hashes, timesteps, seed, wall time, env overrides, ``env_options`` as

@@ -7,7 +7,7 @@ through :func:`train` as well; ``init`` starts PPO from such a model's policy.)
 :mod:`baselines.sb3`, learns for ``timesteps`` *agent* transitions (one robot for one
 control step; an env step of N robots is N of them), and leaves in ``out_dir``:
 
-* ``model.zip`` — the trained model (``vform compare --policies ppo:DIR/model.zip``);
+* ``model.zip`` — the trained model (``vform compare --policy ppo:DIR/model.zip``);
 * ``train.json`` — algorithm, scenario or suite (with content hashes), timesteps, seed,
   wall time, env overrides, ``env_options`` (every :class:`vform_env.EnvConfig` field of the
   training envs as resolved, a list where a suite's scenarios differ: what

@@ -3,7 +3,7 @@
 The same job as ``vform run --scenario paper --policy dmpc --out runs/paper``, for users who
 script instead of using the command line:
 
-    python examples/paper_experiment.py --out runs/paper_api [--steps 300] [--robots 5]
+    python examples/paper_experiment.py --out runs/paper_api [--max-steps 300] [--robots 5]
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from vform_model.formation import FormationSpec
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/paper_api"))
-    parser.add_argument("--steps", type=int, default=None, help="cap the episode length")
+    parser.add_argument("--max-steps", type=int, default=None, help="cap the episode length")
     parser.add_argument("--robots", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -35,7 +35,7 @@ def main() -> None:
     # 1. The scenario: the paper's map, A* + CHOMP path and four extra obstacles.
     scenario = scenarios.get_scenario("paper", args.seed, FormationSpec(args.robots))
     # 2. The env, with Table 1's measurement noise on.
-    overrides = {"noise": True} if args.steps is None else {"noise": True, "max_steps": args.steps}
+    overrides = {"noise": True, "max_steps": args.max_steps}  # None: the reference's duration
     env = vform_env.parallel_env(scenario, **overrides)
     # 3. The reference policy: Table 1's parameters, our compiled SQP.
     policy = DMPCPolicy.from_env(env, DMPCConfig(solver="sqp"))

@@ -3,7 +3,7 @@
 Creates the default scenario, runs a policy (here: random actions, replace with yours),
 and saves a few rendered frames as an animated GIF.
 
-    python examples/quickstart.py --steps 100 --out runs/quickstart
+    python examples/quickstart.py --max-steps 100 --out runs/quickstart
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ import vform_env
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="paper")
-    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--max-steps", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/quickstart"))
     args = parser.parse_args()
 
-    env = vform_env.parallel_env(args.scenario, render_mode="rgb_array", max_steps=args.steps)
+    env = vform_env.parallel_env(args.scenario, render_mode="rgb_array", max_steps=args.max_steps)
     observations, infos = env.reset(seed=args.seed)
     for agent in env.agents:  # spaces are fixed and shared by every agent
         env.action_space(agent).seed(args.seed)

@@ -41,7 +41,7 @@ def short_run(tmp_path_factory):
             "dmpc",
             "--out",
             str(out),
-            "--steps",
+            "--max-steps",
             "40",
             "--quiet",
             "--video",
@@ -128,7 +128,7 @@ def _fails(args, capsys, message):
 )
 def test_bad_input_is_one_line_exit_2_and_leaves_no_folder(tmp_path, capsys, extra, message):
     out = tmp_path / "run"
-    _fails(["run", "--out", str(out), "--steps", "5", "--quiet", *extra], capsys, message)
+    _fails(["run", "--out", str(out), "--max-steps", "5", "--quiet", *extra], capsys, message)
     assert not out.exists()
     assert list(tmp_path.iterdir()) == []
 
@@ -191,7 +191,9 @@ def test_bad_maps_and_points(tmp_path, capsys):
 
 
 def test_existing_folder_is_not_overwritten(short_run, capsys):
-    _fails(["run", "--out", str(short_run), "--steps", "5", "--quiet"], capsys, "already exists")
+    _fails(
+        ["run", "--out", str(short_run), "--max-steps", "5", "--quiet"], capsys, "already exists"
+    )
     assert (short_run / "metrics.json").is_file()
 
 
@@ -222,7 +224,7 @@ def test_user_map_run(tmp_path):
                 "8,20",
                 "--goal",
                 "52,20",
-                "--steps",
+                "--max-steps",
                 "20",
                 "--quiet",
                 "--out",
@@ -240,7 +242,11 @@ def test_plan_and_scenarios_commands(tmp_path, capsys):
     with Image.open(tmp_path / "plan.png") as image:
         assert image.size[0] > 400
     assert main(["scenarios"]) == 0
-    assert "paper" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "paper" in out
+    # Every suite with its entries: the hard suite's conditions are named where users look.
+    hard = next(line for line in out.splitlines() if line.startswith("suite hard "))
+    assert "(24 entries)" in hard and "paper-faults/0" in hard
 
 
 def test_console_script_help():
@@ -261,7 +267,7 @@ def test_paper_experiment_example(tmp_path):
             str(ROOT / "examples" / "paper_experiment.py"),
             "--out",
             str(tmp_path / "api"),
-            "--steps",
+            "--max-steps",
             "30",
         ],
         capture_output=True,
@@ -331,7 +337,7 @@ def test_a_changed_suite_scenario_is_a_one_line_error(tmp_path, capsys, monkeypa
             "compare",
             "--suite",
             "smoke",
-            "--policies",
+            "--policy",
             "pf",
             "--out",
             str(tmp_path / "c"),
@@ -352,7 +358,7 @@ def test_table3_is_not_applicable_without_a_solver(tmp_path):
                 "open",
                 "--policy",
                 "pf",
-                "--steps",
+                "--max-steps",
                 "10",
                 "--quiet",
                 "--out",
@@ -378,7 +384,7 @@ def test_set_passes_env_options(tmp_path, capsys):
                 "open",
                 "--policy",
                 "pf",
-                "--steps",
+                "--max-steps",
                 "5",
                 "--quiet",
                 "--set",
@@ -396,7 +402,7 @@ def test_set_passes_env_options(tmp_path, capsys):
             "run",
             "--scenario",
             "open",
-            "--steps",
+            "--max-steps",
             "5",
             "--set",
             "max_steps=9",
@@ -428,7 +434,7 @@ def test_set_passes_env_options(tmp_path, capsys):
                 "compare",
                 "--suite",
                 "smoke",
-                "--policies",
+                "--policy",
                 "pf",
                 "--max-steps",
                 "5",
@@ -463,7 +469,7 @@ def _spy_on_dmpc_configs(monkeypatch) -> list:
 def test_dmpc_options_reach_the_controller_and_are_recorded(tmp_path, monkeypatch, short_run):
     configs = _spy_on_dmpc_configs(monkeypatch)
     out = tmp_path / "literal"
-    argv = ["run", "--scenario", "open", "--steps", "3", "--quiet", "--out", str(out)]
+    argv = ["run", "--scenario", "open", "--max-steps", "3", "--quiet", "--out", str(out)]
     assert main([*argv, "--dmpc", "separation_weight=0", "--dmpc", "terminal_weight=[1,2,3]"]) == 0
     (config,) = configs
     # The paper's exact cost: no robot-robot term; every other field keeps its default.
@@ -480,7 +486,7 @@ def test_dmpc_options_reach_the_controller_and_are_recorded(tmp_path, monkeypatc
 def test_dmpc_solver_names_the_backend_when_solver_is_not_given(tmp_path, monkeypatch):
     configs = _spy_on_dmpc_configs(monkeypatch)
     out = tmp_path / "slsqp"
-    argv = ["run", "--scenario", "open", "--steps", "2", "--quiet", "--out", str(out)]
+    argv = ["run", "--scenario", "open", "--max-steps", "2", "--quiet", "--out", str(out)]
     assert main([*argv, "--dmpc", "solver=slsqp"]) == 0
     assert configs[0].solver == "slsqp"
     meta = json.loads((out / "meta.json").read_text())
@@ -513,18 +519,18 @@ def test_compare_takes_dmpc_options(tmp_path, capsys, monkeypatch):
     configs = _spy_on_dmpc_configs(monkeypatch)
     cmp = tmp_path / "cmp"
     argv = ["compare", "--suite", "smoke", "--max-steps", "2", "--no-plots", "--quiet"]
-    assert main([*argv, "--policies", "dmpc,pf", "--dmpc", "separation_weight=0",
+    assert main([*argv, "--policy", "dmpc,pf", "--dmpc", "separation_weight=0",
                  "--out", str(cmp)]) == 0  # fmt: skip
     assert configs and all(c.separation_weight == 0 for c in configs)
     saved = json.loads((cmp / "comparison.json").read_text())
     assert DMPCConfig.from_dict(saved["dmpc"]) == DMPCConfig(separation_weight=0)
     _fails(
-        [*argv, "--policies", "pf,random", "--dmpc", "horizon=3", "--out", str(tmp_path / "x")],
+        [*argv, "--policy", "pf,random", "--dmpc", "horizon=3", "--out", str(tmp_path / "x")],
         capsys,
         "--dmpc sets options of the dmpc policy",
     )
     _fails(
-        [*argv, "--policies", "dmpc", "--dmpc", "horizon=0", "--out", str(tmp_path / "y")],
+        [*argv, "--policy", "dmpc", "--dmpc", "horizon=0", "--out", str(tmp_path / "y")],
         capsys,
         "horizon must be",
     )
@@ -546,3 +552,44 @@ def test_version(capsys):
     assert stop.value.code == 0
     printed = capsys.readouterr().out.split()
     assert printed[0] == "vform" and printed[1][0].isdigit()
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "value"),
+    [
+        (["compare", "--policies", "pf,random"], ["compare", "--policy", "pf,random"], "policies"),
+        (["compare", "--seeds", "0-2"], ["compare", "--seed", "0-2"], "seeds"),
+        (["sweep", "--policies", "pf"], ["sweep", "--policy", "pf"], "policies"),
+        (["sweep", "--seeds", "0,3"], ["sweep", "--seed", "0,3"], "seeds"),
+        (["run", "--steps", "5"], ["run", "--max-steps", "5"], "max_steps"),
+    ],
+)
+def test_old_spellings_of_a_flag_still_work_and_say_which_to_use(capsys, old, new, value):
+    parser = build_parser()
+    rest = ["--out", "x"]
+    assert getattr(parser.parse_args([*old, *rest]), value) == getattr(
+        parser.parse_args([*new, *rest]), value
+    )
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [
+        f"vform {old[0]}: warning: {old[1]} is deprecated, use {new[1]} "
+        "(the old spelling goes in vform 0.2)"
+    ]
+
+
+@pytest.mark.parametrize("command", ["run", "compare", "sweep", "train", "plan", "scenarios"])
+def test_every_help_shows_the_defaults(capsys, command):
+    with pytest.raises(SystemExit):
+        build_parser().parse_args([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: 0)" in text or "(default 0)" in text  # the seed's
+    assert "--policies" not in text and "--seeds" not in text and "--steps " not in text
+
+
+def test_a_run_that_reaches_its_goal_ends_its_progress_bar_at_100_percent(tmp_path, capsys):
+    # The bar counts to the episode cap; the goal comes earlier, and the bar says complete.
+    assert main(["run", "--scenario", "open", "--out", str(tmp_path / "run")]) == 0
+    bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert "100%" in bar, bar
+    steps = json.loads((tmp_path / "run" / "metrics.json").read_text())["steps"]
+    assert f"{steps}/{steps}" in bar, bar

@@ -27,7 +27,7 @@ from vform_cli.main import build_parser, main
 from vform_eval import run_folder
 
 ROOT = Path(__file__).resolve().parents[1]
-SHORT = ["--scenario", "open", "--policy", "pf", "--steps", "3", "--quiet"]
+SHORT = ["--scenario", "open", "--policy", "pf", "--max-steps", "3", "--quiet"]
 
 
 def _one_line(capsys, code: int, expected: int = 2) -> str:
@@ -65,7 +65,7 @@ def test_report_of_a_missing_folder_in_a_real_process(tmp_path):
     assert len(result.stderr.strip().splitlines()) == 1 and "not found" in result.stderr
 
 
-RANDOM = ["--scenario", "open", "--policy", "random", "--steps", "1000000"]
+RANDOM = ["--scenario", "open", "--policy", "random", "--max-steps", "1000000"]
 
 
 def test_ctrl_c_during_the_episode(tmp_path):

@@ -134,7 +134,7 @@ def test_scale_reaches_the_env_the_v_and_the_planning(depot):
 
 def test_run_on_the_depot_at_scale_03_records_the_scale(tmp_path, depot, capsys):
     out = tmp_path / "run"
-    argv = ["run", *_depot_args(depot), *SCALE, "--steps", "50", "--quiet", "--out", str(out)]
+    argv = ["run", *_depot_args(depot), *SCALE, "--max-steps", "50", "--quiet", "--out", str(out)]
     assert main(argv) == 0
     summary = json.loads(capsys.readouterr().out)
     meta = json.loads((out / "meta.json").read_text())
@@ -156,7 +156,7 @@ def test_run_on_the_depot_at_scale_03_records_the_scale(tmp_path, depot, capsys)
 
 def test_compare_on_a_map(tmp_path, depot, capsys):
     out = tmp_path / "cmp"
-    argv = ["compare", *_depot_args(depot), *SCALE, "--policies", "pf,random"]
+    argv = ["compare", *_depot_args(depot), *SCALE, "--policy", "pf,random"]
     argv += ["--episodes", "1", "--max-steps", "30", "--quiet", "--no-plots", "--out", str(out)]
     assert main(argv) == 0
     summary = json.loads(capsys.readouterr().out)
@@ -188,7 +188,7 @@ def test_train_on_a_map_then_run_the_model_there(tmp_path, depot, capsys):
     assert summary["env_options"]["length_scale"] == pytest.approx(0.3)
     run_dir = tmp_path / "run"
     argv = ["run", "--policy", f"ppo:{model / 'model.zip'}", *_depot_args(depot), *SCALE]
-    assert main([*argv, "--steps", "20", "--quiet", "--out", str(run_dir)]) == 0
+    assert main([*argv, "--max-steps", "20", "--quiet", "--out", str(run_dir)]) == 0
     assert load_run(run_dir).poses.shape[0] == 21  # the start and 20 steps
     bc = tmp_path / "bc"
     argv = ["train", "--algo", "bc", *_depot_args(depot), *SCALE, "--timesteps", "200"]
@@ -268,7 +268,7 @@ MISUSE = [
 COMMANDS = {
     "run": ["run", "--quiet", "--out", "{out}"],
     "plan": ["plan", "--out", "{out}.png"],
-    "compare": ["compare", "--policies", "pf", "--quiet", "--out", "{out}"],
+    "compare": ["compare", "--policy", "pf", "--quiet", "--out", "{out}"],
     "sweep": ["sweep", "--grid", "sigma_pos=0", "--quiet", "--out", "{out}"],
     "train": ["train", "--algo", "ppo", "--timesteps", "64", "--quiet", "--out", "{out}"],
 }
@@ -316,8 +316,8 @@ def test_a_scenario_and_a_map_are_one_line(tmp_path, depot, capsys, command, sou
 def test_scale_twice_and_seeds_without_a_map_are_one_line(tmp_path, depot, capsys):
     twice = [*COMMANDS["sweep"], "{depot}", *SCALE, "--set", "length_scale=0.3"]
     _one_line(capsys, _status(_argv(twice, tmp_path, depot)), "length_scale is given twice")
-    seeds = [*COMMANDS["compare"], "--seeds", "0-2"]
-    _one_line(capsys, _status(_argv(seeds, tmp_path, depot)), "--seeds go with --map")
+    seeds = [*COMMANDS["compare"], "--seed", "0-2"]
+    _one_line(capsys, _status(_argv(seeds, tmp_path, depot)), "--seed goes with --map")
     gridded = [*COMMANDS["sweep"], "{depot}", "--grid", "length_scale=0.3,0.5"]
     _one_line(capsys, _status(_argv(gridded, tmp_path, depot)), "give it as a fixed option")
     train = ["train", "--algo", "ppo", "--scenario", "open", "--timesteps", "10", "--scale", "0"]

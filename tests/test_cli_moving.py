@@ -37,7 +37,7 @@ def moving_run(tmp_path_factory):
             "open",
             "--policy",
             "pf",
-            "--steps",
+            "--max-steps",
             "40",
             "--moving",
             str(path),
@@ -96,7 +96,7 @@ def test_report_recomputes_every_number_from_run_npz(moving_run, tmp_path, capsy
 
 def test_a_run_without_moving_or_failures_records_neither(tmp_path):
     out = tmp_path / "plain"
-    args = ["run", "--scenario", "open", "--policy", "pf", "--steps", "3", "--quiet"]
+    args = ["run", "--scenario", "open", "--policy", "pf", "--max-steps", "3", "--quiet"]
     assert main([*args, "--out", str(out)]) == 0
     meta = json.loads((out / "meta.json").read_text())
     assert "moving_file" not in meta and "moving_obstacles" not in meta
@@ -206,7 +206,7 @@ def test_a_missing_moving_file_is_one_line(tmp_path, capsys):
 
 def test_a_dmpc_run_with_a_failure_keeps_table_3(tmp_path):
     out = tmp_path / "dmpc"
-    args = ["run", "--scenario", "paper", "--policy", "dmpc", "--steps", "30", "--quiet"]
+    args = ["run", "--scenario", "paper", "--policy", "dmpc", "--max-steps", "30", "--quiet"]
     assert main([*args, "--set", "failures=robot_2@1.0:remove", "--out", str(out)]) == 0
     with np.load(out / "run.npz") as data:
         solve, failed_at = data["solve_time"], data["failed_at"]

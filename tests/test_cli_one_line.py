@@ -13,7 +13,7 @@ from vform_cli.main import main
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [
-        (["run", "--steps", "abc", "--out", "x"], "vform run: error: argument --steps"),
+        (["run", "--max-steps", "abc", "--out", "x"], "vform run: error: argument --max-steps"),
         (["run"], "the following arguments are required: --out"),
         (["bogus"], "invalid choice: 'bogus'"),
         (["compare", "--episodes", "0", "--out", "x"], "argument --episodes"),
@@ -29,12 +29,12 @@ def test_argparse_errors_are_one_line(capsys, argv, expected):
 @pytest.mark.parametrize(
     "argv",
     [
-        ["run", "--scenario", "open", "--steps", "3", "--set", "v_max=1", "--set", "v_max=2"],
+        ["run", "--scenario", "open", "--max-steps", "3", "--set", "v_max=1", "--set", "v_max=2"],
         [
             "compare",
             "--suite",
             "smoke",
-            "--policies",
+            "--policy",
             "pf",
             "--set",
             "noise=true",
@@ -65,7 +65,7 @@ def test_sizes_that_cannot_be_allocated_are_refused_before_training(capsys, tmp_
 
 
 def test_a_formation_too_wide_for_any_map_is_refused_before_allocating(capsys, tmp_path):
-    argv = ["run", "--scenario", "open", "--set", "spacing=1e6", "--steps", "3"]
+    argv = ["run", "--scenario", "open", "--set", "spacing=1e6", "--max-steps", "3"]
     _one_line(capsys, main([*argv, "--out", str(tmp_path / "r")]), "over the map size limit")
 
 
@@ -74,6 +74,6 @@ def test_memory_the_machine_lacks_is_one_line(capsys, tmp_path, monkeypatch):
         raise MemoryError("Unable to allocate 1.56 PiB for an array with shape (10**13,)")
 
     monkeypatch.setattr(run_cmd, "record_episode", huge)
-    argv = ["run", "--scenario", "open", "--steps", "3", "--out", str(tmp_path / "r")]
+    argv = ["run", "--scenario", "open", "--max-steps", "3", "--out", str(tmp_path / "r")]
     _one_line(capsys, main(argv), "Unable to allocate 1.56 PiB")
     assert not (tmp_path / "r").exists()

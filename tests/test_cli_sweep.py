@@ -47,14 +47,14 @@ def test_grid_values_are_parsed_like_set_values():
         (["--grid", "sigma_pos=0", "--set", "sigma_pos=1"], "both swept (grid) and fixed"),
         (["--grid", "max_steps=5,9"], "max_steps is both swept (grid) and fixed"),
         (["--grid", "num_robots=3", "--robots", "4"], "both swept (grid) and fixed"),
-        (["--grid", "sigma_pos=0", "--seeds", "3-1"], "argument --seeds: seed range"),
+        (["--grid", "sigma_pos=0", "--seed", "3-1"], "argument --seed: seed range"),
         (["--grid", "sigma_pos=0", "--policy", "dqn"], "unknown policy 'dqn'"),
         (["--grid", "sigma_pos=0", "--policy", "pf", "--dmpc", "horizon=3"], "--dmpc horizon"),
         (["--grid", "sigma_pos=0", "--scenario", "moon"], "unknown scenario 'moon'"),
         (["--grid", "sigma_pos=0", "--address", "auto"], "needs --backend ray"),
         ([], "give at least one --grid"),
-        (["--grid", "noise=true", "--seeds", "0-100000000"], "more than 100,000 seeds"),
-        (["--grid", "noise=true", "--seeds", "0-99999999999999999999"], "[0, 2**63 - 1]"),
+        (["--grid", "noise=true", "--seed", "0-100000000"], "more than 100,000 seeds"),
+        (["--grid", "noise=true", "--seed", "0-99999999999999999999"], "[0, 2**63 - 1]"),
         (
             [
                 "--grid",
@@ -82,7 +82,7 @@ def test_bad_input_is_one_line_before_any_episode(capsys, tmp_path, extra, expec
 def test_a_sweep_then_a_rerun_that_reuses_it(capsys, tmp_path):
     out = tmp_path / "sweep"
     argv = [*BASE, "--policy", "pf,random", "--grid", "sigma_pos=0,0.3"]
-    argv += ["--grid", "noise=true,false", "--seeds", "0-1", "--out", str(out)]
+    argv += ["--grid", "noise=true,false", "--seed", "0-1", "--out", str(out)]
     assert main(argv) == 0
     captured = capsys.readouterr()
     summary = json.loads(captured.out)

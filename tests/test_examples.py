@@ -14,7 +14,7 @@ def test_quickstart_runs_and_writes_frames(tmp_path):
             str(ROOT / "examples" / "quickstart.py"),
             "--scenario",
             "cluttered",
-            "--steps",
+            "--max-steps",
             "30",
             "--out",
             str(tmp_path),

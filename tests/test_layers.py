@@ -140,7 +140,8 @@ def test_vform_run_with_the_dmpc_loads_no_rl_baseline(tmp_path):
     _fresh(
         "import sys\n"
         "from vform_cli.main import main\n"
-        f"argv = ['run', '--scenario', 'paper', '--steps', '3', '--quiet', '--out', {str(out)!r}]\n"
+        "argv = ['run', '--scenario', 'paper', '--max-steps', '3', '--quiet',"
+        f" '--out', {str(out)!r}]\n"
         "assert main(argv) == 0\n"
         "heavy = ('baselines.sb3', 'baselines.provenance', 'baselines.mappo', 'torch',"
         " 'stable_baselines3', 'ray', 'torchrl')\n"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import sys
 
 from controllers.config import SOLVERS
 from vform_cli.errors import UsageError
@@ -11,6 +12,8 @@ from vform_eval.policies import dmpc_config
 
 __all__ = [
     "DEFAULT_SOLVER",
+    "DEPRECATED_UNTIL",
+    "add_deprecated",
     "add_dmpc",
     "add_env_overrides",
     "add_solver",
@@ -26,6 +29,33 @@ __all__ = [
 ]
 
 DEFAULT_SOLVER = "sqp"
+DEPRECATED_UNTIL = "0.2"
+"""The version that drops the old spellings of flags (``--policies``, ``--seeds``, ``--steps``)."""
+
+
+class _Deprecated(argparse.Action):
+    """An old spelling of a flag, kept for one version: stores its value as the new one
+    does and says, in one line on stderr, which to use."""
+
+    def __init__(self, option_strings, dest, new: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, **kwargs)
+        self.new = new
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(
+            f"{parser.prog}: warning: {option_string} is deprecated, use {self.new} "
+            f"(the old spelling goes in vform {DEPRECATED_UNTIL})",
+            file=sys.stderr,
+        )
+        setattr(namespace, self.dest, values)
+
+
+def add_deprecated(parser: argparse.ArgumentParser, old: str, new: str, dest: str, type=None):
+    """``old`` as a hidden alias of ``new`` (same ``dest`` and ``type``) that warns once used."""
+    parser.add_argument(
+        old, dest=dest, type=type, action=_Deprecated, new=new, default=argparse.SUPPRESS,
+        help=argparse.SUPPRESS,
+    )  # fmt: skip
 
 
 def count(text: str) -> int:

@@ -1,14 +1,14 @@
 """``vform compare``: every policy on the same frozen suite (or the same map), scored by the
 same code.
 
-vform compare --suite smoke --policies dmpc,pf,random --out /tmp/cmp
-vform compare --suite smoke --policies dmpc,pf --dmpc separation_weight=0 --out /tmp/cmp_literal
-vform compare --suite standard --policies dmpc,ppo:/tmp/ppo/model.zip,pf,random \
+vform compare --suite smoke --policy dmpc,pf,random --out /tmp/cmp
+vform compare --suite smoke --policy dmpc,pf --dmpc separation_weight=0 --out /tmp/cmp_literal
+vform compare --suite standard --policy dmpc,ppo:/tmp/ppo/model.zip,pf,random \
     --episodes 3 --max-steps 600 --out /tmp/cmp_standard
-vform compare --suite standard --policies dmpc,rllib:/tmp/ppo_rllib --backend ray \
+vform compare --suite standard --policy dmpc,rllib:/tmp/ppo_rllib --backend ray \
     --episodes 5 --out /tmp/cmp_ray
-vform compare --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 --policies dmpc,pf \
-    --seeds 0-4 --out /tmp/cmp_depot
+vform compare --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 --policy dmpc,pf \
+    --seed 0-4 --out /tmp/cmp_depot
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from vform_cli.args import (
+    add_deprecated,
     add_dmpc,
     add_env_overrides,
     add_solver,
@@ -49,7 +50,7 @@ def add_parser(commands) -> None:
         "compare",
         help="compare policies on a frozen suite or a map (tables, CIs, plots)",
         description="Run every policy on the same (scenario, seed) entries of a suite (or on "
-        "your --map, an entry per --seeds) and "
+        "your --map, an entry per --seed) and "
         "write comparison.json, comparison.md and plots to --out.",
     )
     parser.add_argument(
@@ -57,16 +58,20 @@ def add_parser(commands) -> None:
     )
     add_scenario_args(parser, scenario=False)
     parser.add_argument(
-        "--seeds",
+        "--seed",
+        dest="seeds",
         type=seed_list,
         default=None,
         help="with --map: 0-2 or 0,3,5 (default 0), an entry per seed (a suite fixes its own)",
     )
+    add_deprecated(parser, "--seeds", "--seed", "seeds", seed_list)
     parser.add_argument(
-        "--policies",
+        "--policy",
+        dest="policies",
         default="dmpc,pf,random",
-        help="comma-separated: " + ", ".join(POLICY_NAMES) + " (default dmpc,pf,random)",
+        help="one or comma-separated: " + ", ".join(POLICY_NAMES) + " (default dmpc,pf,random)",
     )
+    add_deprecated(parser, "--policies", "--policy", "policies")
     parser.add_argument("--episodes", type=count, default=1, help="episodes per entry")
     parser.add_argument("--out", type=Path, required=True, help="comparison folder to create")
     parser.add_argument("--max-steps", type=count, default=None, help="cap on episode length")
@@ -109,10 +114,10 @@ def add_parser(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     check_scenario_args(args, source="--suite")
     if args.seeds is not None and args.map is None:
-        raise UsageError("--seeds go with --map (a suite's entries fix their seeds)")
+        raise UsageError("--seed goes with --map (a suite's entries fix their seeds)")
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not policies:
-        raise UsageError("--policies is empty")
+        raise UsageError("--policy is empty")
     if args.address is not None and args.backend != "ray":
         raise UsageError("--address names a Ray cluster: it needs --backend ray")
     uses_dmpc = any(PolicySpec.parse(p).uses_dmpc for p in policies)  # a shield runs it too

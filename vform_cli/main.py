@@ -40,9 +40,33 @@ _SUBCOMMANDS = (
 )
 
 
+class _DefaultsHelp(argparse.HelpFormatter):
+    """Every option's default in its help, unless the help already says it or there is
+    none to say (``None``, a flag off, an empty list)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        quiet = default is None or default is False or default == [] or default == ()
+        if (
+            "default" in text
+            or quiet
+            or default is argparse.SUPPRESS
+            or not action.option_strings
+            or isinstance(default, bool)
+        ):
+            return text
+        return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with the project's error style: one line naming the command and the fault,
-    exit status 2 (argparse prints its usage block first; ``--help`` still shows it)."""
+    exit status 2 (argparse prints its usage block first; ``--help`` still shows it), and
+    defaults shown in every ``--help``."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", _DefaultsHelp)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {one_line(message)}\n")

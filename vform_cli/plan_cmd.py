@@ -42,7 +42,7 @@ def add_parser(commands) -> None:
         "plan", help="plot a scenario's (or your map's) planned leader path"
     )
     add_scenario_args(parser)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="scenario seed")
     parser.add_argument("--out", type=Path, required=True, help="output PNG file (FILE.png)")
     parser.add_argument(
         "--overwrite",

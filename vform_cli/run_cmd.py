@@ -15,10 +15,12 @@ from pathlib import Path
 
 import vform_env
 from vform_cli.args import (
+    add_deprecated,
     add_dmpc,
     add_env_overrides,
     add_solver,
     add_trust_pickle,
+    count,
     dmpc_options,
     policy_options,
     unique_pairs,
@@ -59,7 +61,10 @@ def add_parser(commands) -> None:
         default=None,
         help="measurement noise (default: the scenario's, on)",
     )
-    parser.add_argument("--steps", type=int, default=None, help="max control steps")
+    parser.add_argument(
+        "--max-steps", type=count, default=None, help="cap on episode length [control steps]"
+    )
+    add_deprecated(parser, "--steps", "--max-steps", "max_steps", count)
     parser.add_argument(
         "--moving",
         type=Path,
@@ -90,10 +95,10 @@ def add_parser(commands) -> None:
 
 def env_overrides(args: argparse.Namespace) -> dict:
     """``--set`` options merged with the flags that name EnvConfig fields (``--robots``,
-    ``--noise``, ``--steps``, ``--scale``), each given once; validated as an
+    ``--noise``, ``--max-steps``, ``--scale``), each given once; validated as an
     :class:`EnvConfig`."""
     overrides = unique_pairs("--set", args.overrides)
-    named = {"num_robots": args.robots, "noise": args.noise, "max_steps": args.steps}
+    named = {"num_robots": args.robots, "noise": args.noise, "max_steps": args.max_steps}
     for key, value in named.items():
         if value is not None:
             if key in overrides:

@@ -1,13 +1,13 @@
 """``vform sweep``: policies on a scenario (or a map) over a grid of env options, resumably.
 
 vform sweep --policy dmpc --scenario paper --grid sigma_pos=0,0.1,0.2,0.4 \
-    --grid measurement_dropout=0,0.1,0.3 --seeds 0-2 --out runs/sweep_noise
+    --grid measurement_dropout=0,0.1,0.3 --seed 0-2 --out runs/sweep_noise
 vform sweep --policy dmpc,pf --scenario open --max-steps 300 --grid noise=true,false \
-    --seeds 0,3,5 --out runs/sweep_open
+    --seed 0,3,5 --out runs/sweep_open
 vform sweep --policy dmpc --scenario forest --grid sensor_bias_pos=0,0.05,0.1 \
-    --seeds 0-9 --backend ray --out runs/sweep_bias
+    --seed 0-9 --backend ray --out runs/sweep_bias
 vform sweep --policy dmpc --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 \
-    --grid sigma_pos=0,0.03 --seeds 0-2 --out runs/sweep_depot
+    --grid sigma_pos=0,0.03 --seed 0-2 --out runs/sweep_depot
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from vform_cli.args import (
+    add_deprecated,
     add_dmpc,
     add_env_overrides,
     add_solver,
@@ -85,9 +86,9 @@ def add_parser(commands) -> None:
         "Each finished episode is saved at once: a rerun of the same command runs only what "
         "is missing.",
     )
+    add_deprecated(parser, "--policies", "--policy", "policies")
     parser.add_argument(
         "--policy",
-        "--policies",
         dest="policies",
         default="dmpc",
         help="one or comma-separated: " + ", ".join(POLICY_NAMES) + " (default dmpc)",
@@ -103,11 +104,13 @@ def add_parser(commands) -> None:
         "cells are the cartesian product",
     )
     parser.add_argument(
-        "--seeds",
+        "--seed",
+        dest="seeds",
         type=seed_list,
         default=[0],
         help="0-2 or 0,3,5 (default 0): scenario and reset seeds",
     )
+    add_deprecated(parser, "--seeds", "--seed", "seeds", seed_list)
     parser.add_argument("--out", type=Path, required=True, help="sweep folder (resumable)")
     parser.add_argument("--max-steps", type=count, default=None, help="cap on episode length")
     parser.add_argument("--robots", type=int, default=None, help="number of robots N")

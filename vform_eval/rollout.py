@@ -135,6 +135,9 @@ def record_episode(
     finally:
         # Closed on an interrupt too: the bar's last line must come before the error's.
         if bar is not None:
+            if terminated:  # the goal came before the cap: the run is complete, not cut off
+                bar.total = bar.n
+                bar.refresh()
             bar.close()
     fallbacks = getattr(getattr(policy, "stats", None), "fallbacks", None)
     meta = {

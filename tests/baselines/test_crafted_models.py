@@ -79,14 +79,14 @@ def test_vform_run_replaces_the_payload_of_a_file_and_of_a_folder(crafted, tmp_p
     folder, marker = crafted
     for i, spec in enumerate((f"ppo:{folder / 'model.zip'}", f"ppo:{folder}")):
         out = tmp_path / f"run{i}"
-        _ok(["run", "--scenario", "open", "--policy", spec, "--steps", "5", "--out", str(out),
+        _ok(["run", "--scenario", "open", "--policy", spec, "--max-steps", "5", "--out", str(out),
              "--quiet"], capsys)  # fmt: skip
         assert not marker.exists()
 
 
 def test_vform_compare_replaces_the_payload(crafted, tmp_path, capsys):
     folder, marker = crafted
-    argv = ["compare", "--suite", "smoke", "--policies", f"bc:{folder / 'model.zip'}",
+    argv = ["compare", "--suite", "smoke", "--policy", f"bc:{folder / 'model.zip'}",
             "--max-steps", "5", "--no-plots", "--out", str(tmp_path / "cmp")]  # fmt: skip
     _ok(argv, capsys)
     assert not marker.exists()
@@ -130,7 +130,7 @@ def test_checkpoints_keep_the_reward_statistics_as_json(trained):
 def test_a_payload_runs_only_with_trust_pickle(crafted, tmp_path, capsys):
     """The opt-in is real: SB3's own loader runs the payload (which is why it is off)."""
     folder, marker = crafted
-    argv = ["run", "--scenario", "open", "--policy", f"ppo:{folder}", "--steps", "5",
+    argv = ["run", "--scenario", "open", "--policy", f"ppo:{folder}", "--max-steps", "5",
             "--out", str(tmp_path / "run"), "--quiet", "--trust-pickle"]  # fmt: skip
     main(argv)
     capsys.readouterr()

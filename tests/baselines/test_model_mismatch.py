@@ -184,7 +184,7 @@ def test_compare_refuses_before_any_episode_and_allow_mismatch_overrides(trained
 
 
 def test_vform_compare_lists_the_differences_and_takes_allow_mismatch(trained, tmp_path, capsys):
-    argv = ["compare", "--suite", "smoke", "--policies", f"ppo:{trained}", "--max-steps", "3",
+    argv = ["compare", "--suite", "smoke", "--policy", f"ppo:{trained}", "--max-steps", "3",
             "--out", str(tmp_path / "cmp"), "--no-plots", "--quiet"]  # fmt: skip
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()

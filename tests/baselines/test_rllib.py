@@ -246,10 +246,10 @@ def test_vform_run_with_the_dmpc_never_imports_ray(tmp_path):
     code = (
         "import sys\n"
         "from vform_cli.main import main\n"
-        f"argv = ['run', '--scenario', 'open', '--steps', '2', '--quiet', '--out', "
+        f"argv = ['run', '--scenario', 'open', '--max-steps', '2', '--quiet', '--out', "
         f"{str(tmp_path / 'run')!r}]\n"
         "assert main(argv) == 0\n"
-        f"argv = ['compare', '--suite', 'smoke', '--policies', 'dmpc,pf', '--max-steps', '2', "
+        f"argv = ['compare', '--suite', 'smoke', '--policy', 'dmpc,pf', '--max-steps', '2', "
         f"'--no-plots', '--quiet', '--out', {str(tmp_path / 'cmp')!r}]\n"
         "assert main(argv) == 0\n"
         "assert 'ray' not in sys.modules\n"

@@ -138,7 +138,7 @@ def test_vform_run_refuses_an_untrusted_checkpoint_in_one_line(run, tmp_path, ca
     (folder / "train.json").unlink()
     marker = tmp_path / "marker"
     (folder / _MODULE / "class_and_ctor_args.pkl").write_bytes(pickle.dumps(Payload(marker)))
-    argv = ["run", "--scenario", "open", "--steps", "3", "--policy", f"rllib:{folder}"]
+    argv = ["run", "--scenario", "open", "--max-steps", "3", "--policy", f"rllib:{folder}"]
     line = one_line(capsys, main([*argv, "--out", str(tmp_path / "r"), "--quiet"]), "no train.json")
     assert "--trust-pickle" in line
     assert not marker.exists() and not (tmp_path / "r").exists()

@@ -167,7 +167,7 @@ def test_formation_overrides_are_refused_on_frozen_entries(tmp_path, key):
 def test_compare_command(tmp_path, capsys):
     parser = build_parser()
     args = parser.parse_args(
-        ["compare", "--suite", "smoke", "--policies", "pf, random", "--episodes", "1",
+        ["compare", "--suite", "smoke", "--policy", "pf, random", "--episodes", "1",
          "--max-steps", "8", "--out", str(tmp_path / "cmp"), "--no-plots", "--quiet"]
     )  # fmt: skip
     assert args.handler is compare_cmd.run
@@ -189,7 +189,7 @@ def test_compare_through_the_vform_command(tmp_path, capsys):
             "compare",
             "--suite",
             "smoke",
-            "--policies",
+            "--policy",
             "dmpc,random",
             "--episodes",
             "1",
@@ -205,7 +205,7 @@ def test_compare_through_the_vform_command(tmp_path, capsys):
     rows = json.loads((tmp_path / "cmp" / "comparison.json").read_text())
     assert set(rows["policies"]) == {"dmpc", "random"}
     assert (
-        main(["compare", "--suite", "smoke", "--policies", "magic", "--out", str(tmp_path / "x")])
+        main(["compare", "--suite", "smoke", "--policy", "magic", "--out", str(tmp_path / "x")])
         == 2
     )
     assert "unknown" in capsys.readouterr().err
@@ -222,7 +222,7 @@ def no_episode(monkeypatch):
 
 
 ENTRY = suites.suite("smoke")[0]
-CLI = ["compare", "--suite", "smoke", "--policies", "random", "--max-steps", "3", "--quiet"]
+CLI = ["compare", "--suite", "smoke", "--policy", "random", "--max-steps", "3", "--quiet"]
 
 
 def _small(out, **kwargs):

@@ -69,7 +69,18 @@ def no_episode(monkeypatch):
 
 
 def _run_args(out: str) -> list[str]:
-    return ["run", "--scenario", "open", "--policy", "pf", "--steps", "3", "--quiet", "--out", out]
+    return [
+        "run",
+        "--scenario",
+        "open",
+        "--policy",
+        "pf",
+        "--max-steps",
+        "3",
+        "--quiet",
+        "--out",
+        out,
+    ]
 
 
 def _refused(capsys, out: str, message: str) -> None:
@@ -334,7 +345,7 @@ def test_the_reviewers_partial_and_backups_survive_a_run_beside_them(tmp_path, r
         for file in (res / "myrun").iterdir():
             (res / backup / file.name).write_bytes(file.read_bytes())
     before = _tree(res)
-    argv = ["run", "--scenario", "open", "--policy", "random", "--steps", "5", "--quiet"]
+    argv = ["run", "--scenario", "open", "--policy", "random", "--max-steps", "5", "--quiet"]
     assert main([*argv, "--out", str(res / "other")]) == 0
     assert main([*argv, "--out", str(res / "thesis")]) == 0
     capsys.readouterr()

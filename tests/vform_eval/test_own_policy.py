@@ -94,7 +94,7 @@ def test_it_is_scored_by_the_same_path_as_vforms_own(package, tmp_path):
     # A factory that returns vform's potential field scores exactly what `pf` scores.
     out = tmp_path / "cmp"
     policies = "pf,outside_pkg:like_pf,still-here"
-    argv = ["compare", "--suite", "smoke", "--policies", policies, "--episodes", "1",
+    argv = ["compare", "--suite", "smoke", "--policy", policies, "--episodes", "1",
             "--max-steps", "8", "--out", str(out), "--no-plots", "--quiet"]  # fmt: skip
     assert main(argv) == 0
     saved = json.loads((out / "comparison.json").read_text())
@@ -111,13 +111,13 @@ def test_it_is_scored_by_the_same_path_as_vforms_own(package, tmp_path):
 
 def test_run_and_sweep_take_them_too(package, tmp_path):
     run = tmp_path / "run"
-    args = ["run", "--scenario", "open", "--policy", "still-here", "--steps", "4", "--quiet"]
+    args = ["run", "--scenario", "open", "--policy", "still-here", "--max-steps", "4", "--quiet"]
     assert main([*args, "--out", str(run)]) == 0
     assert json.loads((run / "meta.json").read_text())["policy"] == "still-here"
     with np.load(run / "run.npz") as data:
         assert not data["commands"].any()  # the class's zeros, as commanded
     sweep = ["sweep", "--scenario", "open", "--max-steps", "4", "--quiet", "--no-plots",
-             "--grid", "sigma_pos=0,0.01", "--policies", "outside_pkg:Still",
+             "--grid", "sigma_pos=0,0.01", "--policy", "outside_pkg:Still",
              "--out", str(tmp_path / "sweep")]  # fmt: skip
     assert main(sweep) == 0
 
@@ -140,7 +140,7 @@ def test_the_python_api_takes_the_class_itself(package):
     ],
 )
 def test_a_bad_policy_of_your_own_is_a_one_line_error(package, tmp_path, capsys, policy, message):
-    args = ["run", "--scenario", "open", "--policy", policy, "--steps", "2", "--quiet"]
+    args = ["run", "--scenario", "open", "--policy", policy, "--max-steps", "2", "--quiet"]
     assert main([*args, "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "Traceback" not in err and len(err.splitlines()) == 1

@@ -112,7 +112,7 @@ def test_a_dmpc_option_reaches_the_shield():
 def test_vform_run_with_a_shielded_policy(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["run", "--scenario", "paper", "--policy", "random+shield"]
-    assert main([*args, "--steps", "40", "--quiet", "--out", str(out)]) == 0
+    assert main([*args, "--max-steps", "40", "--quiet", "--out", str(out)]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["collisions"] == 0
     meta = json.loads((out / "meta.json").read_text())
@@ -153,7 +153,7 @@ def test_a_saved_model_behind_the_shield_is_loaded_once(monkeypatch):
 
 def test_vform_run_passes_dmpc_options_to_the_shield(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["run", "--scenario", "open", "--policy", "random+shield", "--steps", "5", "--quiet"]
+    args = ["run", "--scenario", "open", "--policy", "random+shield", "--max-steps", "5", "--quiet"]
     assert main([*args, "--dmpc", "safety_radius=3.5", "--out", str(out)]) == 0
     meta = json.loads((out / "meta.json").read_text())
     assert meta["dmpc"]["safety_radius"] == 3.5 and meta["solver"] == "sqp"

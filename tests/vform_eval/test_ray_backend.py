@@ -81,7 +81,7 @@ def test_cli_ray_backend_starts_and_stops_its_own_ray(tmp_path, capsys, monkeypa
     # A local Ray of its own: not the cluster a stale RAY_ADDRESS (or /tmp/ray) names.
     monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:9")
     assert not ray.is_initialized()
-    argv = ["compare", "--suite", "smoke", "--policies", "pf,random", "--episodes", "2"]
+    argv = ["compare", "--suite", "smoke", "--policy", "pf,random", "--episodes", "2"]
     argv += ["--max-steps", "10", "--quiet"]
     assert main([*argv, "--out", str(tmp_path / "here")]) == 0
     assert main([*argv, "--out", str(tmp_path / "there"), "--backend", "ray"]) == 0
@@ -99,7 +99,7 @@ def test_cli_ray_backend_starts_and_stops_its_own_ray(tmp_path, capsys, monkeypa
 
 
 def test_backend_options_are_checked_in_one_line(tmp_path, capsys):
-    argv = ["compare", "--suite", "smoke", "--policies", "pf", "--out", str(tmp_path)]
+    argv = ["compare", "--suite", "smoke", "--policy", "pf", "--out", str(tmp_path)]
     assert main([*argv, "--address", "auto"]) == 2
     err = capsys.readouterr().err.strip()
     assert err == "vform compare: error: --address names a Ray cluster: it needs --backend ray"
