@@ -95,12 +95,15 @@ class ProvenanceWarning(UserWarning):
 
 def _as_recorded_now(recorded: dict[str, Any]) -> dict[str, Any]:
     """A train.json's ``env_options`` under today's names and conventions: renamed fields
-    (:data:`RENAMED_OPTIONS`), and a ``length_scale`` of ``None``, which the env recorded
-    before it resolved the scale (it then stood for the scenario's, always 1 when left
-    unresolved), as 1.0."""
+    (:data:`RENAMED_OPTIONS`), and a ``length_scale`` of ``None`` (alone, or among a
+    suite's values), which the env recorded before it resolved the scale (it then stood for
+    the scenario's, always 1 when left unresolved), as 1.0."""
     out = {RENAMED_OPTIONS.get(name, name): value for name, value in recorded.items()}
-    if "length_scale" in out and out["length_scale"] is None:
+    scale = out.get("length_scale")
+    if scale is None and "length_scale" in out:
         out["length_scale"] = 1.0
+    elif isinstance(scale, list):  # a suite's tasks at several scales, some unresolved
+        out["length_scale"] = [1.0 if value is None else value for value in scale]
     return out
 
 

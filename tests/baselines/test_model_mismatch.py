@@ -158,6 +158,18 @@ def test_a_train_json_with_renamed_options_is_read_under_the_new_names(trained, 
         make_policy(spec, _env(obs_radius=5.0, obstacle_filter_radius=7.0))
 
 
+@pytest.mark.parametrize("recorded", [None, [None, 0.25]])
+def test_a_length_scale_recorded_before_it_was_resolved_reads_as_1(trained, tmp_path, recorded):
+    # Before env.options, an env at the paper's scale recorded length_scale None (the
+    # scenario's); a suite with a scaled task recorded [None, 0.25].
+    summary = json.loads((trained / "train.json").read_text())
+    summary["env_options"]["length_scale"] = recorded
+    spec = _copy(trained, tmp_path, summary)
+    assert isinstance(make_policy(spec, _env(obs_radius=5.0)), SB3Policy)
+    with pytest.raises(EnvMismatchError, match=r"length_scale: .* trained vs 2\.0 now"):
+        make_policy(spec, _env(obs_radius=5.0, length_scale=2.0))
+
+
 def test_an_option_that_varied_over_a_suite_accepts_any_of_its_values(trained, tmp_path):
     summary = json.loads((trained / "train.json").read_text())
     summary["env_options"]["spacing"] = [2.0, 2.5]
