@@ -358,3 +358,15 @@ def test_map_entries_in_python(tmp_path, depot):
         compare([entry], ["pf"], overrides={**options, "num_robots": 7}, max_steps=2)
     result = compare([entry], ["pf"], overrides=options, max_steps=2, name="depot")
     assert result["suite"] == "depot" and result["rows"][0]["entry"] == "depot/0"
+
+
+def test_the_shipped_sample_map_flies_the_readmes_own_map_recipe(tmp_path):
+    # examples/maps/depot.yaml: a ROS map with a negative origin, as ROS maps usually have.
+    shipped = Path(__file__).resolve().parents[1] / "examples" / "maps" / "depot.yaml"
+    assert "origin: [-6.0, -3.0, 0.0]" in shipped.read_text()
+    where = ["--map", str(shipped), "--start", "-4.8,0", "--goal", "4.8,0", "--scale", "0.3"]
+    assert main(["plan", *where, "--out", str(tmp_path / "depot.png")]) == 0
+    run = tmp_path / "run"
+    assert main(["run", *where, "--max-steps", "20", "--quiet", "--out", str(run)]) == 0
+    with np.load(run / "run.npz") as data:
+        assert data["poses"][0, :, 0].max() < -3.5  # the V starts at the aisle's west end

@@ -7,8 +7,8 @@ vform compare --suite standard --policy dmpc,ppo:/tmp/ppo/model.zip,pf,random \
     --episodes 3 --max-steps 600 --out /tmp/cmp_standard
 vform compare --suite standard --policy dmpc,rllib:/tmp/ppo_rllib --backend ray \
     --episodes 5 --out /tmp/cmp_ray
-vform compare --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 --policy dmpc,pf \
-    --seed 0-4 --out /tmp/cmp_depot
+vform compare --map examples/maps/depot.yaml --start -4.8,0 --goal 4.8,0 --scale 0.3 \
+    --policy dmpc,pf --seed 0-4 --out /tmp/cmp_depot
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """``vform plan``: plot a scenario's map, raw A* path, CHOMP path and extra obstacles.
 
 vform plan --scenario maze --out maze.png
-vform plan --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 --goal-heading 90 \
-    --out depot.png
+vform plan --map examples/maps/depot.yaml --start -4.8,0 --goal 4.8,0 --scale 0.3 \
+    --goal-heading 90 --out depot.png
 
 A user map is planned as ``vform run`` plans it (:mod:`vform_cli.scenario_args`): a map
 that cannot be read, a start or goal in an obstacle, or no path at the clearance is one

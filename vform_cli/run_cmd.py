@@ -3,7 +3,7 @@
 vform run --scenario paper --policy dmpc --out runs/paper
 vform run --scenario paper --dmpc separation_weight=0 --out runs/paper_literal
 vform run --map my_map.png --start 5,5 --goal 90,40 --policy dmpc --out runs/mine
-vform run --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 --out runs/depot
+vform run --map examples/maps/depot.yaml --start -4.8,0 --goal 4.8,0 --scale 0.3 --out runs/depot
 vform run --scenario paper --moving people.yaml --set failures=robot_1@40:stop --out runs/busy
 """
 

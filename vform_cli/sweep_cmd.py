@@ -6,7 +6,7 @@ vform sweep --policy dmpc,pf --scenario open --max-steps 300 --grid noise=true,f
     --seed 0,3,5 --out runs/sweep_open
 vform sweep --policy dmpc --scenario forest --grid sensor_bias_pos=0,0.05,0.1 \
     --seed 0-9 --backend ray --out runs/sweep_bias
-vform sweep --policy dmpc --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 \
+vform sweep --policy dmpc --map examples/maps/depot.yaml --start -4.8,0 --goal 4.8,0 --scale 0.3 \
     --grid sigma_pos=0,0.03 --seed 0-2 --out runs/sweep_depot
 """
 

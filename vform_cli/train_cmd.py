@@ -6,7 +6,7 @@ vform train --algo bc --suite standard --timesteps 500000 --out /tmp/bc
 vform train --algo dagger --suite standard --timesteps 500000 --hp rounds=5 --out /tmp/dagger
 vform train --algo ppo --suite standard --timesteps 1e6 --init /tmp/dagger --out /tmp/ppo_init
 vform train --algo sac --suite smoke --timesteps 50000 --out /tmp/sac --envs 1
-vform train --algo bc --map depot.yaml --start 4,11 --goal 26,11 --scale 0.3 \
+vform train --algo bc --map examples/maps/depot.yaml --start -4.8,0 --goal 4.8,0 --scale 0.3 \
     --timesteps 300000 --out /tmp/bc_depot
 vform train --algo ppo --scenario open --timesteps 400000 --out /tmp/ppo_open \
     --resume /tmp/ppo_open/checkpoints/ppo_200000_steps.zip
