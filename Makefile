@@ -1,5 +1,6 @@
 # Set-up and the two jobs a new user runs: `make demo` (the paper experiment) and `make test`.
-# Both create .venv with the project and every extra installed; nothing outside it is touched.
+# `make demo` installs the project alone into .venv (the env and the DMPC: no torch, no Ray);
+# `make test` adds every extra the test suite exercises. Nothing outside .venv is touched.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -7,19 +8,31 @@ BIN := $(VENV)/bin
 # `torch` requirement may resolve to a multi-GB CUDA build); override to choose another.
 TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.installed
+CORE := $(VENV)/.installed-core
 
-.PHONY: install demo test lint bench bench-quick clean
+.PHONY: install install-core demo test lint bench bench-quick clean
 
-$(STAMP): pyproject.toml
+$(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
+
+# The env, the DMPC and the evaluation: what `make demo` runs.
+$(CORE): pyproject.toml $(VENV)/bin/python
+	$(BIN)/python -m pip install --quiet -e .
+	touch $@
+
+# Everything: the RL baselines (torch first, so that pip takes the CPU build), the other RL
+# libraries, Ray, the benchmarks' peers and the test tools.
+$(STAMP): pyproject.toml $(VENV)/bin/python
 	$(BIN)/python -m pip install --quiet "$(TORCH)"
 	$(BIN)/python -m pip install --quiet -e ".[dev,bench,rl]"
-	touch $@
+	touch $(CORE) $@
+
+install-core: $(CORE)
 
 install: $(STAMP)
 
-demo: $(STAMP)
+demo: $(CORE)
 	$(BIN)/vform run --scenario paper --policy dmpc --out runs/paper --overwrite
 
 lint: $(STAMP)
