@@ -593,3 +593,13 @@ def test_a_run_that_reaches_its_goal_ends_its_progress_bar_at_100_percent(tmp_pa
     assert "100%" in bar, bar
     steps = json.loads((tmp_path / "run" / "metrics.json").read_text())["steps"]
     assert f"{steps}/{steps}" in bar, bar
+
+
+def test_the_first_run_says_at_once_that_it_compiles_kernels(tmp_path, monkeypatch, capsys):
+    argv = ["plan", "--scenario", "open", "--out", str(tmp_path / "open.png")]
+    assert main(argv) == 0  # the kernels are cached by now: nothing said
+    assert "compiling the numba kernels" not in capsys.readouterr().err
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "empty-cache"))  # as on a first run
+    assert main([*argv[:-1], str(tmp_path / "again.png")]) == 0
+    err = capsys.readouterr().err
+    assert err.startswith("vform: compiling the numba kernels on this first run")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import os
 import re
 import signal
@@ -24,6 +25,7 @@ import threading
 import warnings
 from collections.abc import Sequence
 from importlib import metadata
+from pathlib import Path
 
 from vform_cli.errors import UsageError, one_line
 
@@ -173,12 +175,36 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+# The packages whose numba kernels are compiled on first use and cached (cache=True).
+_KERNEL_PACKAGES = ("vform_model", "vform_env", "controllers")
+# Commands that call no kernel: nothing to compile, nothing to say.
+_NO_KERNELS = ("report", "scenarios")
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache holds vform's compiled kernels (an index file of any of them,
+    in ``NUMBA_CACHE_DIR`` if set, else beside each package's sources)."""
+    where = os.environ.get("NUMBA_CACHE_DIR")
+    if where:
+        return any(Path(where).rglob("*.nbi"))
+    roots = [Path(importlib.util.find_spec(name).origin).parent for name in _KERNEL_PACKAGES]
+    return any(any(root.rglob("__pycache__/*.nbi")) for root in roots)
+
+
 def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from vform_env.suites import ScenarioChangedError
 
     if args.command is None:
         parser.print_help()
         return 0
+    if args.command not in _NO_KERNELS and not kernels_cached():
+        # The first run compiles every kernel it calls (about a minute on 2 cores); said once,
+        # at once, so that a silent minute does not look like a hang.
+        print(
+            "vform: compiling the numba kernels on this first run (about a minute, once; "
+            "later runs load them from the cache)",
+            file=sys.stderr,
+        )
     try:
         with warnings.catch_warnings():  # restores the default display on the way out
             # A model of unknown provenance, or one allowed to mismatch: one line, like errors.
