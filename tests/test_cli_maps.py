@@ -370,3 +370,15 @@ def test_the_shipped_sample_map_flies_the_readmes_own_map_recipe(tmp_path):
     assert main(["run", *where, "--max-steps", "20", "--quiet", "--out", str(run)]) == 0
     with np.load(run / "run.npz") as data:
         assert data["poses"][0, :, 0].max() < -3.5  # the V starts at the aisle's west end
+
+
+@pytest.mark.parametrize("scale", ["1e-6", "1e-4"])
+def test_a_length_scale_far_too_small_for_the_map_is_refused_before_planning(
+    tmp_path, depot, capsys, scale
+):
+    # Robots of 3e-7 m on a 5 cm map: the path would be sampled into ~10^8 points (it hung).
+    argv = ["plan", *_depot_args(depot), "--scale", scale, "--out", str(tmp_path / "p.png")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "would be sampled into" in err and "is the scale right?" in err, err
+    assert len(err.splitlines()) == 1 and not (tmp_path / "p.png").exists()

@@ -42,6 +42,7 @@ little earlier along its path instead (``Scenario.goal_fit`` says how).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import MappingProxyType
@@ -64,6 +65,7 @@ from vform_model.formation import FormationSpec
 from vform_model.validation import check_keys, is_int, is_real, require
 
 __all__ = [
+    "MAX_PATH_POINTS",
     "PAPER_CLEARANCE",
     "PLANNING_CLEARANCE",
     "from_grid",
@@ -77,6 +79,11 @@ _FROM_GRID_FIELDS = ("nominal_speed", "noise", "seed", "extra_obstacles", "movin
 # The default cruise speed of a user map's reference at length_scale 1 [map units / s]
 # (Scenario's own default, times length_scale).
 _NOMINAL_SPEED = 0.5
+_PATH_STEP = 0.1  # [paper units]: a planned path is sampled every 0.1 length_scale
+MAX_PATH_POINTS = 10**5
+"""Most points a planned path may be sampled into (``from_grid``): a path of 10^4 lengths of
+the paper's (40 paper paths), whose reference at the default speed takes 2 x 10^5 control
+steps; more is refused before planning, as a length scale far too small for its map."""
 
 
 def from_grid(
@@ -132,6 +139,7 @@ def from_grid(
         grid = GridMap.load(grid)
     elif not isinstance(grid, GridMap):
         grid = GridMap(np.asarray(grid))
+    _check_path_points(name, start, goal, length_scale)
     try:
         # Smoothed as the paper's map is, in paper units (CHOMP's settings are in cells).
         chomp = ChompConfig().in_paper_units(length_scale / grid.resolution)
@@ -142,13 +150,32 @@ def from_grid(
     return Scenario(
         name=name,
         grid=grid,
-        path=resample_polyline(planned.smooth, 0.1 * length_scale),
+        path=resample_polyline(planned.smooth, _PATH_STEP * length_scale),
         formation=formation or FormationSpec(),
         raw_path=planned.astar.points,
         length_scale=length_scale,
         goal_heading=goal_heading,
         **scenario_fields,
     )
+
+
+def _check_path_points(name: str, start, goal, length_scale: float) -> None:
+    """Refuses, before any planning, a path that would be sampled into more than
+    :data:`MAX_PATH_POINTS` points: the path is smoothed and then sampled every ``0.1 S``
+    (and tabulated every control step at a speed of ``0.5 S``), so a length scale far
+    below the map's own (``--scale 1e-6`` on a map in metres) would plan for hours."""
+    try:
+        straight = math.dist(tuple(map(float, start)), tuple(map(float, goal)))
+    except (TypeError, ValueError):
+        return  # not two points: the planner's own checks name what is wrong
+    points = straight / (_PATH_STEP * length_scale)
+    if points > MAX_PATH_POINTS:
+        raise ValueError(
+            f"scenario {name!r}: at length_scale {length_scale:g} the path from start to goal "
+            f"(at least {straight:g} map units) would be sampled into {points:.3g} points, "
+            f"more than {MAX_PATH_POINTS:g} (one every {_PATH_STEP} x length_scale); is the "
+            "scale right? It is the robot radius / 0.3, in map units"
+        )
 
 
 def _block_map(
