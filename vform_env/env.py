@@ -15,6 +15,8 @@
 | Observation values | finite, entry by entry (tables below), float32; v2's normalised         |
 | State shape        | ``(6 N,)``: true poses then targets, finite bounds, float32              |
 
+Description
+-----------
 ``VFormation-v2`` (``vform_v2``, the unversioned ``vform_env.parallel_env``) is the env with
 ``reward="learning"`` and ``observation="v2"``; ``VFormation-v1`` (``vform_v1``) keeps the
 paper's stage cost and the v1 layout, as they were. Both have the same dynamics, scenarios,
@@ -28,8 +30,8 @@ tracks its *virtual leader* (its parent in the layered topology of
 simulated with pymunk (:mod:`vform_env.world`): they really collide with obstacle cells and
 with each other, and every collision is counted.
 
-Observations
-------------
+Observation space
+-----------------
 Every agent gets the same fixed-size float32 vector, built from *measured* poses (true pose
 plus Gaussian noise when ``noise`` is on, and the sensor faults below when set). Body frame =
 the robot's measured pose. The layout is the ``observation`` option's.
@@ -122,6 +124,55 @@ current time for the leader; for a follower, its parent's pose composed with the
 offset in the parent's frame, with the parent's heading. In the observation, the parent's
 pose and command (``[3:9]``) and the neighbours' poses are what the robot last *received*
 (*Communication* below); the reward and the metrics use the true targets.
+
+Action space
+------------
+A body-frame velocity command ``[vx, vy, w]``: a numpy array of floats or ints, or a list /
+tuple of three real numbers. Finite values outside the box, however large (``1e308``), are
+clipped to it and counted in ``infos``. Anything else raises ``ValueError`` naming the agent
+and what is wrong, before anything moves: NaN / inf, a value too large for a float64
+(``10**400``), strings, bytes, booleans, complex numbers, ``None``, object arrays, masked
+arrays (whose mask would be silently dropped), a wrong or ragged shape, an unknown or a
+missing agent.
+
+Rewards
+-------
+``reward_i = -sum_k weight_k * term_k[i]``: the terms of the ``reward`` option's reward
+(:mod:`vform_env.rewards`, every one evaluated on the true state), each weighted by the
+config field of its name and listed per agent in ``infos[agent]["reward_<term>"]``. What
+``vform compare`` scores never reads a reward.
+
+* ``reward="learning"`` (VFormation-v2's), every term in ``[0, 1]``, so a step's reward is
+  in ``[-(sum of the weights), 0]`` (``-15.55`` at the defaults, about ``-0.1`` when
+  tracking well): ``tracking`` (the distance to the target, ``0.7 tanh(e / s) + 0.3 tanh(e
+  / 10 s)``, ``s`` = ``tracking_scale``), ``heading`` (``|heading error| / pi``),
+  ``clearance`` and ``separation`` (``(1 - gap / clearance_margin)^2`` where an obstacle's
+  square or a moving disc, or another robot's disc, comes within ``clearance_margin`` of
+  the robot's disc), ``contact`` (1 on a step a contact began), ``control`` (the command's
+  size in the action box).
+* ``reward="paper"`` (VFormation-v1's): ``-(formation * f_i + consensus * c_i + obstacle *
+  o_i + effort * e_i + collision * k_i)`` (:func:`vform_env.rewards.stage_terms`): squared
+  target error, consensus mismatch with topology neighbours, capped log barrier to nearby
+  obstacle cells, ``|v|^2``, new collisions.
+
+Starting state
+--------------
+Every robot in its slot of the V laid out on the reference's pose, at rest: at the
+reference's start, at ``reset(options={"start_time": t})``'s time ``t`` (rounded to a
+control step; every slot must be in the map and clear of obstacles there), or, with
+probability ``random_start`` (an option, 0 by default; ``vform train`` sets 0.8), at a
+random control step of the reference where every slot is (``env.free_start_rows``), drawn
+from a stream of its own seeded by ``reset(seed=...)``. Env time is then the reference's
+time at the start, ``steps`` counts from 0, and ``max_steps`` caps the steps of the
+episode.
+
+Episode end
+-----------
+Every agent terminates when the formation reaches the goal: the reference has ended, the
+leader is within ``goal_tolerance`` of the goal and every follower within ``slot_tolerance``
+of its target, all on the true state (:func:`vform_model.rules.formation_at_goal`, the rule
+the metrics score runs by too). Every agent is truncated after ``max_steps`` control steps
+(``max_cycles``, PettingZoo's name for it, is accepted too).
 
 Measurements and sensor faults
 ------------------------------
@@ -233,55 +284,6 @@ key                     shape       dtype    meaning
 ``clipped_actions``     ``()``      int64    actions clipped so far this episode
 ======================  ==========  =======  ================================================
 
-Actions
--------
-A body-frame velocity command ``[vx, vy, w]``: a numpy array of floats or ints, or a list /
-tuple of three real numbers. Finite values outside the box, however large (``1e308``), are
-clipped to it and counted in ``infos``. Anything else raises ``ValueError`` naming the agent
-and what is wrong, before anything moves: NaN / inf, a value too large for a float64
-(``10**400``), strings, bytes, booleans, complex numbers, ``None``, object arrays, masked
-arrays (whose mask would be silently dropped), a wrong or ragged shape, an unknown or a
-missing agent.
-
-Rewards
--------
-``reward_i = -sum_k weight_k * term_k[i]``: the terms of the ``reward`` option's reward
-(:mod:`vform_env.rewards`, every one evaluated on the true state), each weighted by the
-config field of its name and listed per agent in ``infos[agent]["reward_<term>"]``. What
-``vform compare`` scores never reads a reward.
-
-* ``reward="learning"`` (VFormation-v2's), every term in ``[0, 1]``, so a step's reward is
-  in ``[-(sum of the weights), 0]`` (``-15.55`` at the defaults, about ``-0.1`` when
-  tracking well): ``tracking`` (the distance to the target, ``0.7 tanh(e / s) + 0.3 tanh(e
-  / 10 s)``, ``s`` = ``tracking_scale``), ``heading`` (``|heading error| / pi``),
-  ``clearance`` and ``separation`` (``(1 - gap / clearance_margin)^2`` where an obstacle's
-  square or a moving disc, or another robot's disc, comes within ``clearance_margin`` of
-  the robot's disc), ``contact`` (1 on a step a contact began), ``control`` (the command's
-  size in the action box).
-* ``reward="paper"`` (VFormation-v1's): ``-(formation * f_i + consensus * c_i + obstacle *
-  o_i + effort * e_i + collision * k_i)`` (:func:`vform_env.rewards.stage_terms`): squared
-  target error, consensus mismatch with topology neighbours, capped log barrier to nearby
-  obstacle cells, ``|v|^2``, new collisions.
-
-Starting state
---------------
-Every robot in its slot of the V laid out on the reference's pose, at rest: at the
-reference's start, at ``reset(options={"start_time": t})``'s time ``t`` (rounded to a
-control step; every slot must be in the map and clear of obstacles there), or, with
-probability ``random_start`` (an option, 0 by default; ``vform train`` sets 0.8), at a
-random control step of the reference where every slot is (``env.free_start_rows``), drawn
-from a stream of its own seeded by ``reset(seed=...)``. Env time is then the reference's
-time at the start, ``steps`` counts from 0, and ``max_steps`` caps the steps of the
-episode.
-
-Termination and truncation
---------------------------
-Every agent terminates when the formation reaches the goal: the reference has ended, the
-leader is within ``goal_tolerance`` of the goal and every follower within ``slot_tolerance``
-of its target, all on the true state (:func:`vform_model.rules.formation_at_goal`, the rule
-the metrics score runs by too). Every agent is truncated after ``max_steps`` control steps
-(``max_cycles``, PettingZoo's name for it, is accepted too).
-
 Arguments
 ---------
 ``vform_v1.parallel_env(scenario="paper", render_mode=None, max_cycles=None, **overrides)``
@@ -315,46 +317,14 @@ episode). This is what vectorised envs that ship envs to worker processes rely o
 
 Version history
 ---------------
-* v2: the ``learning`` reward (bounded named terms) and the normalised ``v2`` observations
-  (free-range sectors, nearby robots) by default; random starts and
-  ``reset(options={"start_time": ...})``; ``reset`` refuses a seed that is not an int in
-  ``[0, 2**63 - 1]`` and options it does not know (v1 too). Dynamics, infos and termination
-  are v1's; v1 is kept beside it.
-* v0: the first version (spaces, observations, infos, rewards and termination as above,
-  pymunk physics); then, still v0 as valid inputs give the same results: actions checked
-  before anything moves (bad ones raise ``ValueError`` naming the agent, huge finite ones
-  are clipped and counted), ``copy.deepcopy`` branching an episode, and config limits
-  (``MAX_*`` / ``MIN_DT``, the tunnelling bound, ``obs_radius`` and ``safety_radius`` at
-  most ``obstacle_filter_radius``: :mod:`vform_env.config`). Four options took the
-  controller's names for the quantities both have: ``local_radius`` is
-  ``obstacle_filter_radius``, ``local_obstacles`` is ``max_obstacles``, ``barrier_inner``
-  is ``obstacle_radius`` and ``barrier_outer`` is ``safety_radius`` (a saved model's
-  ``train.json`` with the old names is read under the new ones).
-* v1: infos any client can stack (the table above): indices instead of names (``nearby``,
-  ``neighbours`` and ``parent`` were names, the leader's parent ``None``), padded arrays
-  with masks instead of per-agent lengths (``neighbour_poses``, ``nearby_poses``,
-  ``obstacles``), flat ``reward_<term>`` scalars instead of the ``reward_terms`` dict, new
-  ``agent_index`` and the ``max_nearby`` option; finite observation bounds (the new option
-  ``obs_reach`` for positions; values out of reach clipped); ``state_space``, with
-  ``state()``'s headings wrapped and positions clipped to the arena; ``max_cycles``
-  accepted; registered in PettingZoo's registry as ``vform/VFormation-v1``. Dynamics,
-  rewards and termination are v0's: a policy reading the same quantities drives the same
-  trajectories (the DMPC's are bit-identical). v0 is not kept beside it: a second info
-  builder for a layout no stacking client can use. Then, still v1 as the new options'
-  defaults change nothing (no extra draw; the same runs, bit for bit): sensor faults
-  (*Measurements* above) — ``sensor_bias_pos`` / ``sensor_bias_theta_deg``, a per-robot
-  constant bias drawn at reset, ``measurement_dropout``, a missing measurement holding the
-  last one, with the new infos key ``measurement_age``; ``sigma_pos`` / ``sigma_theta_deg``
-  documented for the stronger noise of the fault conditions (up to 100x Table 1). Then, still
-  v1 as the defaults change nothing (the same runs, bit for bit; the observation layout
-  unchanged while ``obs_moving`` is 0): moving obstacles (new infos keys ``moving_*``, the
-  options ``max_moving`` and ``obs_moving``), the channel (``comm_delay``, ``comm_loss``,
-  ``comm_burst``, the new infos key ``neighbour_age``, the option ``obs_ages``), robot
-  failures (``failures``). Then, still v1 as every value is the same: the infos' constant
-  arrays (the lineup's ``offset``, ``formation_offset``, ``neighbour_index``,
-  ``neighbour_mask``, and ``reference`` / ``reference_velocity``) are read-only and shared,
-  not copied afresh at every step; a client that wrote into one in place now gets
-  ``ValueError`` and must ``.copy()`` it first.
+* v2: the ``learning`` reward and the normalised ``v2`` observations by default, random
+  starts; ``reset`` checks its seed and options. v1 is kept beside it.
+* v1: infos any client can stack, finite observation bounds, ``state_space``, registered
+  as ``vform/VFormation-v1``; later, with defaults that change nothing: sensor faults,
+  moving obstacles, the channel, robot failures.
+* v0: the first version.
+
+What changed in each, and what stayed bit for bit the same: ``docs/changelog.md``.
 """
 
 from __future__ import annotations

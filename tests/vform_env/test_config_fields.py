@@ -61,3 +61,19 @@ def test_a_misspelt_key_gets_a_suggestion_not_a_list():
         EnvConfig.from_overrides({"comm_los": 0.1})
     with pytest.raises(ValueError, match=r"unknown env option\(s\) \['zzz'\]; valid: num_robots"):
         EnvConfig.from_overrides({"zzz": 1})
+
+
+def test_the_env_docstring_is_its_doc_page_in_pettingzoos_form():
+    import importlib
+    import re
+
+    doc = importlib.import_module("vform_env.env").__doc__
+    titles = re.findall(r"\n([A-Z][^\n]*)\n-{3,}\n", doc)
+    pettingzoo = ["Description", "Observation space", "Action space", "Rewards", "Starting state",
+                  "Episode end"]  # fmt: skip
+    assert titles[: len(pettingzoo)] == pettingzoo and titles[-1] == "Version history"
+    versions = doc.split("Version history\n---------------\n")[1]
+    bullets = re.findall(r"^\* (v\d+):", versions, re.M)
+    assert bullets == ["v2", "v1", "v0"]
+    assert len(versions.strip().splitlines()) <= 12  # a line or so per version; details in
+    assert "docs/changelog.md" in versions  # the changelog
