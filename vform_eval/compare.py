@@ -43,6 +43,7 @@ import re
 import shutil
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
@@ -54,6 +55,7 @@ from vform_eval.map_task import FORMATION_FIELDS, MapEntry, formation_for, scale
 from vform_eval.plots import plot_bars, plot_overlay
 from vform_eval.policies import PolicyFactory, PolicySpec
 from vform_eval.rollout import record_episode
+from vform_eval.run_settings import BACKENDS, RunSettings
 from vform_eval.safe_output import (
     check_output_folder,
     clean_stale,
@@ -67,7 +69,6 @@ __all__ = ["BACKENDS", "Entry", "compare", "comparison_refusal", "entry_env", "r
 
 # The episode runners by name; "ray" is imported on use (Ray is the optional rllib extra):
 # `vform compare` alone never loads Ray.
-BACKENDS = ("inproc", "ray")
 Entry = SuiteEntry | MapEntry
 """What a comparison runs on: a frozen suite entry or a scenario built on a user map."""
 
@@ -203,19 +204,9 @@ def compare(
     policies: Sequence[str | Callable],
     episodes: int = 1,
     out: str | Path | None = None,
-    max_steps: int | None = None,
-    overrides: dict | None = None,
-    solver: str = "sqp",
-    dmpc: dict | None = None,
-    command: str | None = None,
-    plots: bool = True,
-    progress: bool = False,
-    overwrite: bool = False,
-    allow_mismatch: bool = False,
-    backend: str = "inproc",
-    address: str | None = None,
     name: str | None = None,
-    trust_pickle: bool = False,
+    settings: RunSettings | None = None,
+    **options: Any,
 ) -> dict:
     """Runs every policy on every entry of ``suite`` and scores them alike.
 
@@ -228,27 +219,15 @@ def compare(
             ``module:qualified_name`` (``backend="ray"`` imports it by that name).
         episodes: Episodes per entry (seeds ``entry.seed + k``).
         out: The comparison folder to create (the JSON, markdown and plots); ``None``
-            writes nothing.
-        max_steps: Cap on every episode's length (control steps).
-        overrides: :class:`vform_env.EnvConfig` options for every episode (``max_steps``
-            is set by the cap above).
-        solver: The DMPC backend.
-        dmpc: Other :class:`controllers.DMPCConfig` fields for the DMPC; its
-            ``length_scale`` is the overrides' unless given here.
-        command: The command line, recorded in the outputs.
-        plots: Write the figures.
-        progress: Show a progress bar.
-        overwrite: Replace an existing comparison folder ``out`` (only one that ``vform
-            compare`` wrote, holding nothing else: :func:`comparison_refusal`).
-        allow_mismatch: Let saved models drive entries built with other env options than
-            their ``train.json`` records (a warning lists the differences).
-        backend: ``"inproc"`` or ``"ray"`` (episodes as Ray tasks; same rows).
-        address: With ``"ray"``: a cluster to join (``"auto"`` or ``HOST:PORT``); ``None``
-            starts Ray here (or uses the one this process already started).
+            writes nothing. ``overwrite`` replaces one that ``vform compare`` wrote,
+            holding nothing else (:func:`comparison_refusal`).
         name: What ``comparison.json`` calls the entries (its ``suite``); default: the
             suite's name, ``custom`` for entries.
-        trust_pickle: Let saved models' pickles be unpickled where vform cannot read them
-            as data (``--trust-pickle``; they run code when loaded).
+        settings: How the episodes run (:class:`vform_eval.run_settings.RunSettings`: the
+            cap, env overrides (not ``max_steps``: that is the cap), the DMPC's solver and
+            options, saved models' checks, the backend, progress, plots, overwrite, the
+            command recorded).
+        **options: The same settings as keywords, instead of ``settings``.
 
     Returns:
         The content of ``comparison.json``.
@@ -269,6 +248,10 @@ def compare(
             vform cannot read without unpickling, and ``trust_pickle`` is False.
         FileExistsError: ``out`` exists and ``overwrite`` is False.
     """
+    run = RunSettings.of(settings, options)
+    max_steps, solver, backend = run.max_steps, run.solver, run.backend
+    overrides, overwrite = dict(run.overrides), run.overwrite
+    allow_mismatch, trust_pickle = run.allow_mismatch, run.trust_pickle
     specs = [PolicySpec.parse(p) for p in policies]
     policies = [spec.text for spec in specs]
     if not policies:
@@ -277,12 +260,6 @@ def compare(
         raise ValueError(f"policy listed twice in {policies}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
-    if address is not None and backend != "ray":
-        raise ValueError("address names a Ray cluster: it needs backend='ray'")
-    if max_steps is not None and max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     if name is None:
         name = suite if isinstance(suite, str) else "custom"
     entries = list(suites.suite(suite)) if isinstance(suite, str) else list(suite)
@@ -295,7 +272,7 @@ def compare(
     if overrides and "max_steps" in overrides:
         raise ValueError("give the episode cap as max_steps, not as an env override")
     _check_formations(entries, overrides)
-    dmpc = scaled_dmpc(dmpc, overrides or {})  # the DMPC at the env's length scale
+    dmpc = scaled_dmpc(dict(run.dmpc), overrides)  # the DMPC at the env's length scale
     envs = [entry_env(entry, max_steps, overrides) for entry in entries]
     # Built here for either backend: every spec and saved model is checked up front.
     factory = PolicyFactory(specs, envs, solver, dmpc, allow_mismatch, trust_pickle)
@@ -315,12 +292,12 @@ def compare(
             dmpc=dmpc,
             allow_mismatch=allow_mismatch,
             trust_pickle=trust_pickle,
-            address=address,
-            progress=progress,
+            address=run.address,
+            progress=run.progress,
         )
     else:
         results = []
-        bar = tqdm(total=len(jobs), disable=not progress, unit="ep")
+        bar = tqdm(total=len(jobs), disable=not run.progress, unit="ep")
         for i, spec, k in jobs:
             bar.set_description(f"{spec.text} on {entries[i].label} #{k}")
             row, record = run_episode(entries[i], envs[i], factory, spec, k)
@@ -351,7 +328,7 @@ def compare(
         "allow_mismatch": bool(allow_mismatch),
         "solver": solver,
         "dmpc": factory.dmpc_config.to_dict(),
-        "command": command,
+        "command": run.command,
         "backend": backend,
         "metrics": {key: {"label": label, "better": better} for key, label, better in METRICS},
         "aggregates": {p: aggregate([r for r in rows if r["policy"] == p]) for p in policies},
@@ -365,5 +342,5 @@ def compare(
         "rows": rows,
     }
     if out is not None:
-        _write_folder(out, result, overlays, plots, overwrite)
+        _write_folder(out, result, overlays, run.plots, overwrite)
     return result

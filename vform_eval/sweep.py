@@ -26,6 +26,7 @@ import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
@@ -33,6 +34,7 @@ import vform_env
 from vform_env import scenarios
 from vform_eval.map_task import MapTask, scaled_dmpc
 from vform_eval.policies import PolicyFactory, PolicySpec, dmpc_config
+from vform_eval.run_settings import BACKENDS, RunSettings
 from vform_eval.sweep_episode import Job, SweepSettings, episode_env, run_cell
 from vform_eval.sweep_folder import (
     canonical,
@@ -48,7 +50,6 @@ from vform_model.validation import is_int
 
 __all__ = ["BACKENDS", "MAX_CELLS", "SweepOutcome", "SweepSettings", "sweep"]
 
-BACKENDS = ("inproc", "ray")  # ray's runner is imported on use, as compare's: the rllib extra
 
 
 @dataclass(frozen=True)
@@ -116,7 +117,7 @@ def _check_grid(grid: Mapping, fixed: Mapping, max_steps: int | None) -> dict[st
     return checked
 
 
-def _check_inputs(policies, seeds, backend, address) -> tuple[list[PolicySpec], list[int]]:
+def _check_inputs(policies, seeds) -> tuple[list[PolicySpec], list[int]]:
     specs = [PolicySpec.parse(p) for p in policies]
     texts = [spec.text for spec in specs]
     if not texts:
@@ -131,10 +132,6 @@ def _check_inputs(policies, seeds, backend, address) -> tuple[list[PolicySpec], 
             raise ValueError(f"seeds must be ints >= 0, got {seed!r}")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seed listed twice in {seeds}")
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
-    if address is not None and backend != "ray":
-        raise ValueError("address names a Ray cluster: it needs backend='ray'")
     return specs, [int(s) for s in seeds]
 
 
@@ -187,23 +184,13 @@ def _ray_runner():
 def sweep(
     out: str | Path,
     grid: Mapping[str, Sequence],
-    policies: Sequence[str] = ("dmpc",),
+    policies: Sequence[str | Callable] = ("dmpc",),
     scenario: str = "paper",
     seeds: Sequence[int] = (0,),
-    overrides: Mapping | None = None,
-    max_steps: int | None = None,
-    solver: str = "sqp",
-    dmpc: Mapping | None = None,
-    command: str | None = None,
-    plots: bool = True,
-    progress: bool = False,
-    overwrite: bool = False,
-    allow_mismatch: bool = False,
-    backend: str = "inproc",
-    address: str | None = None,
-    log: Callable[[str], None] | None = None,
     map_task: MapTask | None = None,
-    trust_pickle: bool = False,
+    log: Callable[[str], None] | None = None,
+    settings: RunSettings | None = None,
+    **options: Any,
 ) -> SweepOutcome:
     """Runs every policy on every cell of ``grid`` with every seed, resumably, into ``out``.
 
@@ -215,25 +202,16 @@ def sweep(
             factories of your own (:mod:`vform_model.policy`), as ``compare`` takes them.
         scenario: A registered scenario, built per seed (ignored with ``map_task``).
         seeds: Scenario build and reset seeds.
-        overrides: Fixed EnvConfig options of every episode (not gridded).
-        max_steps: Cap on every episode's length [control steps].
-        solver: The DMPC backend.
-        dmpc: Other :class:`controllers.DMPCConfig` fields for the DMPC; its
-            ``length_scale`` is the overrides' unless given here.
-        command: The command line, recorded in ``sweep.json`` and ``sweep.md``.
-        plots: Write the figures.
-        progress: Show a progress bar.
-        overwrite: Clear what vform sweep wrote in ``out`` first (a swap) and run all.
-        allow_mismatch: Let saved models drive envs with other options than their
-            ``train.json`` records.
-        backend: ``"inproc"`` or ``"ray"``.
-        address: With ``"ray"``: a cluster to join; ``None`` starts Ray here.
-        log: Where the one-line notes go (episodes reused; an interruption).
         map_task: A user map to plan each episode's scenario on (per seed, V and length
             scale) instead of ``scenario``; recorded with its file and grid hash, so that a
             rerun on a changed map is refused.
-        trust_pickle: Let saved models' pickles be unpickled where vform cannot read them
-            as data (``--trust-pickle``; they run code when loaded).
+        log: Where the one-line notes go (episodes reused; an interruption).
+        settings: How the episodes run (:class:`vform_eval.run_settings.RunSettings`, as
+            ``compare`` takes it): the cap, the fixed (not gridded) env overrides, the
+            DMPC's solver and options, saved models' checks, the backend, progress, plots,
+            ``overwrite`` (clear what vform sweep wrote in ``out`` first, by a swap, and run
+            all) and the command recorded in ``sweep.json`` and ``sweep.md``.
+        **options: The same settings as keywords, instead of ``settings``.
 
     Everything is checked before the first episode: the grid (every cell is a valid
     EnvConfig and builds an env), the policies against every cell's env, the folder, and
@@ -243,9 +221,12 @@ def sweep(
         ValueError: A bad grid, seed, policy, option or backend; a refused folder
             (``OutputFolderError``); saved episodes of other settings or scenario hashes.
     """
+    run = RunSettings.of(settings, options)
+    max_steps, solver, overwrite = run.max_steps, run.solver, run.overwrite
+    allow_mismatch, trust_pickle = run.allow_mismatch, run.trust_pickle
     log = log or (lambda _text: None)
-    specs, seeds = _check_inputs(policies, seeds, backend, address)
-    fixed = dict(overrides or {})
+    specs, seeds = _check_inputs(policies, seeds)
+    fixed = dict(run.overrides)
     if "max_steps" in fixed:
         if max_steps is not None:
             raise ValueError("max_steps is given twice (the cap and an env override)")
@@ -258,17 +239,17 @@ def sweep(
             f"unknown scenario {scenario!r}; registered: {', '.join(scenarios.names())}"
         )
     # The DMPC at the env's length scale (one per sweep: the controller is not rebuilt per cell).
-    dmpc = scaled_dmpc(dmpc, fixed)
-    settings = SweepSettings(scenario, fixed, max_steps, solver, dmpc, tuple(grid), map_task)
-    dmpc_config(solver, settings.dmpc)  # a bad DMPC option fails here
+    dmpc = scaled_dmpc(dict(run.dmpc), fixed)
+    shared = SweepSettings(scenario, fixed, max_steps, solver, dmpc, tuple(grid), map_task)
+    dmpc_config(solver, shared.dmpc)  # a bad DMPC option fails here
     try:
-        vform_env.EnvConfig.from_overrides(settings.options({}))
+        vform_env.EnvConfig.from_overrides(shared.options({}))
     except ValueError as exc:
         raise ValueError(f"env option: {exc}") from None
     cells = [dict(zip(grid, values, strict=True)) for values in itertools.product(*grid.values())]
     for cell in cells:
         try:
-            vform_env.EnvConfig.from_overrides(settings.options(cell))
+            vform_env.EnvConfig.from_overrides(shared.options(cell))
         except ValueError as exc:
             raise ValueError(f"grid cell {cell_label(cell)}: {exc}") from None
     out = check_sweep_folder(out, overwrite)
@@ -277,10 +258,10 @@ def sweep(
     try:
         for cell in cells:
             try:
-                envs.append(episode_env(settings, cell, seeds[0], cache))
+                envs.append(episode_env(shared, cell, seeds[0], cache))
             except ValueError as exc:
                 raise ValueError(f"grid cell {cell_label(cell)}: {exc}") from None
-        factory = PolicyFactory(specs, envs, solver, settings.dmpc, allow_mismatch, trust_pickle)
+        factory = PolicyFactory(specs, envs, solver, shared.dmpc, allow_mismatch, trust_pickle)
         for cell, env in zip(cells, envs, strict=True):
             for spec in specs:
                 try:
@@ -291,25 +272,25 @@ def sweep(
         for env in envs:
             env.close()
     saved = [] if overwrite else load_cells(out)
-    _check_saved(settings, saved, cache, out)
+    _check_saved(shared, saved, cache, out)
     done = {path.name for path, _ in saved}
     wanted = [(spec.text, cell, seed) for cell in cells for seed in seeds for spec in specs]
     jobs = [job for job in wanted if cell_file_name(*job) not in done]
     reused = len(wanted) - len(jobs)
     log(f"{reused} of {len(wanted)} episodes already in {out} (reused), {len(jobs)} to run")
     open_sweep_folder(out, overwrite)
-    if backend == "ray":
+    if run.backend == "ray":
         runner = _ray_runner()(
             jobs,
-            settings,
+            shared,
             allow_mismatch=allow_mismatch,
             trust_pickle=trust_pickle,
-            address=address,
+            address=run.address,
         )
     else:
-        runner = _in_process(jobs, settings, factory)
+        runner = _in_process(jobs, shared, factory)
     ran = 0
-    bar = tqdm(total=len(jobs), disable=not progress, unit="ep")
+    bar = tqdm(total=len(jobs), disable=not run.progress, unit="ep")
     try:
         with contextlib.closing(runner):
             for _i, payload in runner:
@@ -326,15 +307,15 @@ def sweep(
         raise
     bar.close()
     everything = load_cells(out)
-    _check_saved(settings, everything, cache, out)
+    _check_saved(shared, everything, cache, out)
     result = summarise(
-        settings,
+        shared,
         [payload for _, payload in everything],
         policies=[spec.text for spec in specs],
         grid=grid,
         seeds=seeds,
-        command=command,
-        backend=backend,
+        command=run.command,
+        backend=run.backend,
     )
-    write_outputs(out, result, plots)
+    write_outputs(out, result, run.plots)
     return SweepOutcome(result, reused, ran, out)
