@@ -70,7 +70,7 @@ def test_the_folder_says_what_ran(moving_run):
         "comm_loss": 0.2,
         "max_steps": 40,
     }
-    assert meta["env_options"]["failures"] == ["robot_0@1.0:stop", "robot_4@2.5:remove"]
+    assert meta["env_options"]["failures"] == "robot_0@1.0:stop,robot_4@2.5:remove"
     assert meta["env_options"]["comm_loss"] == 0.2
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["moving_obstacles"] == 2 and metrics["min_moving_clearance"] is not None
@@ -100,8 +100,19 @@ def test_a_run_without_moving_or_failures_records_neither(tmp_path):
     assert main([*args, "--out", str(out)]) == 0
     meta = json.loads((out / "meta.json").read_text())
     assert "moving_file" not in meta and "moving_obstacles" not in meta
-    # Every option that is not EnvConfig's default: the current version's two among them.
-    assert meta["env_options"] == {"max_steps": 3, "reward": "learning", "observation": "v2"}
+    # Every option in force that is not EnvConfig's default: the current version's two among
+    # them, and those the scenario left to resolve (the V, its noise, the scale).
+    assert meta["env_options"] == {
+        "num_robots": 5,
+        "spacing": 2.0,
+        "half_angle_deg": 45.0,
+        "leader_index": 2,
+        "max_steps": 3,
+        "noise": True,
+        "reward": "learning",
+        "observation": "v2",
+        "length_scale": 1.0,
+    }
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["failures"] == [] and metrics["min_moving_clearance"] is None
 
