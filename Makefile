@@ -10,7 +10,7 @@ TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 CORE := $(VENV)/.installed-core
 
-.PHONY: install install-core demo test lint bench bench-quick clean
+.PHONY: install install-core demo test lint docs bench bench-quick clean
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,11 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -q
 
+# The docs site into docs/_build/html, warnings as errors; its env options and CLI pages are
+# generated from the code at every build (vform_cli/docs_pages.py).
+docs: $(STAMP)
+	$(BIN)/sphinx-build -W --keep-going -q -b html docs docs/_build/html
+
 # Every benchmark script (benchmarks/_*.py are shared helpers, not benchmarks). The full
 # runs take minutes each (soak.py: 10^5 control steps); bench-quick runs each in seconds,
 # which is what tests/test_benchmarks.py does in `make test`.
@@ -53,4 +58,4 @@ bench-quick: $(STAMP)
 	for script in $(BENCHMARKS); do $(BIN)/python $$script --quick || exit 1; done
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .ruff_cache
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache docs/_build docs/generated

@@ -1,19 +1,18 @@
 """V-formation of omnidirectional robots among grid obstacles — a PettingZoo parallel env.
 
-| Import             | ``from vform_env import vform_v2; env = vform_v2.parallel_env()``      |
-|--------------------|-------------------------------------------------------------------------|
-| Registered as      | ``pettingzoo.make("parallel" or "aec", "vform/VFormation-v2", ...)``    |
-| Actions            | Continuous                                                              |
-| Parallel API       | Yes (``vform_v2.env()`` is the AEC form, ``raw_env()`` unwrapped)       |
-| Agents             | ``robot_0 ... robot_{N-1}`` (N = 5 by default, leader ``robot_2``)      |
-| Action shape       | ``(3,)``                                                                |
-| Action values      | ``Box([-v_max, -v_max, -w_max], [v_max, v_max, w_max])``               |
-| Observation shape  | v2: ``(9 + 4 M + S + 3 R + 6 P + A + 3,)`` = ``(45,)`` by default (M = |
-|                    | 2, S = ``obs_sectors`` = 16, R = ``obs_robots`` = 3, P = ``obs_moving`` |
-|                    | = 0, A = M if ``obs_ages`` else 0); v1: ``(9 + 4 M + 3 K + 6 P + A +    |
-|                    | 3,)`` = ``(44,)`` (K = ``obs_obstacles`` = 8)                           |
-| Observation values | finite, entry by entry (tables below), float32; v2's normalised         |
-| State shape        | ``(6 N,)``: true poses then targets, finite bounds, float32              |
+:Import: ``from vform_env import vform_v2; env = vform_v2.parallel_env()``
+:Registered as: ``pettingzoo.make("parallel" or "aec", "vform/VFormation-v2", ...)``
+:Actions: Continuous
+:Parallel API: Yes (``vform_v2.env()`` is the AEC form, ``raw_env()`` unwrapped)
+:Agents: ``robot_0 ... robot_{N-1}`` (N = 5 by default, leader ``robot_2``)
+:Action shape: ``(3,)``
+:Action values: ``Box([-v_max, -v_max, -w_max], [v_max, v_max, w_max])``
+:Observation shape: v2: ``(9 + 4 M + S + 3 R + 6 P + A + 3,)`` = ``(45,)`` by default
+    (M = 2, S = ``obs_sectors`` = 16, R = ``obs_robots`` = 3, P = ``obs_moving`` = 0,
+    A = M if ``obs_ages`` else 0); v1: ``(9 + 4 M + 3 K + 6 P + A + 3,)`` = ``(44,)``
+    (K = ``obs_obstacles`` = 8)
+:Observation values: finite, entry by entry (tables below), float32; v2's normalised
+:State shape: ``(6 N,)``: true poses then targets, finite bounds, float32
 
 Description
 -----------
@@ -41,40 +40,41 @@ reads the same numbers on maps at any length scale. Lengths of the V are in its 
 (clipped to ``+-OBS_SPAN`` = 10 spacings), sensor ranges in their radius, speeds in the
 action box:
 
-==========================  ==========================================  =====================
+==========================  ==========================================  ====================
 entries                     meaning                                     bound
-==========================  ==========================================  =====================
-``[0:3]``                   own last applied command / ``[v_max, v_max,  ``[-1, 1]``
-                            w_max]``
+==========================  ==========================================  ====================
+``[0:3]``                   own last applied command / ``[v_max,        ``[-1, 1]``
+                            v_max, w_max]``
 ``[3:5]``                   target minus own position, body frame, in   ``+-10``
                             V spacings
 ``[5]``                     wrapped heading error / pi                  ``[-1, 1]``
-``[6:8]``                   the target's motion (as in v1), body frame, ``+-sqrt(2)``
-                            / v_max
+``[6:8]``                   the target's motion (as in v1), body        ``+-sqrt(2)``
+                            frame, / v_max
 ``[8]``                     the target's turn rate / w_max              ``[-1, 1]``
-``[9 : 9+4M]``              M neighbour slots: ``[dx, dy]`` in V        ``+-10``, ``[-1, 1]``,
-                            spacings, ``dtheta / pi``, ``mask``         ``[0, 1]``
+``[9 : 9+4M]``              M neighbour slots: ``[dx, dy]`` in V        ``+-10``, ``[-1,
+                            spacings, ``dtheta / pi``, ``mask``         1]``, ``[0, 1]``
 ``[.. : .. + S]``           the free range in S = ``obs_sectors``       ``[0, 1]``
                             body-frame sectors (sector ``q`` bears
-                            ``-pi + (q + 1/2) 2 pi / S``): the gap from
-                            the robot's disc to the nearest obstacle
-                            cell's square or sensed moving disc whose
-                            centre bears in it, / ``obs_radius``; 1:
-                            nothing within ``obs_radius`` (from the
-                            ``max_obstacles`` cells the infos list, the
-                            nearest within ``obstacle_filter_radius``)
-``[.. : .. + 3R]``          the R = ``obs_robots`` nearest robots of    ``[-1, 1]``, ``[0, 1]``
-                            the range sensor (``nearby_*``): ``[dx,
+                            ``-pi + (q + 1/2) 2 pi / S``): the gap
+                            from the robot's disc to the nearest
+                            obstacle cell's square or sensed moving
+                            disc whose centre bears in it, /
+                            ``obs_radius``; 1: nothing within
+                            ``obs_radius`` (from the ``max_obstacles``
+                            cells the infos list, the nearest within
+                            ``obstacle_filter_radius``)
+``[.. : .. + 3R]``          the R = ``obs_robots`` nearest robots of    ``[-1, 1]``, ``[0,
+                            the range sensor (``nearby_*``): ``[dx,     1]``
                             dy]`` body frame / ``sensing_radius``,
                             ``mask``
 ``[.. : .. + 6P]``          P = ``obs_moving`` sensed moving obstacles  ``+-4``, radius
-                            (none by default): ``[dx, dy]`` and radius  ``[0, 4]``, ``[0, 1]``
-                            / ``sensing_radius``, ``[vx, vy]`` / v_max,
-                            ``mask``
+                            (none by default): ``[dx, dy]`` and radius  ``[0, 4]``, ``[0,
+                            / ``sensing_radius``, ``[vx, vy]`` /        1]``
+                            v_max, ``mask``
 ``[.. : .. + M]``           with ``obs_ages``: each neighbour slot's    ``[-0.01, 1]``
                             message age, in hundreds of steps
 last 3                      role, as in v1                              as in v1
-==========================  ==========================================  =====================
+==========================  ==========================================  ====================
 
 **v1** (``observation="v1"``, VFormation-v1's), in map units:
 
@@ -238,51 +238,56 @@ not are built once, shared by every step and agent, and read-only (writing raise
 K = ``env.max_nearby`` = ``min(max_nearby, N - 1)``, O = ``max_obstacles``,
 H = ``reference_horizon``:
 
-======================  ==========  =======  ================================================
-key                     shape       dtype    meaning
-======================  ==========  =======  ================================================
-``agent_index``         ``()``      int64    this agent's index ``i``
-``pose``                ``(3,)``    float64  measured pose ``[x, y, theta]`` (theta unwrapped)
-``measurement_age``     ``()``      int64    steps since this robot's last fresh pose
-                                             measurement (0 when fresh; ``pose`` is held
-                                             while it grows: *Measurements* above)
-``parent``              ``()``      int64    the virtual leader's index, ``-1`` for the leader
-``layer``               ``()``      int64    layer in the topology, 0 for the leader
-``offset``              ``(2,)``    float64  target offset in the parent's frame (leader: 0)
-``formation_offset``    ``(2,)``    float64  slot in the leader's frame
-``neighbour_index``     ``(M,)``    int64    topology neighbours, parent first, ``-1`` padding
-``neighbour_mask``      ``(M,)``    bool     ``True`` where ``neighbour_index`` holds one
-``neighbour_poses``     ``(M, 3)``  float64  their poses as last received (*Communication*),
-                                             zeros as padding
-``neighbour_age``       ``(M,)``    int64    steps since each was sent; ``-1`` nothing yet,
-                                             0 as padding
-``nearby_index``        ``(K,)``    int64    the K nearest other robots within
-                                             ``sensing_radius`` of the measured position,
-                                             nearest first (ties by index), ``-1`` padding
-``nearby_mask``         ``(K,)``    bool     ``True`` where ``nearby_index`` holds one
-``nearby_poses``        ``(K, 3)``  float64  their measured poses, zeros as padding
-``obstacles``           ``(O, 2)``  float64  world centres of the nearest occupied cells
-                                             within ``obstacle_filter_radius`` of the
-                                             measured position, nearest first, zeros padding
-``obstacle_mask``       ``(O,)``    bool     ``True`` where ``obstacles`` holds a cell
-``moving_position``     ``(P, 2)``  float64  centres of the sensed moving obstacles, nearest
-                                             disc first, zeros as padding (P =
-                                             ``max_moving``)
-``moving_velocity``     ``(P, 2)``  float64  their velocities [map units / s]
-``moving_radius``       ``(P,)``    float64  their radii
-``moving_mask``         ``(P,)``    bool     ``True`` where a slot holds one
-``reference``           ``(H+1,3)`` float64  the leader's reference poses at ``t, t + dt,
-                                             ..., t + H dt``
-``reference_velocity``  ``(H+1,3)`` float64  its body-frame ``[v, 0, w]``
-``time``                ``()``      float64  env time [s]
-``reward_<term>``       ``()``      float64  one per reward term (``reward_formation``,
-                                             ``reward_consensus``, ``reward_obstacle``,
-                                             ``reward_effort``, ``reward_collision``)
-``collisions``          ``()``      int64    contacts begun this step
-``collisions_total``    ``()``      int64    contacts so far this episode
-``action_clipped``      ``()``      int64    1 if this step's action was clipped, else 0
-``clipped_actions``     ``()``      int64    actions clipped so far this episode
-======================  ==========  =======  ================================================
+======================  ===========  =======  ==============================================
+key                     shape        dtype    meaning
+======================  ===========  =======  ==============================================
+``agent_index``         ``()``       int64    this agent's index ``i``
+``pose``                ``(3,)``     float64  measured pose ``[x, y, theta]`` (theta
+                                              unwrapped)
+``measurement_age``     ``()``       int64    steps since this robot's last fresh pose
+                                              measurement (0 when fresh; ``pose`` is held
+                                              while it grows: *Measurements* above)
+``parent``              ``()``       int64    the virtual leader's index, ``-1`` for the
+                                              leader
+``layer``               ``()``       int64    layer in the topology, 0 for the leader
+``offset``              ``(2,)``     float64  target offset in the parent's frame (leader:
+                                              0)
+``formation_offset``    ``(2,)``     float64  slot in the leader's frame
+``neighbour_index``     ``(M,)``     int64    topology neighbours, parent first, ``-1``
+                                              padding
+``neighbour_mask``      ``(M,)``     bool     ``True`` where ``neighbour_index`` holds one
+``neighbour_poses``     ``(M, 3)``   float64  their poses as last received
+                                              (*Communication*), zeros as padding
+``neighbour_age``       ``(M,)``     int64    steps since each was sent; ``-1`` nothing yet,
+                                              0 as padding
+``nearby_index``        ``(K,)``     int64    the K nearest other robots within
+                                              ``sensing_radius`` of the measured position,
+                                              nearest first (ties by index), ``-1`` padding
+``nearby_mask``         ``(K,)``     bool     ``True`` where ``nearby_index`` holds one
+``nearby_poses``        ``(K, 3)``   float64  their measured poses, zeros as padding
+``obstacles``           ``(O, 2)``   float64  world centres of the nearest occupied cells
+                                              within ``obstacle_filter_radius`` of the
+                                              measured position, nearest first, zeros
+                                              padding
+``obstacle_mask``       ``(O,)``     bool     ``True`` where ``obstacles`` holds a cell
+``moving_position``     ``(P, 2)``   float64  centres of the sensed moving obstacles,
+                                              nearest disc first, zeros as padding (P =
+                                              ``max_moving``)
+``moving_velocity``     ``(P, 2)``   float64  their velocities [map units / s]
+``moving_radius``       ``(P,)``     float64  their radii
+``moving_mask``         ``(P,)``     bool     ``True`` where a slot holds one
+``reference``           ``(H+1,3)``  float64  the leader's reference poses at ``t, t + dt,
+                                              ..., t + H dt``
+``reference_velocity``  ``(H+1,3)``  float64  its body-frame ``[v, 0, w]``
+``time``                ``()``       float64  env time [s]
+``reward_<term>``       ``()``       float64  one per reward term (``reward_formation``,
+                                              ``reward_consensus``, ``reward_obstacle``,
+                                              ``reward_effort``, ``reward_collision``)
+``collisions``          ``()``       int64    contacts begun this step
+``collisions_total``    ``()``       int64    contacts so far this episode
+``action_clipped``      ``()``       int64    1 if this step's action was clipped, else 0
+``clipped_actions``     ``()``       int64    actions clipped so far this episode
+======================  ===========  =======  ==============================================
 
 Arguments
 ---------
