@@ -10,7 +10,7 @@ TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 CORE := $(VENV)/.installed-core
 
-.PHONY: install install-core demo test lint docs bench bench-quick clean
+.PHONY: install install-core demo test lint docs results bench bench-quick clean
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -45,6 +45,12 @@ test: $(STAMP) lint
 # generated from the code at every build (vform_cli/docs_pages.py).
 docs: $(STAMP)
 	$(BIN)/sphinx-build -W --keep-going -q -b html docs docs/_build/html
+
+# Every results page (and the README's headline table) from the saved artefacts under
+# docs/results/data/; rerunning them is each study's `collect`.
+results: $(STAMP)
+	$(BIN)/python studies/learning_results.py page
+	$(BIN)/python studies/reference_results.py page
 
 # Every benchmark script (benchmarks/_*.py are shared helpers, not benchmarks). The full
 # runs take minutes each (soak.py: 10^5 control steps); bench-quick runs each in seconds,
