@@ -29,6 +29,16 @@ tracks its *virtual leader* (its parent in the layered topology of
 simulated with pymunk (:mod:`vform_env.world`): they really collide with obstacle cells and
 with each other, and every collision is counted.
 
+Action space
+------------
+A body-frame velocity command ``[vx, vy, w]``: a numpy array of floats or ints, or a list /
+tuple of three real numbers. Finite values outside the box, however large (``1e308``), are
+clipped to it and counted in ``infos``. Anything else raises ``ValueError`` naming the agent
+and what is wrong, before anything moves: NaN / inf, a value too large for a float64
+(``10**400``), strings, bytes, booleans, complex numbers, ``None``, object arrays, masked
+arrays (whose mask would be silently dropped), a wrong or ragged shape, an unknown or a
+missing agent.
+
 Observation space
 -----------------
 Every agent gets the same fixed-size float32 vector, built from *measured* poses (true pose
@@ -125,16 +135,6 @@ offset in the parent's frame, with the parent's heading. In the observation, the
 pose and command (``[3:9]``) and the neighbours' poses are what the robot last *received*
 (*Communication* below); the reward and the metrics use the true targets.
 
-Action space
-------------
-A body-frame velocity command ``[vx, vy, w]``: a numpy array of floats or ints, or a list /
-tuple of three real numbers. Finite values outside the box, however large (``1e308``), are
-clipped to it and counted in ``infos``. Anything else raises ``ValueError`` naming the agent
-and what is wrong, before anything moves: NaN / inf, a value too large for a float64
-(``10**400``), strings, bytes, booleans, complex numbers, ``None``, object arrays, masked
-arrays (whose mask would be silently dropped), a wrong or ragged shape, an unknown or a
-missing agent.
-
 Rewards
 -------
 ``reward_i = -sum_k weight_k * term_k[i]``: the terms of the ``reward`` option's reward
@@ -173,6 +173,22 @@ leader is within ``goal_tolerance`` of the goal and every follower within ``slot
 of its target, all on the true state (:func:`vform_model.rules.formation_at_goal`, the rule
 the metrics score runs by too). Every agent is truncated after ``max_steps`` control steps
 (``max_cycles``, PettingZoo's name for it, is accepted too).
+
+Arguments
+---------
+``vform_v2.parallel_env(scenario="paper", render_mode=None, max_cycles=None, **overrides)``
+(and ``env``, ``raw_env`` and ``vform_v1``'s three, which take the same arguments, as does
+``pettingzoo.make``):
+``scenario`` is a registry name (:func:`vform_env.scenarios.names`) or a
+:class:`vform_env.scenario.Scenario`; ``render_mode`` is ``None``, ``"rgb_array"`` or
+``"human"`` (a pygame window); ``max_cycles`` is PettingZoo's name for ``max_steps`` (what
+``pettingzoo.make`` and ``pettingzoo.test.max_cycles_test`` pass; giving both with
+different values is an error); ``overrides`` are :class:`vform_env.config.EnvConfig`
+fields (``num_robots``, ``max_steps``, ``noise``, reward weights, ...). Unknown or invalid
+overrides raise ``ValueError`` at construction.
+
+The true state is available for metrics through :attr:`VFormationEnv.true_poses`,
+:attr:`VFormationEnv.targets` and :meth:`VFormationEnv.state`.
 
 Measurements and sensor faults
 ------------------------------
@@ -288,21 +304,6 @@ key                     shape        dtype    meaning
 ``action_clipped``      ``()``       int64    1 if this step's action was clipped, else 0
 ``clipped_actions``     ``()``       int64    actions clipped so far this episode
 ======================  ===========  =======  ==============================================
-
-Arguments
----------
-``vform_v1.parallel_env(scenario="paper", render_mode=None, max_cycles=None, **overrides)``
-(and ``env``, ``raw_env``, which take the same arguments, as does ``pettingzoo.make``):
-``scenario`` is a registry name (:func:`vform_env.scenarios.names`) or a
-:class:`vform_env.scenario.Scenario`; ``render_mode`` is ``None``, ``"rgb_array"`` or
-``"human"`` (a pygame window); ``max_cycles`` is PettingZoo's name for ``max_steps`` (what
-``pettingzoo.make`` and ``pettingzoo.test.max_cycles_test`` pass; giving both with
-different values is an error); ``overrides`` are :class:`vform_env.config.EnvConfig`
-fields (``num_robots``, ``max_steps``, ``noise``, reward weights, ...). Unknown or invalid
-overrides raise ``ValueError`` at construction.
-
-The true state is available for metrics through :attr:`VFormationEnv.true_poses`,
-:attr:`VFormationEnv.targets` and :meth:`VFormationEnv.state`.
 
 Copying and pickling
 --------------------

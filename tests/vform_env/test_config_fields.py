@@ -69,8 +69,8 @@ def test_the_env_docstring_is_its_doc_page_in_pettingzoos_form():
 
     doc = importlib.import_module("vform_env.env").__doc__
     titles = re.findall(r"\n([A-Z][^\n]*)\n-{3,}\n", doc)
-    pettingzoo = ["Description", "Observation space", "Action space", "Rewards", "Starting state",
-                  "Episode end"]  # fmt: skip
+    pettingzoo = ["Description", "Action space", "Observation space", "Rewards", "Starting state",
+                  "Episode end", "Arguments"]  # fmt: skip
     assert titles[: len(pettingzoo)] == pettingzoo and titles[-1] == "Version history"
     versions = doc.split("Version history\n---------------\n")[1]
     bullets = re.findall(r"^\* (v\d+):", versions, re.M)
