@@ -41,6 +41,7 @@ __all__ = [
     "STEP_KEYS",
     "InfoBuilder",
     "fill_nearby",
+    "fill_nearby_pairs",
     "info_keys",
     "sense_moving",
 ]
@@ -106,6 +107,61 @@ STEP_KEYS = tuple(key for key in INFO_KEYS if key not in CONSTANT_KEYS + SHARED_
 
 
 @numba.njit(cache=True)
+def _nearby_insert(i, j, d, found, k, distance, nearby_index):
+    """Robot ``j`` at distance ``d`` into robot ``i``'s sorted list of ``found`` (at most
+    ``k``): a tie keeps the robot already there, the lower index (``j`` come in increasing
+    order). Returns the new count."""
+    # A tie with the K-th keeps the robot already there (the lower index).
+    if found == k and d >= distance[k - 1]:
+        return found
+    slot = min(found, k - 1)
+    while slot > 0 and distance[slot - 1] > d:
+        distance[slot] = distance[slot - 1]
+        nearby_index[i, slot] = nearby_index[i, slot - 1]
+        slot -= 1
+    distance[slot] = d
+    nearby_index[i, slot] = j
+    return min(found + 1, k)
+
+
+@numba.njit(cache=True)
+def _nearby_finish(i, found, k, measured, nearby_index, nearby_mask, nearby_poses):
+    for s in range(k):
+        if s < found:
+            j = nearby_index[i, s]
+            nearby_mask[i, s] = True
+            for c in range(3):
+                nearby_poses[i, s, c] = measured[j, c]
+        else:
+            nearby_index[i, s] = -1
+            nearby_mask[i, s] = False
+            for c in range(3):
+                nearby_poses[i, s, c] = 0.0
+
+
+@numba.njit(cache=True)
+def fill_nearby_pairs(measured, visible, radius, nearby_index, nearby_mask, nearby_poses):
+    """:func:`fill_nearby` by testing every pair: ``O(N^2)``, the reference the cell search
+    must equal entry for entry."""
+    n = measured.shape[0]
+    k = nearby_index.shape[1]
+    distance = np.empty(max(k, 1))
+    for i in range(n):
+        found = 0
+        for j in range(n):
+            if j == i or k == 0 or not visible[j]:
+                continue
+            d = np.hypot(measured[j, 0] - measured[i, 0], measured[j, 1] - measured[i, 1])
+            if d <= radius:
+                found = _nearby_insert(i, j, d, found, k, distance, nearby_index)
+        _nearby_finish(i, found, k, measured, nearby_index, nearby_mask, nearby_poses)
+
+
+# Below this many robots every pair is tested: the cells cost more than they save.
+NEARBY_CELLS_FROM = 64
+
+
+@numba.njit(cache=True)
 def fill_nearby(
     measured: np.ndarray,
     visible: np.ndarray,
@@ -114,7 +170,12 @@ def fill_nearby(
     nearby_mask: np.ndarray,
     nearby_poses: np.ndarray,
 ) -> None:
-    """The robots every robot's range sensor sees.
+    """The robots every robot's range sensor sees. From :data:`NEARBY_CELLS_FROM` robots
+    on, each robot tests only the robots in its cell and the 8 around it, of square cells a
+    little wider than ``radius`` (every robot within ``radius`` is in one of them; the
+    occupied cells sorted, found by binary search), so a step costs ``O(N log N)`` rather
+    than ``O(N^2)``; the candidates are tested in increasing index order, so the result is
+    :func:`fill_nearby_pairs`'s entry for entry.
 
     Args:
         measured: ``(N, 3)`` measured poses.
@@ -127,35 +188,58 @@ def fill_nearby(
     """
     n = measured.shape[0]
     k = nearby_index.shape[1]
-    distance = np.empty(max(k, 1))
+    if n < NEARBY_CELLS_FROM or k == 0 or not (0.0 < radius < np.inf):
+        fill_nearby_pairs(measured, visible, radius, nearby_index, nearby_mask, nearby_poses)
+        return
+    members = np.flatnonzero(visible)
+    if members.size == 0:
+        fill_nearby_pairs(measured, visible, radius, nearby_index, nearby_mask, nearby_poses)
+        return
+    # Cells wider than the radius by far more than rounding: a robot within it is at most
+    # one cell away in x and in y.
+    side = radius * (1.0 + 1e-6)
+    x0 = measured[members, 0].min()
+    y0 = measured[members, 1].min()
+    nx = int((measured[members, 0].max() - x0) / side) + 1
+    ny = int((measured[members, 1].max() - y0) / side) + 1
+    if nx > 2**30 or ny > 2**30:  # cell keys would overflow: a spread no map holds
+        fill_nearby_pairs(measured, visible, radius, nearby_index, nearby_mask, nearby_poses)
+        return
+    cell = np.empty(members.size, np.int64)
+    for m in range(members.size):
+        j = members[m]
+        cx = int((measured[j, 0] - x0) / side)
+        cy = int((measured[j, 1] - y0) / side)
+        cell[m] = cx * ny + cy
+    # The occupied cells only, sorted (a V is a thin line across a wide square): each
+    # neighbour cell's robots are found by binary search.
+    order = np.argsort(cell, kind="mergesort")  # stable: each cell's robots by index
+    keys = cell[order]
+    sorted_members = members[order]
+    candidates = np.empty(members.size, np.int64)
+    distance = np.empty(k)
     for i in range(n):
+        cx = int(np.floor((measured[i, 0] - x0) / side))
+        cy = int(np.floor((measured[i, 1] - y0) / side))
+        count = 0
+        for ax in range(max(cx - 1, 0), min(cx + 1, nx - 1) + 1):
+            for ay in range(max(cy - 1, 0), min(cy + 1, ny - 1) + 1):
+                c = ax * ny + ay
+                lo = np.searchsorted(keys, c, side="left")
+                hi = np.searchsorted(keys, c, side="right")
+                for m in range(lo, hi):
+                    j = sorted_members[m]
+                    if j != i:
+                        candidates[count] = j
+                        count += 1
+        chosen = np.sort(candidates[:count])
         found = 0
-        for j in range(n):
-            if j == i or k == 0 or not visible[j]:
-                continue
+        for m in range(count):
+            j = chosen[m]
             d = np.hypot(measured[j, 0] - measured[i, 0], measured[j, 1] - measured[i, 1])
-            # A tie with the K-th keeps the robot already there (the lower index).
-            if d > radius or (found == k and d >= distance[k - 1]):
-                continue
-            slot = min(found, k - 1)
-            while slot > 0 and distance[slot - 1] > d:
-                distance[slot] = distance[slot - 1]
-                nearby_index[i, slot] = nearby_index[i, slot - 1]
-                slot -= 1
-            distance[slot] = d
-            nearby_index[i, slot] = j
-            found = min(found + 1, k)
-        for s in range(k):
-            if s < found:
-                j = nearby_index[i, s]
-                nearby_mask[i, s] = True
-                for c in range(3):
-                    nearby_poses[i, s, c] = measured[j, c]
-            else:
-                nearby_index[i, s] = -1
-                nearby_mask[i, s] = False
-                for c in range(3):
-                    nearby_poses[i, s, c] = 0.0
+            if d <= radius:
+                found = _nearby_insert(i, j, d, found, k, distance, nearby_index)
+        _nearby_finish(i, found, k, measured, nearby_index, nearby_mask, nearby_poses)
 
 
 @numba.njit(cache=True)
