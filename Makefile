@@ -51,6 +51,7 @@ docs: $(STAMP)
 results: $(STAMP)
 	$(BIN)/python studies/learning_results.py page
 	$(BIN)/python studies/reference_results.py page
+	$(BIN)/python studies/suite_results.py page
 
 # Every benchmark script (benchmarks/_*.py are shared helpers, not benchmarks). The full
 # runs take minutes each (soak.py: 10^5 control steps); bench-quick runs each in seconds,

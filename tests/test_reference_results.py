@@ -1,6 +1,6 @@
 """The reference results (the smoke suite's dmpc / pf / random, the paper run's metrics and
-closed loop) hold for the code as it is, and the docs page is the one the saved files give:
-a change of behaviour fails here until its commit updates them
+closed loop) hold for the code as it is (the page made from them is checked by
+tests/test_results_pages.py): a change of behaviour fails here until its commit updates them
 (``python studies/reference_results.py collect``)."""
 
 from __future__ import annotations
@@ -23,10 +23,6 @@ def test_the_saved_reference_results_hold_for_the_code(capsys):
         + "; ".join(differences[:5])
         + " (if intended: python studies/reference_results.py collect, and commit the files)"
     )
-
-
-def test_the_reference_page_is_what_the_saved_files_give():
-    assert reference.PAGE.read_text() == reference.page_text()
 
 
 def test_a_changed_number_is_reported(monkeypatch):
