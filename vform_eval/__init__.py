@@ -2,9 +2,11 @@
 
 One code path for every policy, the DMPC included. What each module owns:
 
-* :mod:`vform_eval.rollout` — the one policy protocol (:class:`~vform_model.policy.Policy`:
-  ``reset()``, ``act(observations, infos)``) and :func:`~vform_eval.rollout.record_episode`,
-  which drives an episode and returns its record;
+* :mod:`vform_eval.rollout` — :func:`~vform_eval.rollout.record_episode`, which drives any
+  policy (the protocol :class:`~vform_model.policy.Policy`, on the model floor: ``reset()``,
+  ``act(observations, infos)``) through an episode and returns its record;
+* :mod:`vform_eval.run_settings` — :class:`~vform_eval.run_settings.RunSettings`, what
+  ``compare`` and ``sweep`` share;
 * :mod:`vform_eval.record` — :class:`~vform_eval.record.EpisodeRecord`, an episode as plain
   arrays (what ``run.npz`` stores), which scores itself
   (:meth:`~vform_eval.record.EpisodeRecord.metrics`) with the formulas of
