@@ -352,6 +352,7 @@ from vform_env.config import EnvConfig, scaled_spacing, with_max_cycles
 from vform_env.failures import FailureSchedule
 from vform_env.gridcache import NearbyCells
 from vform_env.infos import InfoBuilder
+from vform_env.limits import MAX_STEPS
 from vform_env.moving import MovingSet
 from vform_env.perception import Perception
 from vform_env.render import Renderer
@@ -457,6 +458,14 @@ class VFormationEnv(Perception, ParallelEnv, EzPickle):
         self.reference = self.scenario.reference(
             self.formation_spec, config.v_max, config.w_max, obstacle_radius=config.obstacle_radius
         )
+        # The reference is tabulated at every control step to its end (below): one far longer
+        # than any episode may be (a nominal_speed of 1e-9) would allocate terabytes.
+        if self.reference.duration / config.dt > MAX_STEPS:
+            raise ValueError(
+                f"scenario {scenario.name!r}: its reference takes {self.reference.duration:.3g} s "
+                f"at nominal_speed {scenario.nominal_speed:g}, more than MAX_STEPS = {MAX_STEPS} "
+                f"control steps of dt = {config.dt:g} s; raise nominal_speed or dt"
+            )
         self.max_steps = (
             config.max_steps
             if config.max_steps is not None

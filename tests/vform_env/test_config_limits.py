@@ -121,3 +121,18 @@ def test_env_refuses_radii_it_would_silently_cut():
         "cluttered", obs_radius=4.0, obstacle_filter_radius=4.0, safety_radius=3.0
     )
     assert env.config.obstacle_filter_radius == 4.0
+
+
+def test_a_reference_longer_than_any_episode_is_refused_before_it_is_tabulated():
+    # nominal_speed 1e-9: ~10^12 control steps, whose table would take terabytes.
+    import dataclasses
+    import time
+
+    import vform_env
+    from vform_env import scenarios
+
+    slow = dataclasses.replace(scenarios.get_scenario("open", 0), nominal_speed=1e-9)
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match=r"reference takes .* more than MAX_STEPS .* raise"):
+        vform_env.parallel_env(slow, max_steps=5)
+    assert time.perf_counter() - start < 5  # refused, not allocated
