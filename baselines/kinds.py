@@ -40,28 +40,18 @@ def _missing(kind: str, exc: ModuleNotFoundError) -> ValueError | None:
     )
 
 
-def _load_sb3(kind: str, *args: Any):
+def _load(kind: str, *args: Any):
+    """Loads a saved model of ``kind`` with its backend's loader, imported only now."""
     try:
-        from baselines.provenance import load_trained  # SB3 and torch: the rl extra
+        if kind == "rllib":
+            from baselines.rllib_policy import load_rllib as load  # Ray: the rllib extra
+        elif kind == "mappo":
+            from baselines.mappo import load_mappo as load  # TorchRL: the marl extra
+        else:
+            from baselines.provenance import load_trained as load  # SB3, torch: the rl extra
     except ModuleNotFoundError as exc:
         raise _missing(kind, exc) or exc from None
-    return load_trained(kind, *args)
-
-
-def _load_rllib(kind: str, *args: Any):
-    try:
-        from baselines.rllib_policy import load_rllib  # Ray: the rllib extra
-    except ModuleNotFoundError as exc:
-        raise _missing(kind, exc) or exc from None
-    return load_rllib(kind, *args)
-
-
-def _load_mappo(kind: str, *args: Any):
-    try:
-        from baselines.mappo import load_mappo  # TorchRL: the marl extra
-    except ModuleNotFoundError as exc:
-        raise _missing(kind, exc) or exc from None
-    return load_mappo(kind, *args)
+    return load(kind, *args)
 
 
 PLAIN: MappingProxyType[str, Callable] = MappingProxyType(
@@ -69,11 +59,5 @@ PLAIN: MappingProxyType[str, Callable] = MappingProxyType(
 )
 """The plain kinds: name -> ``factory(env, seed)``."""
 
-SAVED: MappingProxyType[str, Callable] = MappingProxyType(
-    {
-        **{kind: _load_sb3 for kind in ("ppo", "sac", "bc", "dagger")},
-        "rllib": _load_rllib,
-        "mappo": _load_mappo,
-    }
-)
+SAVED: MappingProxyType[str, Callable] = MappingProxyType({kind: _load for kind in EXTRAS})
 """The saved kinds: name -> ``load(kind, path, envs, allow_mismatch, name, trust_pickle)``."""

@@ -49,14 +49,8 @@ class _DefaultsHelp(argparse.HelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
         default = action.default
-        quiet = default is None or default is False or default == [] or default == ()
-        if (
-            "default" in text
-            or quiet
-            or default is argparse.SUPPRESS
-            or not action.option_strings
-            or isinstance(default, bool)
-        ):
+        quiet = default is None or isinstance(default, bool) or default == [] or default == ()
+        if "default" in text or quiet or default is argparse.SUPPRESS or not action.option_strings:
             return text
         return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
 
